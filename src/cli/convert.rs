@@ -1,0 +1,261 @@
+//! `calvin-tool convert DATASET --out OUT [--to parquet] [--splits training,validation]
+//!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]`
+//!
+//! Writes, under OUT:
+//! - `parquet/frames/split=<split>/part-NNNNN.parquet`: one row per frame, (episode, frame) order
+//! - `parquet/episodes.parquet`, `parquet/annotations.parquet`, `parquet/task_embeddings.parquet`
+//! - `manifest.json`: source, splits, counts, conventions, every file written (written last)
+//!
+//! Only the four state members of each npz are inflated; frames are read in parallel and
+//! written in order, a bounded chunk at a time. Every file is written under a hidden temporary
+//! name and renamed when complete. See docs/parquet.md for every table and column.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use rayon::prelude::*;
+use serde_json::json;
+
+use crate::derive::scene_diff;
+use crate::error::{Error, IoContext, Result};
+use crate::model::{BlockOrder, Frame};
+use crate::progress;
+use crate::schema::{self, ObsSchema};
+use crate::sink::{parquet as pq, temp_name, Written};
+use crate::source::calvin::{npz, Dataset, DEFAULT_LANG};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Target {
+    Parquet,
+}
+
+/// Convert CALVIN npz episodes to Parquet.
+#[derive(clap::Args)]
+pub struct Args {
+    /// CALVIN root or one training/ or validation/ folder
+    pub dataset: PathBuf,
+    /// Output folder (refused if it exists and is not empty, unless --force)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Output formats
+    #[arg(long, value_delimiter = ',', default_value = "parquet")]
+    pub to: Vec<Target>,
+    /// Splits to convert (default: all present)
+    #[arg(long, value_delimiter = ',')]
+    pub splits: Vec<String>,
+    /// Observation columns: ro (15), so (24, with scene diffs) or rso (both)
+    #[arg(long, value_enum, default_value = "rso")]
+    pub schema: ObsSchema,
+    /// Block columns by colour (default) or in CALVIN's raw per-scene slot order
+    #[arg(long, value_enum, default_value = "colour")]
+    pub block_order: BlockOrder,
+    /// Language folder for annotations.parquet (lang_annotations or lang_<model>)
+    #[arg(long, default_value = DEFAULT_LANG)]
+    pub lang_folder: String,
+    /// Rows per Parquet row group
+    #[arg(long, default_value_t = 65536)]
+    pub row_group_rows: usize,
+    /// Rows per frames file before a new part starts
+    #[arg(long, default_value_t = 1 << 20)]
+    pub rows_per_file: u64,
+    /// Replace calvin-tool outputs already in OUT
+    #[arg(long)]
+    pub force: bool,
+    /// No progress bar
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+/// Frames read per parallel batch: bounds memory, keeps both cores busy.
+const CHUNK: u64 = 2048;
+
+pub fn prepare_out(out: &Path, force: bool, ours: &[&str]) -> Result<()> {
+    if out.exists() {
+        let non_empty = std::fs::read_dir(out).at(out)?.next().is_some();
+        if non_empty && !force {
+            return Err(Error::new(
+                out,
+                "exists and is not empty (use --force to replace calvin-tool's outputs in it)",
+            ));
+        }
+        for name in ours {
+            let p = out.join(name);
+            if p.is_dir() {
+                std::fs::remove_dir_all(&p).at(&p)?;
+            } else if p.exists() {
+                std::fs::remove_file(&p).at(&p)?;
+            }
+        }
+    }
+    std::fs::create_dir_all(out).at(out)
+}
+
+/// Write JSON under a temporary name, then rename.
+pub fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
+    let tmp = temp_name(path);
+    std::fs::write(&tmp, serde_json::to_string_pretty(v).expect("json") + "\n").at(&tmp)?;
+    std::fs::rename(&tmp, path).at(path)
+}
+
+pub fn selected_splits<'a>(
+    ds: &'a Dataset,
+    names: &[String],
+) -> Result<Vec<&'a crate::source::calvin::Split>> {
+    if names.is_empty() {
+        return Ok(ds.splits.iter().collect());
+    }
+    names
+        .iter()
+        .map(|n| {
+            ds.split(n)
+                .ok_or_else(|| Error::new(&ds.root, format!("no split {n:?} here")))
+        })
+        .collect()
+}
+
+pub fn run(a: Args) -> Result<ExitCode> {
+    let ds = Dataset::open(&a.dataset)?;
+    let splits = selected_splits(&ds, &a.splits)?;
+    if a.row_group_rows == 0 || a.rows_per_file == 0 {
+        return Err(Error::msg(
+            "--row-group-rows and --rows-per-file must be positive",
+        ));
+    }
+    if a.lang_folder != DEFAULT_LANG
+        && !splits
+            .iter()
+            .any(|s| s.lang_folder(&a.lang_folder).is_some())
+    {
+        return Err(Error::new(
+            &ds.root,
+            format!("no split has a {} folder", a.lang_folder),
+        ));
+    }
+    prepare_out(&a.out, a.force, &["parquet", "manifest.json"])?;
+    let pq_dir = a.out.join("parquet");
+    let mut written: Vec<Written> = Vec::new();
+    let mut counts = serde_json::Map::new();
+
+    for s in &splits {
+        let dir = pq_dir.join("frames").join(format!("split={}", s.name));
+        let mut w = pq::FramesWriter::new(
+            &dir,
+            &s.name,
+            a.schema,
+            a.block_order,
+            a.row_group_rows,
+            a.rows_per_file,
+        )?;
+        let pb = progress::bar(s.frame_count(), &s.name, a.quiet);
+        for ep in &s.episodes {
+            let mut prev: Option<[f64; 24]> = None;
+            let mut start = ep.start;
+            while start <= ep.end {
+                let end = (start + CHUNK - 1).min(ep.end);
+                let frames: Vec<Frame> = (start..=end)
+                    .into_par_iter()
+                    .map(|f| npz::read_frame(&s.dir, f))
+                    .collect::<Result<_>>()?;
+                for f in &frames {
+                    let so = f.so(ep.scene, a.block_order);
+                    let (diff, sdiff) = diffs(prev.as_ref(), &so, a.block_order);
+                    w.push(
+                        ep.scene,
+                        ep.index,
+                        f.frame,
+                        pq::frame_values(f, &so, &diff, &sdiff, a.schema),
+                    )?;
+                    prev = Some(so);
+                }
+                pb.inc(frames.len() as u64);
+                start = end + 1;
+            }
+        }
+        pb.finish_and_clear();
+        written.extend(w.finish()?);
+        counts.insert(
+            s.name.clone(),
+            json!({"frames": s.frame_count(), "episodes": s.episodes.len(),
+                   "annotations": s.lang_folder(&a.lang_folder).map_or(0, |l| l.annotations.len())}),
+        );
+    }
+
+    let eps: Vec<_> = splits.iter().flat_map(|s| s.episodes.iter()).collect();
+    written.push(pq::write_table(
+        &pq_dir.join("episodes.parquet"),
+        pq::episodes_batch(&eps)?,
+    )?);
+    let anns: Vec<_> = splits
+        .iter()
+        .filter_map(|s| s.lang_folder(&a.lang_folder))
+        .flat_map(|l| l.annotations.iter())
+        .collect();
+    written.push(pq::write_table(
+        &pq_dir.join("annotations.parquet"),
+        pq::annotations_batch(&anns)?,
+    )?);
+    if let Some((dim, rows)) = splits
+        .iter()
+        .filter_map(|s| s.lang_folder(&a.lang_folder))
+        .find_map(|l| l.task_embeddings.as_ref())
+    {
+        let b = pq::task_embeddings_batch(&a.lang_folder, *dim, rows)?;
+        written.push(pq::write_table(&pq_dir.join("task_embeddings.parquet"), b)?);
+    }
+
+    let rel = |w: &Written| {
+        let p = Path::new(&w.path);
+        let r = p.strip_prefix(&a.out).unwrap_or(p).display().to_string();
+        json!({"path": r, "rows": w.rows, "bytes": w.bytes})
+    };
+    let manifest = json!({
+        "tool": "calvin-tool",
+        "version": env!("CARGO_PKG_VERSION"),
+        "source": std::fs::canonicalize(&ds.root).unwrap_or(ds.root.clone()).display().to_string(),
+        "source_format": "calvin-npz",
+        "splits": splits.iter().map(|s| s.name.as_str()).collect::<Vec<_>>(),
+        "counts": counts,
+        "schema": a.schema.name(),
+        "block_order": a.block_order,
+        "lang_folder": a.lang_folder,
+        "conventions": conventions(),
+        "files": written.iter().map(rel).collect::<Vec<_>>(),
+    });
+    write_json(&a.out.join("manifest.json"), &manifest)?;
+    let frames: u64 = splits.iter().map(|s| s.frame_count()).sum();
+    eprintln!(
+        "wrote {} files for {frames} frames to {}",
+        written.len() + 1,
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Backward raw and scaled scene diffs of `so` against the previous frame of its episode.
+pub fn diffs(
+    prev: Option<&[f64; 24]>,
+    so: &[f64; 24],
+    order: BlockOrder,
+) -> ([f64; 24], [f64; 24]) {
+    let mut d = [0.0; 24];
+    let mut sd = [0.0; 24];
+    if let Some(p) = prev {
+        for (i, f) in schema::so(order).iter().enumerate() {
+            d[i] = scene_diff::raw(p[i], so[i], f.kind);
+            sd[i] = scene_diff::scale(d[i], f.kind);
+        }
+    }
+    (d, sd)
+}
+
+pub fn conventions() -> serde_json::Value {
+    json!({
+        "episode_ranges": "ep_start_end_ids.npy rows are inclusive [first, last]; episodes sorted by first frame",
+        "annotation_ranges": "auto_lang_ann indx (start, end) means frames [start, end); last_frame = end - 1",
+        "timestamp": "nominal 30 Hz: frame / 30 s (CALVIN stores no clock)",
+        "scene_diff": "backward: diff_t = so_t - so_{t-1} within an episode, 0 at its first frame; angles wrapped to (-pi, pi]; sdiff scales positions/joints clip +-0.02 /0.02, angles clip +-0.05 /0.05, lights unscaled",
+        "block_order": "SO names blocks by colour; CALVIN's slots (A: pink, blue, red; B, D: red, blue, pink; C: blue, red, pink) are reordered by the frame's scene",
+        "actions": "action_* = absolute target TCP pose = next frame's TCP state; rel_action_* = CALVIN's clipped, scaled relative action",
+        "dtype": "state vectors float64 (float32 sources widen exactly); embeddings float32",
+    })
+}

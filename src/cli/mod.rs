@@ -1,0 +1,5 @@
+//! One module per subcommand; each opens with what it does and owns its flags.
+pub mod convert;
+pub mod info;
+pub mod schema;
+pub mod validate;

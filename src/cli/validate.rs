@@ -1,0 +1,106 @@
+//! `calvin-tool validate DATASET [--headers-only] [--quiet]`
+//!
+//! Checks that every frame of every episode opens and holds the ten keys with the documented
+//! dtype and shape (decoding each member, so zip CRCs and lengths are verified; `--headers-only`
+//! reads just the npy headers), that every annotation window lies inside one episode, and that
+//! `scene_info.npy` covers every training episode. Prints every problem with its file and exits
+//! 0 only when there is none (1 with problems, 2 when the dataset cannot be read at all).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::progress;
+use crate::source::calvin::npz::{frame_file, Npz, KEYS};
+use crate::source::calvin::Dataset;
+
+/// Check every frame and side file of a CALVIN dataset.
+#[derive(clap::Args)]
+pub struct Args {
+    /// CALVIN root or one training/ or validation/ folder
+    pub dataset: PathBuf,
+    /// Only parse each member's npy header (fast); the default decodes every member
+    #[arg(long)]
+    pub headers_only: bool,
+    /// No progress bar
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+fn check_frame(path: &std::path::Path, headers_only: bool) -> Vec<Error> {
+    let mut npz = match Npz::open(path) {
+        Ok(n) => n,
+        Err(e) => return vec![e],
+    };
+    let present = npz.keys();
+    let mut out = Vec::new();
+    for key in KEYS {
+        if !present.iter().any(|k| k == key.name) {
+            out.push(Error::new(path, format!("missing member {}.npy", key.name)));
+            continue;
+        }
+        let r = if headers_only {
+            npz.member_header(key.name)
+                .and_then(|h| key.check(&h).map_err(|e| Error::new(path, e)))
+        } else {
+            npz.check_key(key)
+        };
+        if let Err(e) = r {
+            out.push(e);
+        }
+    }
+    out
+}
+
+pub fn run(a: Args) -> Result<ExitCode> {
+    let ds = Dataset::open_lenient(&a.dataset)?;
+    let mut problems: Vec<String> = Vec::new();
+    let mut frames = 0u64;
+    for s in &ds.splits {
+        problems.extend(s.problems.iter().map(|p| p.to_string()));
+        let ids: Vec<u64> = s.episodes.iter().flat_map(|e| e.start..=e.end).collect();
+        frames += ids.len() as u64;
+        let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
+        let mut found: Vec<(u64, Vec<Error>)> = ids
+            .par_iter()
+            .map(|&f| {
+                let path = frame_file(&s.dir, f);
+                let errs = if s.frame_files.binary_search(&f).is_ok() {
+                    check_frame(&path, a.headers_only)
+                } else {
+                    vec![Error::new(&path, "missing frame file")]
+                };
+                pb.inc(1);
+                (f, errs)
+            })
+            .filter(|(_, e)| !e.is_empty())
+            .collect();
+        pb.finish_and_clear();
+        found.sort_by_key(|(f, _)| *f);
+        problems.extend(
+            found
+                .into_iter()
+                .flat_map(|(_, e)| e.into_iter().map(|e| e.to_string())),
+        );
+    }
+    for p in &problems {
+        println!("{p}");
+    }
+    let splits: Vec<&str> = ds.splits.iter().map(|s| s.name.as_str()).collect();
+    if problems.is_empty() {
+        eprintln!(
+            "ok: {frames} frames in {} checked, no problems",
+            splits.join(" + ")
+        );
+        Ok(ExitCode::SUCCESS)
+    } else {
+        eprintln!(
+            "{} problems in {frames} frames ({})",
+            problems.len(),
+            splits.join(" + ")
+        );
+        Ok(ExitCode::from(1))
+    }
+}

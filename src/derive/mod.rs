@@ -1,0 +1,2 @@
+//! Values computed from the frame model.
+pub mod scene_diff;

@@ -1,0 +1,616 @@
+//! Parquet tables (arrow-rs): frames, episodes, annotations, task embeddings.
+//!
+//! Floats are written without dictionaries and with BYTE_STREAM_SPLIT, zstd(3): measured in
+//! ../shared/reference/crates.md at -35 % size and 3.5x faster reads than the defaults for
+//! sensor-like float data. Page statistics stay on.
+
+use std::collections::HashMap;
+use std::fs::File;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{
+    ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int32Array, Int64Array, RecordBatch,
+    StringArray,
+};
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::ArrowWriter;
+use parquet::basic::{Compression, Encoding, ZstdLevel};
+use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::schema::types::ColumnPath;
+
+use super::{temp_name, Written};
+use crate::error::{Error, IoContext, Result};
+use crate::model::{Annotation, BlockOrder, Episode, Frame, Scene};
+use crate::schema::{self, ObsSchema};
+use crate::source::calvin::TaskEmbedding;
+
+fn meta(unit: &str, source: &str) -> HashMap<String, String> {
+    HashMap::from([
+        ("unit".to_string(), unit.to_string()),
+        ("source".to_string(), source.to_string()),
+    ])
+}
+
+fn field(name: &str, dt: DataType, nullable: bool, unit: &str, source: &str) -> Field {
+    Field::new(name, dt, nullable).with_metadata(meta(unit, source))
+}
+
+/// The f64 fields of a frame row after the identity columns, in column order.
+pub fn frame_value_fields(obs: ObsSchema, order: BlockOrder) -> Vec<schema::Field> {
+    let mut v = Vec::new();
+    if obs.has_ro() {
+        v.extend(schema::ro());
+    }
+    if obs.has_so() {
+        v.extend(schema::so(order));
+    }
+    v.extend(schema::action());
+    v.extend(schema::rel_action());
+    if obs.has_so() {
+        v.extend(schema::diff(order, schema::DiffDirection::Backward, false));
+        v.extend(schema::diff(order, schema::DiffDirection::Backward, true));
+    }
+    v
+}
+
+/// File-level metadata every frames file carries.
+pub fn frames_metadata(obs: ObsSchema, order: BlockOrder) -> HashMap<String, String> {
+    let slots = serde_json::json!({
+        "A": ["pink", "blue", "red"], "B": ["red", "blue", "pink"],
+        "C": ["blue", "red", "pink"], "D": ["red", "blue", "pink"],
+    });
+    HashMap::from([
+        ("calvin_tool.version".into(), env!("CARGO_PKG_VERSION").into()),
+        ("calvin_tool.table".into(), "frames".into()),
+        ("calvin_tool.schema".into(), obs.name().into()),
+        ("calvin_tool.block_order".into(), match order {
+            BlockOrder::Colour => "colour: red, blue, pink in every scene (CALVIN slots reordered by scene)".into(),
+            BlockOrder::Raw => "raw: CALVIN's stored slot order (slotN_block_*), which differs per scene".into(),
+        }),
+        ("calvin_tool.calvin_slot_colours".into(), slots.to_string()),
+        ("calvin_tool.scene_diff".into(), "backward: diff_t = so_t - so_{t-1}, 0 at an episode's first frame, angles wrapped to (-pi, pi]".into()),
+        ("calvin_tool.timestamp".into(), "nominal 30 Hz: frame / 30 seconds (CALVIN stores no clock)".into()),
+    ])
+}
+
+pub fn frames_schema(obs: ObsSchema, order: BlockOrder) -> SchemaRef {
+    let mut fields = vec![
+        field(
+            "split",
+            DataType::Utf8,
+            false,
+            "",
+            "training or validation folder",
+        ),
+        field(
+            "scene",
+            DataType::Utf8,
+            false,
+            "",
+            "scene_info.npy (validation: D)",
+        ),
+        field(
+            "episode",
+            DataType::Int64,
+            false,
+            "",
+            "index of the recording in ep_start_end_ids.npy, sorted by start",
+        ),
+        field(
+            "frame",
+            DataType::Int64,
+            false,
+            "",
+            "global frame id: episode_XXXXXXX.npz",
+        ),
+        field(
+            "timestamp",
+            DataType::Float64,
+            false,
+            "s",
+            "frame / 30 (nominal 30 Hz)",
+        ),
+    ];
+    for f in frame_value_fields(obs, order) {
+        fields.push(field(&f.name, DataType::Float64, false, &f.unit, &f.source));
+    }
+    Arc::new(Schema::new_with_metadata(
+        fields,
+        frames_metadata(obs, order),
+    ))
+}
+
+pub fn episodes_schema() -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        field("split", DataType::Utf8, false, "", ""),
+        field(
+            "episode",
+            DataType::Int64,
+            false,
+            "",
+            "index within the split, sorted by first frame",
+        ),
+        field(
+            "scene",
+            DataType::Utf8,
+            false,
+            "",
+            "scene_info.npy (validation: D)",
+        ),
+        field(
+            "first_frame",
+            DataType::Int64,
+            false,
+            "",
+            "ep_start_end_ids.npy start (inclusive)",
+        ),
+        field(
+            "last_frame",
+            DataType::Int64,
+            false,
+            "",
+            "ep_start_end_ids.npy end (inclusive)",
+        ),
+        field(
+            "length",
+            DataType::Int64,
+            false,
+            "frames",
+            "last_frame - first_frame + 1",
+        ),
+    ]))
+}
+
+fn emb_type(dim: i32) -> DataType {
+    DataType::FixedSizeList(Arc::new(Field::new("item", DataType::Float32, false)), dim)
+}
+
+pub fn annotations_schema(dim: Option<i32>) -> SchemaRef {
+    let mut f = vec![
+        field("split", DataType::Utf8, false, "", ""),
+        field(
+            "lang_folder",
+            DataType::Utf8,
+            false,
+            "",
+            "lang_annotations or lang_<model>",
+        ),
+        field(
+            "annotation",
+            DataType::Int64,
+            false,
+            "",
+            "index in auto_lang_ann.npy",
+        ),
+        field("task", DataType::Utf8, false, "", "language.task"),
+        field(
+            "task_id",
+            DataType::Int32,
+            true,
+            "",
+            "CALVIN's enumeration order of new_playtable_tasks.yaml",
+        ),
+        field("instruction", DataType::Utf8, false, "", "language.ann"),
+        field(
+            "indx_start",
+            DataType::Int64,
+            false,
+            "",
+            "info.indx[i][0], raw",
+        ),
+        field(
+            "indx_end",
+            DataType::Int64,
+            false,
+            "",
+            "info.indx[i][1], raw (exclusive)",
+        ),
+        field(
+            "first_frame",
+            DataType::Int64,
+            false,
+            "",
+            "indx_start: frames [start, end)",
+        ),
+        field(
+            "last_frame",
+            DataType::Int64,
+            false,
+            "",
+            "indx_end - 1 (inclusive)",
+        ),
+        field(
+            "episode",
+            DataType::Int64,
+            true,
+            "",
+            "episode holding [start, end)",
+        ),
+    ];
+    if let Some(d) = dim {
+        f.push(field(
+            "embedding",
+            emb_type(d),
+            false,
+            "",
+            "language.emb[i][0] (float32)",
+        ));
+    }
+    Arc::new(Schema::new(f))
+}
+
+pub fn task_embeddings_schema(dim: i32) -> SchemaRef {
+    Arc::new(Schema::new(vec![
+        field("lang_folder", DataType::Utf8, false, "", ""),
+        field("task", DataType::Utf8, false, "", "key of embeddings.npy"),
+        field(
+            "task_id",
+            DataType::Int32,
+            true,
+            "",
+            "CALVIN's enumeration order",
+        ),
+        field(
+            "index",
+            DataType::Int64,
+            false,
+            "",
+            "row within the task's emb",
+        ),
+        field("instruction", DataType::Utf8, false, "", "ann[index]"),
+        field(
+            "embedding",
+            emb_type(dim),
+            false,
+            "",
+            "emb[index][0] (float32)",
+        ),
+    ]))
+}
+
+fn props(schema: &Schema, row_group_rows: usize) -> WriterProperties {
+    let mut b = WriterProperties::builder()
+        .set_compression(Compression::ZSTD(
+            ZstdLevel::try_new(3).expect("valid level"),
+        ))
+        .set_dictionary_enabled(false)
+        .set_statistics_enabled(EnabledStatistics::Page)
+        .set_max_row_group_row_count(Some(row_group_rows))
+        .set_created_by(format!("calvin-tool {}", env!("CARGO_PKG_VERSION")));
+    for f in schema.fields() {
+        let col = ColumnPath::from(f.name().as_str());
+        b = match f.data_type() {
+            DataType::Float64 | DataType::Float32 => {
+                b.set_column_encoding(col, Encoding::BYTE_STREAM_SPLIT)
+            }
+            DataType::Utf8 => b.set_column_dictionary_enabled(col, true),
+            _ => b,
+        };
+    }
+    b.build()
+}
+
+/// One Parquet file being written under its temporary name.
+pub struct TableWriter {
+    final_path: PathBuf,
+    tmp: PathBuf,
+    writer: ArrowWriter<File>,
+    rows: u64,
+}
+
+impl TableWriter {
+    pub fn create(path: &Path, schema: SchemaRef, row_group_rows: usize) -> Result<Self> {
+        let tmp = temp_name(path);
+        let file = File::create(&tmp).at(&tmp)?;
+        let p = props(&schema, row_group_rows);
+        let writer = ArrowWriter::try_new(file, schema, Some(p)).at(&tmp)?;
+        Ok(TableWriter {
+            final_path: path.to_path_buf(),
+            tmp,
+            writer,
+            rows: 0,
+        })
+    }
+
+    pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
+        self.rows += batch.num_rows() as u64;
+        self.writer.write(batch).at(&self.tmp)
+    }
+
+    pub fn finish(self) -> Result<Written> {
+        let file = self.writer.into_inner().at(&self.tmp)?;
+        file.sync_all().at(&self.tmp)?;
+        drop(file);
+        std::fs::rename(&self.tmp, &self.final_path).at(&self.final_path)?;
+        let bytes = std::fs::metadata(&self.final_path)
+            .at(&self.final_path)?
+            .len();
+        Ok(Written {
+            path: self.final_path.display().to_string(),
+            rows: self.rows,
+            bytes,
+        })
+    }
+}
+
+/// Write one small table in one go.
+pub fn write_table(path: &Path, batch: RecordBatch) -> Result<Written> {
+    let mut w = TableWriter::create(path, batch.schema(), 1 << 20)?;
+    w.write(&batch)?;
+    w.finish()
+}
+
+/// Frame rows of one split, buffered column-wise and flushed as batches into
+/// `part-NNNNN.parquet` files of at most `rows_per_file` rows.
+pub struct FramesWriter {
+    dir: PathBuf,
+    schema: SchemaRef,
+    row_group_rows: usize,
+    rows_per_file: u64,
+    batch_rows: usize,
+    split: String,
+    scene: Vec<&'static str>,
+    episode: Vec<i64>,
+    frame: Vec<i64>,
+    values: Vec<Vec<f64>>,
+    current: Option<TableWriter>,
+    part: usize,
+    pub written: Vec<Written>,
+}
+
+impl FramesWriter {
+    pub fn new(
+        dir: &Path,
+        split: &str,
+        obs: ObsSchema,
+        order: BlockOrder,
+        row_group_rows: usize,
+        rows_per_file: u64,
+    ) -> Result<Self> {
+        std::fs::create_dir_all(dir).at(dir)?;
+        let schema = frames_schema(obs, order);
+        let n = schema.fields().len() - 5;
+        let batch_rows = row_group_rows.min(8192);
+        Ok(FramesWriter {
+            dir: dir.to_path_buf(),
+            schema,
+            row_group_rows,
+            rows_per_file,
+            batch_rows,
+            split: split.to_string(),
+            scene: Vec::new(),
+            episode: Vec::new(),
+            frame: Vec::new(),
+            values: vec![Vec::with_capacity(batch_rows); n],
+            current: None,
+            part: 0,
+            written: Vec::new(),
+        })
+    }
+
+    /// Append one row; `values` in [`frame_value_fields`] order.
+    pub fn push(
+        &mut self,
+        scene: Scene,
+        episode: usize,
+        frame: u64,
+        values: impl Iterator<Item = f64>,
+    ) -> Result<()> {
+        self.scene.push(scene.letter());
+        self.episode.push(episode as i64);
+        self.frame.push(frame as i64);
+        let mut n = 0;
+        for (col, v) in self.values.iter_mut().zip(values) {
+            col.push(v);
+            n += 1;
+        }
+        debug_assert_eq!(n, self.values.len());
+        if self.frame.len() >= self.batch_rows {
+            self.flush()?;
+        }
+        Ok(())
+    }
+
+    fn flush(&mut self) -> Result<()> {
+        let rows = self.frame.len();
+        if rows == 0 {
+            return Ok(());
+        }
+        let frame = std::mem::take(&mut self.frame);
+        let timestamp: Vec<f64> = frame.iter().map(|&f| f as f64 / 30.0).collect();
+        let mut cols: Vec<ArrayRef> = vec![
+            Arc::new(StringArray::from(vec![self.split.as_str(); rows])),
+            Arc::new(StringArray::from(std::mem::take(&mut self.scene))),
+            Arc::new(Int64Array::from(std::mem::take(&mut self.episode))),
+            Arc::new(Int64Array::from(frame)),
+            Arc::new(Float64Array::from(timestamp)),
+        ];
+        for v in self.values.iter_mut() {
+            cols.push(Arc::new(Float64Array::from(std::mem::replace(
+                v,
+                Vec::with_capacity(self.batch_rows),
+            ))));
+        }
+        let batch = RecordBatch::try_new(self.schema.clone(), cols)
+            .map_err(|e| Error::msg(e.to_string()))?;
+        if self.current.is_none() {
+            let path = self.dir.join(format!("part-{:05}.parquet", self.part));
+            self.current = Some(TableWriter::create(
+                &path,
+                self.schema.clone(),
+                self.row_group_rows,
+            )?);
+        }
+        let w = self.current.as_mut().unwrap();
+        w.write(&batch)?;
+        if w.rows >= self.rows_per_file {
+            self.rotate()?;
+        }
+        Ok(())
+    }
+
+    fn rotate(&mut self) -> Result<()> {
+        if let Some(w) = self.current.take() {
+            self.written.push(w.finish()?);
+            self.part += 1;
+        }
+        Ok(())
+    }
+
+    pub fn finish(mut self) -> Result<Vec<Written>> {
+        self.flush()?;
+        self.rotate()?;
+        Ok(self.written)
+    }
+}
+
+/// Compute the f64 values of one frame row (in [`frame_value_fields`] order).
+pub fn frame_values<'a>(
+    f: &'a Frame,
+    so: &'a [f64; 24],
+    diff: &'a [f64; 24],
+    sdiff: &'a [f64; 24],
+    obs: ObsSchema,
+) -> impl Iterator<Item = f64> + 'a {
+    let ro: &[f64] = if obs.has_ro() { &f.robot_obs } else { &[] };
+    let (so, diff, sdiff): (&[f64], &[f64], &[f64]) = if obs.has_so() {
+        (so, diff, sdiff)
+    } else {
+        (&[], &[], &[])
+    };
+    ro.iter()
+        .chain(so)
+        .chain(&f.actions)
+        .chain(&f.rel_actions)
+        .chain(diff)
+        .chain(sdiff)
+        .copied()
+}
+
+pub fn episodes_batch(eps: &[&Episode]) -> Result<RecordBatch> {
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(
+            eps.iter().map(|e| e.split.as_str()).collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            eps.iter().map(|e| e.index as i64).collect::<Vec<_>>(),
+        )),
+        Arc::new(StringArray::from(
+            eps.iter().map(|e| e.scene.letter()).collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            eps.iter().map(|e| e.start as i64).collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            eps.iter().map(|e| e.end as i64).collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            eps.iter().map(|e| e.len() as i64).collect::<Vec<_>>(),
+        )),
+    ];
+    RecordBatch::try_new(episodes_schema(), cols).map_err(|e| Error::msg(e.to_string()))
+}
+
+fn emb_array(rows: &[&[f32]], dim: i32) -> Result<ArrayRef> {
+    let flat: Vec<f32> = rows.iter().flat_map(|r| r.iter().copied()).collect();
+    let values = Arc::new(Float32Array::from(flat));
+    let a = FixedSizeListArray::try_new(
+        Arc::new(Field::new("item", DataType::Float32, false)),
+        dim,
+        values,
+        None,
+    )
+    .map_err(|e| Error::msg(e.to_string()))?;
+    Ok(Arc::new(a))
+}
+
+pub fn annotations_batch(anns: &[&Annotation]) -> Result<RecordBatch> {
+    let dims: Vec<usize> = anns
+        .iter()
+        .filter_map(|a| a.embedding.as_ref().map(|e| e.len()))
+        .collect();
+    let dim = match (dims.first(), dims.len() == anns.len()) {
+        (Some(&d), true) if dims.iter().all(|&x| x == d) => Some(d as i32),
+        (None, _) => None,
+        _ => {
+            return Err(Error::msg(
+                "annotations have embeddings of different widths (or some have none)",
+            ))
+        }
+    };
+    let s = |f: fn(&Annotation) -> &str| {
+        Arc::new(StringArray::from(
+            anns.iter().map(|a| f(a)).collect::<Vec<_>>(),
+        )) as ArrayRef
+    };
+    let i = |f: fn(&Annotation) -> i64| {
+        Arc::new(Int64Array::from(
+            anns.iter().map(|a| f(a)).collect::<Vec<_>>(),
+        )) as ArrayRef
+    };
+    let mut cols: Vec<ArrayRef> = vec![
+        s(|a| &a.split),
+        s(|a| &a.lang_folder),
+        i(|a| a.index as i64),
+        s(|a| &a.task),
+        Arc::new(Int32Array::from(
+            anns.iter()
+                .map(|a| a.task_id.map(|t| t as i32))
+                .collect::<Vec<_>>(),
+        )),
+        s(|a| &a.instruction),
+        i(|a| a.start as i64),
+        i(|a| a.end as i64),
+        i(|a| a.start as i64),
+        i(|a| a.end as i64 - 1),
+        Arc::new(Int64Array::from(
+            anns.iter()
+                .map(|a| a.episode.map(|e| e as i64))
+                .collect::<Vec<_>>(),
+        )),
+    ];
+    if let Some(d) = dim {
+        let rows: Vec<&[f32]> = anns
+            .iter()
+            .map(|a| a.embedding.as_deref().unwrap())
+            .collect();
+        cols.push(emb_array(&rows, d)?);
+    }
+    RecordBatch::try_new(annotations_schema(dim), cols).map_err(|e| Error::msg(e.to_string()))
+}
+
+pub fn task_embeddings_batch(
+    folder: &str,
+    dim: usize,
+    rows: &[TaskEmbedding],
+) -> Result<RecordBatch> {
+    let cols: Vec<ArrayRef> = vec![
+        Arc::new(StringArray::from(vec![folder; rows.len()])),
+        Arc::new(StringArray::from(
+            rows.iter().map(|r| r.task.as_str()).collect::<Vec<_>>(),
+        )),
+        Arc::new(Int32Array::from(
+            rows.iter()
+                .map(|r| crate::model::task_id(&r.task).map(|t| t as i32))
+                .collect::<Vec<_>>(),
+        )),
+        Arc::new(Int64Array::from(
+            rows.iter().map(|r| r.index as i64).collect::<Vec<_>>(),
+        )),
+        Arc::new(StringArray::from(
+            rows.iter()
+                .map(|r| r.instruction.as_str())
+                .collect::<Vec<_>>(),
+        )),
+        emb_array(
+            &rows
+                .iter()
+                .map(|r| r.embedding.as_slice())
+                .collect::<Vec<_>>(),
+            dim as i32,
+        )?,
+    ];
+    RecordBatch::try_new(task_embeddings_schema(dim as i32), cols)
+        .map_err(|e| Error::msg(e.to_string()))
+}

@@ -1,0 +1,352 @@
+//! A CALVIN dataset on disk: a root with `training/` and `validation/` (task_D_D, task_ABC_D,
+//! task_ABCD_D, calvin_debug_dataset), or one such folder on its own.
+//!
+//! Frames belong to episodes from `ep_start_end_ids.npy`, never to a glob: folders have gaps
+//! and stray frames. Side-file problems that leave the data usable (a scene not covered, an
+//! annotation outside its episode) are collected in [`Split::problems`] so that `validate` can
+//! report all of them; [`Dataset::open`] turns them into an error for commands that need a
+//! consistent dataset.
+
+pub mod npy;
+pub mod npz;
+pub mod pickle;
+pub mod side;
+
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, IoContext, Result};
+use crate::model::{task_id, Annotation, Episode, Scene};
+pub use side::TaskEmbedding;
+
+pub const SPLITS: [&str; 2] = ["training", "validation"];
+pub const DEFAULT_LANG: &str = "lang_annotations";
+
+#[derive(Debug)]
+pub struct LangFolder {
+    pub name: String,
+    pub annotations: Vec<Annotation>,
+    /// Width D of `language.emb`, if the file has embeddings.
+    pub emb_dim: Option<usize>,
+    /// `embeddings.npy` (validation): per-task instruction embeddings.
+    pub task_embeddings: Option<(usize, Vec<TaskEmbedding>)>,
+}
+
+#[derive(Debug)]
+pub struct Split {
+    pub name: String,
+    pub dir: PathBuf,
+    /// `ep_start_end_ids.npy` rows as stored.
+    pub rows: Vec<(u64, u64)>,
+    /// Episodes sorted by start frame; `index` is the position here.
+    pub episodes: Vec<Episode>,
+    pub ep_lens: Option<Vec<i64>>,
+    pub scene_info: Option<Vec<(Scene, u64, u64)>>,
+    pub lang: Vec<LangFolder>,
+    pub has_statistics: bool,
+    /// Frame ids of the `episode_*.npz` files present, sorted.
+    pub frame_files: Vec<u64>,
+    pub problems: Vec<Error>,
+    /// Harmless oddities worth telling (an `ep_lens.npy` that disagrees, ...).
+    pub notes: Vec<String>,
+}
+
+#[derive(Debug)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub splits: Vec<Split>,
+}
+
+impl Split {
+    /// Episode containing `frame` (binary search over sorted episodes).
+    pub fn episode_of(&self, frame: u64) -> Option<&Episode> {
+        let i = self.episodes.partition_point(|e| e.start <= frame);
+        self.episodes[..i].last().filter(|e| e.contains(frame))
+    }
+
+    pub fn lang_folder(&self, name: &str) -> Option<&LangFolder> {
+        self.lang.iter().find(|l| l.name == name)
+    }
+
+    /// npz files outside every episode (CALVIN's ABCD has four).
+    pub fn stray_frames(&self) -> Vec<u64> {
+        self.frame_files
+            .iter()
+            .copied()
+            .filter(|&f| self.episode_of(f).is_none())
+            .collect()
+    }
+
+    /// Frames of an episode with no npz file.
+    pub fn missing_frames(&self, ep: &Episode) -> u64 {
+        let lo = self.frame_files.partition_point(|&f| f < ep.start);
+        let hi = self.frame_files.partition_point(|&f| f <= ep.end);
+        ep.len() - (hi - lo) as u64
+    }
+
+    /// Frame-id ranges between consecutive episodes (inclusive), where the folder has none.
+    pub fn gaps(&self) -> Vec<(u64, u64)> {
+        self.episodes
+            .windows(2)
+            .filter(|w| w[1].start > w[0].end + 1)
+            .map(|w| (w[0].end + 1, w[1].start - 1))
+            .collect()
+    }
+
+    pub fn frame_count(&self) -> u64 {
+        self.episodes.iter().map(|e| e.len()).sum()
+    }
+}
+
+impl Dataset {
+    /// Open and require a consistent dataset.
+    pub fn open(path: &Path) -> Result<Dataset> {
+        let ds = Dataset::open_lenient(path)?;
+        let mut problems = ds.splits.iter().flat_map(|s| s.problems.iter());
+        if let Some(first) = problems.next() {
+            let more = problems.count();
+            let tail = if more > 0 {
+                format!(" (and {more} more problems)")
+            } else {
+                String::new()
+            };
+            return Err(Error {
+                path: first.path.clone(),
+                detail: format!(
+                    "{}{tail}; run `calvin-tool validate` for the full report",
+                    first.detail
+                ),
+            });
+        }
+        Ok(ds)
+    }
+
+    /// Open, collecting side-file problems instead of failing on them.
+    pub fn open_lenient(path: &Path) -> Result<Dataset> {
+        if !path.is_dir() {
+            return Err(Error::new(
+                path,
+                "not a directory (expected a CALVIN dataset root or split folder)",
+            ));
+        }
+        let mut splits = Vec::new();
+        if path.join("ep_start_end_ids.npy").is_file() {
+            let name = match path.file_name().and_then(|n| n.to_str()) {
+                Some(n @ ("training" | "validation")) => n.to_string(),
+                _ => "training".to_string(),
+            };
+            splits.push(open_split(path, &name)?);
+        } else {
+            for name in SPLITS {
+                let dir = path.join(name);
+                if dir.join("ep_start_end_ids.npy").is_file() {
+                    splits.push(open_split(&dir, name)?);
+                } else if dir.is_dir() {
+                    return Err(Error::new(dir.join("ep_start_end_ids.npy"), "missing"));
+                }
+            }
+        }
+        if splits.is_empty() {
+            return Err(Error::new(
+                path,
+                "no CALVIN split here: expected training/ and/or validation/ with ep_start_end_ids.npy",
+            ));
+        }
+        Ok(Dataset {
+            root: path.to_path_buf(),
+            splits,
+        })
+    }
+
+    pub fn split(&self, name: &str) -> Option<&Split> {
+        self.splits.iter().find(|s| s.name == name)
+    }
+}
+
+fn open_split(dir: &Path, name: &str) -> Result<Split> {
+    let ids_path = dir.join("ep_start_end_ids.npy");
+    let rows = side::ep_start_end_ids(&ids_path)?;
+    let mut problems = Vec::new();
+    let mut notes = Vec::new();
+
+    let lens_path = dir.join("ep_lens.npy");
+    let ep_lens = if lens_path.is_file() {
+        match side::ep_lens(&lens_path) {
+            Ok(l) => {
+                let computed: Vec<i64> = rows.iter().map(|&(s, e)| (e - s + 1) as i64).collect();
+                if l != computed {
+                    notes.push(format!(
+                        "{}: {:?} differs from the lengths of ep_start_end_ids.npy {:?}; lengths are taken from ep_start_end_ids.npy",
+                        lens_path.display(),
+                        l,
+                        computed
+                    ));
+                }
+                Some(l)
+            }
+            Err(e) => {
+                problems.push(e);
+                None
+            }
+        }
+    } else {
+        None
+    };
+
+    let si_path = dir.join("scene_info.npy");
+    let scene_info = if si_path.is_file() {
+        Some(side::scene_info(&si_path)?)
+    } else {
+        None
+    };
+
+    // Episodes sorted by start, each with its scene.
+    let mut sorted = rows.clone();
+    sorted.sort_unstable();
+    let mut episodes = Vec::with_capacity(sorted.len());
+    for (i, &(start, end)) in sorted.iter().enumerate() {
+        if i > 0 && start <= sorted[i - 1].1 {
+            problems.push(Error::new(
+                &ids_path,
+                format!(
+                    "episodes [{}, {}] and [{start}, {end}] overlap",
+                    sorted[i - 1].0,
+                    sorted[i - 1].1
+                ),
+            ));
+            continue;
+        }
+        let scene = match &scene_info {
+            Some(si) => {
+                let hit = si.iter().find(|&&(_, a, b)| a <= start && start <= b);
+                match hit {
+                    Some(&(sc, _, b)) if end <= b => Some(sc),
+                    Some(&(sc, _, b)) => {
+                        problems.push(Error::new(
+                            &si_path,
+                            format!(
+                                "episode [{start}, {end}] crosses the end of scene {} at {b}",
+                                sc.letter()
+                            ),
+                        ));
+                        None
+                    }
+                    None if name == "validation" => Some(Scene::D),
+                    None => {
+                        problems.push(Error::new(
+                            &si_path,
+                            format!("no scene covers episode [{start}, {end}]"),
+                        ));
+                        None
+                    }
+                }
+            }
+            // CALVIN's validation folders are scene D and ship no scene_info.npy.
+            None if name == "validation" => Some(Scene::D),
+            None => {
+                problems.push(Error::new(
+                    &si_path,
+                    format!("missing: the scene of training episode [{start}, {end}] is unknown"),
+                ));
+                None
+            }
+        };
+        if let Some(scene) = scene {
+            episodes.push(Episode {
+                split: name.to_string(),
+                index: episodes.len(),
+                scene,
+                start,
+                end,
+            });
+        }
+    }
+
+    let mut frame_files = Vec::new();
+    for entry in std::fs::read_dir(dir).at(dir)? {
+        let entry = entry.at(dir)?;
+        if let Some(id) = entry.file_name().to_str().and_then(npz::frame_id) {
+            frame_files.push(id);
+        }
+    }
+    frame_files.sort_unstable();
+
+    let mut split = Split {
+        name: name.to_string(),
+        dir: dir.to_path_buf(),
+        rows,
+        episodes,
+        ep_lens,
+        scene_info,
+        lang: Vec::new(),
+        has_statistics: dir.join("statistics.yaml").is_file(),
+        frame_files,
+        problems,
+        notes,
+    };
+    split.lang = lang_folders(&mut split)?;
+    Ok(split)
+}
+
+/// `lang_annotations/` first, then every `lang_<model>/` in name order.
+fn lang_folders(split: &mut Split) -> Result<Vec<LangFolder>> {
+    let mut names: Vec<String> = std::fs::read_dir(&split.dir)
+        .at(&split.dir)?
+        .filter_map(|e| e.ok())
+        .filter(|e| e.path().join("auto_lang_ann.npy").is_file())
+        .filter_map(|e| e.file_name().to_str().map(String::from))
+        .filter(|n| n.starts_with("lang_"))
+        .collect();
+    names.sort_by_key(|n| (n != DEFAULT_LANG, n.clone()));
+    let mut out = Vec::new();
+    for name in names {
+        let folder = split.dir.join(&name);
+        let path = folder.join("auto_lang_ann.npy");
+        let la = side::auto_lang_ann(&path)?;
+        let mut annotations = Vec::with_capacity(la.indx.len());
+        for (i, &(start, end)) in la.indx.iter().enumerate() {
+            let task = la.task[i].clone();
+            let tid = task_id(&task);
+            if tid.is_none() {
+                split.problems.push(Error::new(
+                    &path,
+                    format!("annotation {i}: unknown task {task:?}"),
+                ));
+            }
+            let episode = split
+                .episode_of(start)
+                .filter(|e| end - 1 <= e.end)
+                .map(|e| e.index);
+            if episode.is_none() && !split.episodes.is_empty() {
+                split.problems.push(Error::new(
+                    &path,
+                    format!("annotation {i} ({task}) covers frames [{start}, {end}), which do not lie inside one episode"),
+                ));
+            }
+            annotations.push(Annotation {
+                split: split.name.clone(),
+                lang_folder: name.clone(),
+                index: i,
+                task,
+                task_id: tid,
+                instruction: la.ann[i].clone(),
+                start,
+                end,
+                episode,
+                embedding: la.emb.as_ref().map(|e| e.row(i).to_vec()),
+            });
+        }
+        let emb_path = folder.join("embeddings.npy");
+        let task_embeddings = if emb_path.is_file() {
+            Some(side::task_embeddings(&emb_path)?)
+        } else {
+            None
+        };
+        out.push(LangFolder {
+            name,
+            annotations,
+            emb_dim: la.emb.as_ref().map(|e| e.dim),
+            task_embeddings,
+        });
+    }
+    Ok(out)
+}

@@ -1,0 +1,393 @@
+//! The `.npy` format (v1-v3): a strict header parser and typed views of the data.
+//!
+//! Own parser rather than npyz's reader: a lying header must cost nothing. Header length is capped
+//! at numpy's own limit (`max_header_size=10000`), shapes are multiplied with overflow checks, and
+//! the data length is compared with the bytes actually present before anything is allocated.
+
+use crate::error::{Error, Result};
+
+/// numpy refuses headers longer than this by default (`numpy.lib.format`), and so do we.
+pub const MAX_HEADER: usize = 10_000;
+
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Header {
+    /// numpy type string as written, e.g. `<f8`, `|u1`, `|O`.
+    pub descr: String,
+    pub fortran_order: bool,
+    pub shape: Vec<u64>,
+    /// Offset of the first data byte from the start of the file.
+    pub data_offset: usize,
+}
+
+impl Header {
+    /// Number of elements, or an error when the shape's product overflows.
+    pub fn count(&self) -> Result<u64> {
+        self.shape
+            .iter()
+            .try_fold(1u64, |acc, &d| acc.checked_mul(d))
+            .ok_or_else(|| Error::msg(format!("npy header shape {:?} overflows", self.shape)))
+    }
+
+    /// Item size in bytes for the plain numeric dtypes we read.
+    pub fn item_size(&self) -> Option<u64> {
+        let d = self.descr.as_bytes();
+        if d.len() < 3 || d[1] == b'O' {
+            return None;
+        }
+        self.descr[2..].parse().ok()
+    }
+
+    pub fn shape_str(&self) -> String {
+        shape_str(&self.shape)
+    }
+}
+
+/// `(15,)`, `(200, 200, 3)`, `()`: numpy's own spelling.
+pub fn shape_str(shape: &[u64]) -> String {
+    match shape.len() {
+        0 => "()".into(),
+        1 => format!("({},)", shape[0]),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
+/// How many leading bytes are needed to parse the header (magic + version + length field).
+pub const PREAMBLE: usize = 12;
+
+/// Bytes the whole header occupies, from the first 12 bytes of the file.
+pub fn header_len_from_preamble(buf: &[u8]) -> Result<usize> {
+    if buf.len() < 10 || &buf[..6] != b"\x93NUMPY" {
+        return Err(Error::msg("not an npy file (bad magic)"));
+    }
+    let (len, start) = match buf[6] {
+        1 => (u16::from_le_bytes([buf[8], buf[9]]) as usize, 10),
+        2 | 3 => {
+            if buf.len() < 12 {
+                return Err(Error::msg("npy header truncated"));
+            }
+            (
+                u32::from_le_bytes([buf[8], buf[9], buf[10], buf[11]]) as usize,
+                12,
+            )
+        }
+        v => return Err(Error::msg(format!("unsupported npy version {v}"))),
+    };
+    if len > MAX_HEADER {
+        return Err(Error::msg(format!(
+            "npy header length {len} exceeds numpy's limit of {MAX_HEADER} bytes"
+        )));
+    }
+    Ok(start + len)
+}
+
+pub fn parse_header(buf: &[u8]) -> Result<Header> {
+    let end = header_len_from_preamble(buf)?;
+    if buf.len() < end {
+        return Err(Error::msg(format!(
+            "npy header truncated ({} of {end} bytes)",
+            buf.len()
+        )));
+    }
+    let start = if buf[6] == 1 { 10 } else { 12 };
+    let text = std::str::from_utf8(&buf[start..end])
+        .map_err(|_| Error::msg("npy header is not valid text"))?;
+    let mut p = DictParser {
+        s: text.as_bytes(),
+        i: 0,
+    };
+    let (descr, fortran_order, shape) = p
+        .parse()
+        .map_err(|e| Error::msg(format!("bad npy header {:?}: {e}", text.trim_end())))?;
+    Ok(Header {
+        descr,
+        fortran_order,
+        shape,
+        data_offset: end,
+    })
+}
+
+/// Parser for the one Python dict literal numpy writes: `{'descr': '<f8', 'fortran_order':
+/// False, 'shape': (15,), }`. Structured dtypes (a list as descr) are rejected.
+struct DictParser<'a> {
+    s: &'a [u8],
+    i: usize,
+}
+
+impl DictParser<'_> {
+    fn ws(&mut self) {
+        while self.i < self.s.len() && (self.s[self.i] as char).is_ascii_whitespace() {
+            self.i += 1;
+        }
+    }
+    fn eat(&mut self, c: u8) -> std::result::Result<(), String> {
+        self.ws();
+        if self.s.get(self.i) == Some(&c) {
+            self.i += 1;
+            Ok(())
+        } else {
+            Err(format!("expected '{}' at {}", c as char, self.i))
+        }
+    }
+    fn peek(&mut self) -> Option<u8> {
+        self.ws();
+        self.s.get(self.i).copied()
+    }
+    fn string(&mut self) -> std::result::Result<String, String> {
+        self.ws();
+        let q = *self.s.get(self.i).ok_or("unexpected end")?;
+        if q != b'\'' && q != b'"' {
+            return Err(format!("expected a string at {}", self.i));
+        }
+        self.i += 1;
+        let st = self.i;
+        while self.i < self.s.len() && self.s[self.i] != q {
+            self.i += 1;
+        }
+        if self.i >= self.s.len() {
+            return Err("unterminated string".into());
+        }
+        let out = String::from_utf8_lossy(&self.s[st..self.i]).into_owned();
+        self.i += 1;
+        Ok(out)
+    }
+    fn word(&mut self) -> String {
+        self.ws();
+        let st = self.i;
+        while self.i < self.s.len() && (self.s[self.i] as char).is_ascii_alphanumeric() {
+            self.i += 1;
+        }
+        String::from_utf8_lossy(&self.s[st..self.i]).into_owned()
+    }
+    fn parse(&mut self) -> std::result::Result<(String, bool, Vec<u64>), String> {
+        let (mut descr, mut fortran, mut shape) = (None, None, None);
+        self.eat(b'{')?;
+        loop {
+            if self.peek() == Some(b'}') {
+                break;
+            }
+            let key = self.string()?;
+            self.eat(b':')?;
+            match key.as_str() {
+                "descr" => {
+                    if self.peek() == Some(b'[') {
+                        return Err("structured dtypes are not supported".into());
+                    }
+                    descr = Some(self.string()?)
+                }
+                "fortran_order" => {
+                    fortran = Some(match self.word().as_str() {
+                        "True" => true,
+                        "False" => false,
+                        w => return Err(format!("fortran_order {w:?}")),
+                    })
+                }
+                "shape" => {
+                    self.eat(b'(')?;
+                    let mut dims = Vec::new();
+                    while self.peek() != Some(b')') {
+                        let w = self.word();
+                        let w = w.strip_suffix('L').unwrap_or(&w);
+                        dims.push(
+                            w.parse::<u64>()
+                                .map_err(|_| format!("bad dimension {w:?}"))?,
+                        );
+                        if dims.len() > 32 {
+                            return Err("more than 32 dimensions".into());
+                        }
+                        if self.peek() == Some(b',') {
+                            self.i += 1;
+                        }
+                    }
+                    self.eat(b')')?;
+                    shape = Some(dims)
+                }
+                k => return Err(format!("unknown key {k:?}")),
+            }
+            if self.peek() == Some(b',') {
+                self.i += 1;
+            }
+        }
+        self.eat(b'}')?;
+        Ok((
+            descr.ok_or("no descr")?,
+            fortran.ok_or("no fortran_order")?,
+            shape.ok_or("no shape")?,
+        ))
+    }
+}
+
+/// A parsed `.npy` held in memory: header plus the data bytes that follow it.
+pub struct Npy<'a> {
+    pub header: Header,
+    pub data: &'a [u8],
+}
+
+impl<'a> Npy<'a> {
+    pub fn parse(buf: &'a [u8]) -> Result<Self> {
+        let header = parse_header(buf)?;
+        let data = &buf[header.data_offset..];
+        Ok(Npy { header, data })
+    }
+
+    /// Check dtype family and that exactly `count * itemsize` bytes are present.
+    fn plain(&self, allowed: &[&str]) -> Result<&'a [u8]> {
+        let h = &self.header;
+        if !allowed.contains(&h.descr.as_str()) {
+            return Err(Error::msg(format!(
+                "dtype '{}', expected {}",
+                h.descr,
+                allowed
+                    .iter()
+                    .map(|d| format!("'{d}'"))
+                    .collect::<Vec<_>>()
+                    .join(" or ")
+            )));
+        }
+        if h.fortran_order && h.shape.len() > 1 {
+            return Err(Error::msg("fortran_order arrays are not supported"));
+        }
+        let want = h
+            .count()?
+            .checked_mul(h.item_size().unwrap_or(1))
+            .ok_or_else(|| Error::msg("npy data size overflows"))?;
+        if (self.data.len() as u64) < want {
+            return Err(Error::msg(format!(
+                "npy data truncated: header {} {} needs {want} bytes, file has {}",
+                h.descr,
+                h.shape_str(),
+                self.data.len()
+            )));
+        }
+        Ok(&self.data[..want as usize])
+    }
+
+    /// Float data as f64: `<f8` as is, `<f4` widened (exact).
+    pub fn to_f64(&self) -> Result<Vec<f64>> {
+        let bytes = self.plain(&["<f8", "<f4"])?;
+        Ok(if self.header.descr == "<f8" {
+            bytes
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        } else {
+            bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect()
+        })
+    }
+
+    pub fn to_f32(&self) -> Result<Vec<f32>> {
+        let bytes = self.plain(&["<f4"])?;
+        Ok(bytes
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+            .collect())
+    }
+
+    pub fn to_i64(&self) -> Result<Vec<i64>> {
+        let bytes = self.plain(&["<i8", "<i4"])?;
+        Ok(if self.header.descr == "<i8" {
+            bytes
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
+                .collect()
+        } else {
+            bytes
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect()
+        })
+    }
+
+    pub fn to_u8(&self) -> Result<&'a [u8]> {
+        self.plain(&["|u1"])
+    }
+
+    /// The pickle body of a 0-d object array (`np.save(..., allow_pickle=True)` of a dict).
+    pub fn pickle_body(&self) -> Result<&'a [u8]> {
+        if self.header.descr != "|O" {
+            return Err(Error::msg(format!(
+                "dtype '{}', expected a pickled object array ('|O')",
+                self.header.descr
+            )));
+        }
+        Ok(self.data)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn npy(header: &str, data: &[u8]) -> Vec<u8> {
+        let mut h = header.to_string();
+        while (10 + h.len() + 1) % 64 != 0 {
+            h.push(' ');
+        }
+        h.push('\n');
+        let mut v = b"\x93NUMPY\x01\x00".to_vec();
+        v.extend((h.len() as u16).to_le_bytes());
+        v.extend(h.as_bytes());
+        v.extend(data);
+        v
+    }
+
+    #[test]
+    fn parses_numpy_header_and_data() {
+        let data: Vec<u8> = [1.5f64, -2.0]
+            .iter()
+            .flat_map(|x| x.to_le_bytes())
+            .collect();
+        let buf = npy(
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (2,), }",
+            &data,
+        );
+        let n = Npy::parse(&buf).unwrap();
+        assert_eq!(n.header.shape, vec![2]);
+        assert_eq!(n.to_f64().unwrap(), vec![1.5, -2.0]);
+        assert_eq!(n.header.shape_str(), "(2,)");
+    }
+
+    #[test]
+    fn lying_shape_is_an_error_not_an_allocation() {
+        let buf = npy(
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (4000000000, 4000000000), }",
+            &[0u8; 16],
+        );
+        let n = Npy::parse(&buf).unwrap();
+        let e = n.to_f64().unwrap_err().to_string();
+        assert!(e.contains("overflows") || e.contains("truncated"), "{e}");
+        let buf = npy(
+            "{'descr': '<f8', 'fortran_order': False, 'shape': (1000000000,), }",
+            &[0; 8],
+        );
+        let e = Npy::parse(&buf).unwrap().to_f64().unwrap_err().to_string();
+        assert!(e.contains("needs 8000000000 bytes, file has 8"), "{e}");
+    }
+
+    #[test]
+    fn header_length_over_numpy_limit_is_refused() {
+        let mut v = b"\x93NUMPY\x02\x00".to_vec();
+        v.extend(u32::MAX.to_le_bytes());
+        let e = parse_header(&v).unwrap_err().to_string();
+        assert!(e.contains("exceeds numpy's limit"), "{e}");
+    }
+
+    #[test]
+    fn wrong_dtype_names_both() {
+        let buf = npy(
+            "{'descr': '|u1', 'fortran_order': False, 'shape': (2,), }",
+            &[1, 2],
+        );
+        let e = Npy::parse(&buf).unwrap().to_f64().unwrap_err().to_string();
+        assert_eq!(e, "dtype '|u1', expected '<f8' or '<f4'");
+    }
+}

@@ -1,0 +1,306 @@
+//! CALVIN's side files: `ep_start_end_ids.npy`, `ep_lens.npy`, `scene_info.npy`,
+//! `auto_lang_ann.npy` and `embeddings.npy`. The last three are 0-d object arrays holding pickles.
+
+use std::path::Path;
+
+use super::npy::Npy;
+use super::pickle::{self, NdArray, Py};
+use crate::error::{Error, IoContext, Result};
+use crate::model::Scene;
+
+fn read(path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).at(path)
+}
+
+fn npy<'a>(path: &Path, buf: &'a [u8]) -> Result<Npy<'a>> {
+    Npy::parse(buf).map_err(|e| e.in_file(path))
+}
+
+/// `ep_start_end_ids.npy`: int (N, 2), inclusive ends, rows as stored (not sorted).
+pub fn ep_start_end_ids(path: &Path) -> Result<Vec<(u64, u64)>> {
+    let buf = read(path)?;
+    let n = npy(path, &buf)?;
+    let shape = n.header.shape.clone();
+    let v = n.to_i64().map_err(|e| e.in_file(path))?;
+    if !(shape.len() == 2 && shape[1] == 2 || shape == [2]) {
+        return Err(Error::new(
+            path,
+            format!("shape {}, expected (N, 2)", n.header.shape_str()),
+        ));
+    }
+    v.chunks_exact(2)
+        .map(|r| {
+            if r[0] < 0 || r[1] < r[0] {
+                Err(Error::new(
+                    path,
+                    format!("bad episode range [{}, {}]", r[0], r[1]),
+                ))
+            } else {
+                Ok((r[0] as u64, r[1] as u64))
+            }
+        })
+        .collect()
+}
+
+/// `ep_lens.npy`: 0-d or 1-d int.
+pub fn ep_lens(path: &Path) -> Result<Vec<i64>> {
+    let buf = read(path)?;
+    let n = npy(path, &buf)?;
+    if n.header.shape.len() > 1 {
+        return Err(Error::new(
+            path,
+            format!("shape {}, expected (N,) or ()", n.header.shape_str()),
+        ));
+    }
+    n.to_i64().map_err(|e| e.in_file(path))
+}
+
+/// Decode a pickled 0-d object `.npy` to the object it holds.
+pub fn object_npy(path: &Path) -> Result<Py> {
+    let buf = read(path)?;
+    let n = npy(path, &buf)?;
+    let body = n.pickle_body().map_err(|e| e.in_file(path))?;
+    let v = pickle::loads(body).map_err(|e| e.in_file(path))?;
+    Ok(match v {
+        Py::Array(NdArray {
+            descr, mut objects, ..
+        }) if descr == "|O" && objects.len() == 1 => objects.remove(0),
+        other => other,
+    })
+}
+
+fn int(v: &Py) -> Option<i64> {
+    match v {
+        Py::Int(i) => Some(*i),
+        _ => None,
+    }
+}
+
+fn list<'a>(path: &Path, v: Option<&'a Py>, what: &str) -> Result<&'a [Py]> {
+    match v {
+        Some(Py::List(l)) => Ok(l),
+        Some(Py::Array(a)) if !a.objects.is_empty() || a.shape.iter().product::<u64>() == 0 => {
+            Ok(&a.objects)
+        }
+        Some(o) => Err(Error::new(
+            path,
+            format!("{what} is a {}, expected a list", o.kind()),
+        )),
+        None => Err(Error::new(path, format!("no {what}"))),
+    }
+}
+
+fn strings(path: &Path, v: Option<&Py>, what: &str) -> Result<Vec<String>> {
+    list(path, v, what)?
+        .iter()
+        .map(|s| match s {
+            Py::Str(s) => Ok(s.clone()),
+            o => Err(Error::new(
+                path,
+                format!("{what} holds a {}, expected str", o.kind()),
+            )),
+        })
+        .collect()
+}
+
+/// `scene_info.npy`: `{'calvin_scene_X': [first, last]}`, both inclusive.
+pub fn scene_info(path: &Path) -> Result<Vec<(Scene, u64, u64)>> {
+    let v = object_npy(path)?;
+    let Py::Dict(kv) = &v else {
+        return Err(Error::new(
+            path,
+            format!("holds a {}, expected a dict", v.kind()),
+        ));
+    };
+    let mut out = Vec::new();
+    for (k, r) in kv {
+        let name = match k {
+            Py::Str(s) => s,
+            o => {
+                return Err(Error::new(
+                    path,
+                    format!("key is a {}, expected a scene name", o.kind()),
+                ))
+            }
+        };
+        let scene = Scene::from_calvin(name)
+            .ok_or_else(|| Error::new(path, format!("unknown scene {name:?}")))?;
+        let r = list(path, Some(r), name)?;
+        match (r.first().and_then(int), r.get(1).and_then(int), r.len()) {
+            (Some(a), Some(b), 2) if 0 <= a && a <= b => out.push((scene, a as u64, b as u64)),
+            _ => {
+                return Err(Error::new(
+                    path,
+                    format!("{name}: expected [first, last] frame ids"),
+                ))
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// An `(N, 1, D)` or `(N, D)` float32 embedding matrix.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Embeddings {
+    pub rows: usize,
+    pub dim: usize,
+    pub data: Vec<f32>,
+}
+
+impl Embeddings {
+    pub fn row(&self, i: usize) -> &[f32] {
+        &self.data[i * self.dim..(i + 1) * self.dim]
+    }
+}
+
+fn embeddings_of(path: &Path, v: &Py, what: &str) -> Result<Embeddings> {
+    let Py::Array(a) = v else {
+        return Err(Error::new(
+            path,
+            format!("{what} is a {}, expected a float32 array", v.kind()),
+        ));
+    };
+    if a.descr != "<f4" {
+        return Err(Error::new(
+            path,
+            format!("{what} has dtype '{}', expected '<f4'", a.descr),
+        ));
+    }
+    let (rows, dim) = match a.shape[..] {
+        [n, 1, d] | [n, d] => (n as usize, d as usize),
+        _ => {
+            return Err(Error::new(
+                path,
+                format!("{what} has shape {:?}, expected (N, 1, D)", a.shape),
+            ))
+        }
+    };
+    let data = a
+        .data
+        .chunks_exact(4)
+        .map(|c| f32::from_le_bytes(c.try_into().unwrap()))
+        .collect();
+    Ok(Embeddings { rows, dim, data })
+}
+
+/// `auto_lang_ann.npy`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct LangAnn {
+    pub ann: Vec<String>,
+    pub task: Vec<String>,
+    /// CALVIN's raw `(start, end)`: frames `[start, end)`.
+    pub indx: Vec<(u64, u64)>,
+    pub emb: Option<Embeddings>,
+}
+
+pub fn auto_lang_ann(path: &Path) -> Result<LangAnn> {
+    let v = object_npy(path)?;
+    let lang = v
+        .get("language")
+        .ok_or_else(|| Error::new(path, "no 'language' key"))?;
+    let info = v
+        .get("info")
+        .ok_or_else(|| Error::new(path, "no 'info' key"))?;
+    let ann = strings(path, lang.get("ann"), "language.ann")?;
+    let task = strings(path, lang.get("task"), "language.task")?;
+    let indx = list(path, info.get("indx"), "info.indx")?
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let pair = match p {
+                Py::List(l) if l.len() == 2 => (int(&l[0]), int(&l[1])),
+                _ => (None, None),
+            };
+            match pair {
+                (Some(s), Some(e)) if 0 <= s && s < e => Ok((s as u64, e as u64)),
+                _ => Err(Error::new(
+                    path,
+                    format!("info.indx[{i}] is not a (start, end) pair with start < end"),
+                )),
+            }
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let emb = match lang.get("emb") {
+        Some(e) => Some(embeddings_of(path, e, "language.emb")?),
+        None => None,
+    };
+    let n = indx.len();
+    if ann.len() != n || task.len() != n || emb.as_ref().is_some_and(|e| e.rows != n) {
+        return Err(Error::new(
+            path,
+            format!(
+                "lengths differ: {} ann, {} task, {} indx, {} emb",
+                ann.len(),
+                task.len(),
+                n,
+                emb.as_ref().map_or("no".into(), |e| e.rows.to_string())
+            ),
+        ));
+    }
+    Ok(LangAnn {
+        ann,
+        task,
+        indx,
+        emb,
+    })
+}
+
+/// One row of `validation/<lang folder>/embeddings.npy`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TaskEmbedding {
+    pub task: String,
+    /// Position within the task's list (one per instruction string).
+    pub index: usize,
+    pub instruction: String,
+    pub embedding: Vec<f32>,
+}
+
+pub fn task_embeddings(path: &Path) -> Result<(usize, Vec<TaskEmbedding>)> {
+    let v = object_npy(path)?;
+    let Py::Dict(kv) = &v else {
+        return Err(Error::new(
+            path,
+            format!("holds a {}, expected a dict", v.kind()),
+        ));
+    };
+    let mut out = Vec::new();
+    let mut dim = 0;
+    for (k, entry) in kv {
+        let Py::Str(task) = k else {
+            return Err(Error::new(path, "key is not a task name"));
+        };
+        let e = embeddings_of(
+            path,
+            entry.get("emb").unwrap_or(&Py::None),
+            &format!("{task}.emb"),
+        )?;
+        // `ann` may be an omegaconf ListConfig in the pickle; the unpickler maps it to a list.
+        let ann = strings(path, entry.get("ann"), &format!("{task}.ann"))?;
+        if ann.len() != e.rows {
+            return Err(Error::new(
+                path,
+                format!(
+                    "{task}: {} ann strings but {} embeddings",
+                    ann.len(),
+                    e.rows
+                ),
+            ));
+        }
+        if dim != 0 && dim != e.dim {
+            return Err(Error::new(
+                path,
+                format!("{task}: embedding width {} differs from {dim}", e.dim),
+            ));
+        }
+        dim = e.dim;
+        for (i, a) in ann.into_iter().enumerate() {
+            out.push(TaskEmbedding {
+                task: task.clone(),
+                index: i,
+                instruction: a,
+                embedding: e.row(i).to_vec(),
+            });
+        }
+    }
+    Ok((dim, out))
+}

@@ -1,0 +1,2 @@
+//! Where frames come from: CALVIN's own npz layout (and, later, our MCAP).
+pub mod calvin;
