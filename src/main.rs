@@ -32,6 +32,7 @@ enum Cmd {
     Info(cli::info::Args),
     Validate(cli::validate::Args),
     Convert(cli::convert::Args),
+    Dump(cli::dump::Args),
     Schema(cli::schema::Args),
 }
 
@@ -41,6 +42,7 @@ fn main() -> ExitCode {
         Cmd::Info(a) => cli::info::run(a),
         Cmd::Validate(a) => cli::validate::run(a),
         Cmd::Convert(a) => cli::convert::run(a),
+        Cmd::Dump(a) => cli::dump::run(a),
         Cmd::Schema(a) => cli::schema::run(a),
     };
     match r {

@@ -92,12 +92,12 @@ pub fn so(order: BlockOrder) -> Vec<Field> {
         f("lightbulb", "0 off, 1 on", "scene_obs[4]", Kind::Binary),
         f("green_light", "0 off, 1 on", "scene_obs[5]", Kind::Binary),
     ];
-    for b in 0..3 {
+    for (b, colour) in COLOURS.iter().enumerate() {
         for (k, (suffix, unit, kind)) in BLOCK.iter().enumerate() {
             let (name, source) = match order {
                 BlockOrder::Colour => (
-                    format!("{}_block_{suffix}", COLOURS[b]),
-                    format!("scene_obs[6 + 6*slot({}) + {k}]", COLOURS[b]),
+                    format!("{colour}_block_{suffix}"),
+                    format!("scene_obs[6 + 6*slot({colour}) + {k}]"),
                 ),
                 BlockOrder::Raw => (
                     format!("slot{b}_block_{suffix}"),

@@ -1,5 +1,6 @@
 //! One module per subcommand; each opens with what it does and owns its flags.
 pub mod convert;
+pub mod dump;
 pub mod info;
 pub mod schema;
 pub mod validate;

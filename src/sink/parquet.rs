@@ -276,8 +276,7 @@ fn props(schema: &Schema, row_group_rows: usize) -> WriterProperties {
         ))
         .set_dictionary_enabled(false)
         .set_statistics_enabled(EnabledStatistics::Page)
-        .set_max_row_group_row_count(Some(row_group_rows))
-        .set_created_by(format!("calvin-tool {}", env!("CARGO_PKG_VERSION")));
+        .set_max_row_group_row_count(Some(row_group_rows));
     for f in schema.fields() {
         let col = ColumnPath::from(f.name().as_str());
         b = match f.data_type() {
@@ -295,8 +294,17 @@ fn props(schema: &Schema, row_group_rows: usize) -> WriterProperties {
 pub struct TableWriter {
     final_path: PathBuf,
     tmp: PathBuf,
-    writer: ArrowWriter<File>,
+    writer: Option<ArrowWriter<File>>,
     rows: u64,
+}
+
+/// A writer dropped before `finish` (an error elsewhere) removes its temporary file.
+impl Drop for TableWriter {
+    fn drop(&mut self) {
+        if self.writer.is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
 }
 
 impl TableWriter {
@@ -308,21 +316,31 @@ impl TableWriter {
         Ok(TableWriter {
             final_path: path.to_path_buf(),
             tmp,
-            writer,
+            writer: Some(writer),
             rows: 0,
         })
     }
 
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
         self.rows += batch.num_rows() as u64;
-        self.writer.write(batch).at(&self.tmp)
+        self.writer
+            .as_mut()
+            .expect("not finished")
+            .write(batch)
+            .at(&self.tmp)
     }
 
-    pub fn finish(self) -> Result<Written> {
-        let file = self.writer.into_inner().at(&self.tmp)?;
+    pub fn finish(mut self) -> Result<Written> {
+        let file = self
+            .writer
+            .take()
+            .expect("not finished")
+            .into_inner()
+            .at(&self.tmp)?;
         file.sync_all().at(&self.tmp)?;
         drop(file);
         std::fs::rename(&self.tmp, &self.final_path).at(&self.final_path)?;
+        // from here on the file is complete under its final name
         let bytes = std::fs::metadata(&self.final_path)
             .at(&self.final_path)?
             .len();

@@ -301,7 +301,13 @@ fn lang_folders(split: &mut Split) -> Result<Vec<LangFolder>> {
     for name in names {
         let folder = split.dir.join(&name);
         let path = folder.join("auto_lang_ann.npy");
-        let la = side::auto_lang_ann(&path)?;
+        let la = match side::auto_lang_ann(&path) {
+            Ok(la) => la,
+            Err(e) => {
+                split.problems.push(e);
+                continue;
+            }
+        };
         let mut annotations = Vec::with_capacity(la.indx.len());
         for (i, &(start, end)) in la.indx.iter().enumerate() {
             let task = la.task[i].clone();

@@ -149,7 +149,10 @@ pub fn frame_file(dir: &Path, frame: u64) -> PathBuf {
 
 impl Npz {
     pub fn open(path: &Path) -> Result<Npz> {
-        let f = File::open(path).map_err(|e| Error::new(path, format!("cannot open: {e}")))?;
+        let f = File::open(path).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => Error::new(path, "missing frame file"),
+            _ => Error::new(path, format!("cannot open: {e}")),
+        })?;
         let zip = zip::ZipArchive::new(BufReader::with_capacity(64 * 1024, f))
             .map_err(|e| Error::new(path, format!("not a readable npz (zip): {e}")))?;
         Ok(Npz {

@@ -813,12 +813,8 @@ mod tests {
     #[test]
     fn deep_nesting_is_refused() {
         let mut p = b"\x80\x04".to_vec();
-        for _ in 0..5000 {
-            p.push(b']');
-        }
-        for _ in 0..4999 {
-            p.push(b'a');
-        }
+        p.extend([b']'; 5000]);
+        p.extend([b'a'; 4999]);
         p.push(b'.');
         let e = loads(&p).unwrap_err().to_string();
         assert!(e.contains("deeper than 64"), "{e}");

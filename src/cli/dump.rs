@@ -1,0 +1,73 @@
+//! `calvin-tool dump DATASET [--splits training] [--episode N] [--block-order colour|raw]`
+//!
+//! Prints every frame as one JSON line: identity, the four raw vectors exactly as stored
+//! (`robot_obs`, `scene_obs`, `actions`, `rel_actions`) and the SO vector in the chosen block
+//! order. Floats print as the shortest text that parses back to the same f64, so the output
+//! round-trips exactly (the tests compare it with numpy bit for bit). For debugging and pipes:
+//! `calvin-tool dump D --episode 0 | jq .so`.
+
+use std::io::Write;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use rayon::prelude::*;
+use serde_json::json;
+
+use crate::cli::convert::selected_splits;
+use crate::error::{Error, Result};
+use crate::model::{BlockOrder, Frame};
+use crate::source::calvin::{npz, Dataset};
+
+/// Print frames as JSON lines (exact values).
+#[derive(clap::Args)]
+pub struct Args {
+    /// CALVIN root or one training/ or validation/ folder
+    pub dataset: PathBuf,
+    /// Splits to print (default: all present)
+    #[arg(long, value_delimiter = ',')]
+    pub splits: Vec<String>,
+    /// Only this episode index (0-based, by start frame)
+    #[arg(long)]
+    pub episode: Option<usize>,
+    /// Block order of the `so` field
+    #[arg(long, value_enum, default_value = "colour")]
+    pub block_order: BlockOrder,
+}
+
+pub fn run(a: Args) -> Result<ExitCode> {
+    let ds = Dataset::open(&a.dataset)?;
+    let out = std::io::stdout();
+    let mut out = std::io::BufWriter::new(out.lock());
+    for s in selected_splits(&ds, &a.splits)? {
+        for ep in s
+            .episodes
+            .iter()
+            .filter(|e| a.episode.is_none_or(|i| i == e.index))
+        {
+            let frames: Vec<Frame> = (ep.start..=ep.end)
+                .into_par_iter()
+                .map(|f| npz::read_frame(&s.dir, f))
+                .collect::<Result<_>>()?;
+            for f in frames {
+                let line = json!({
+                    "split": s.name, "scene": ep.scene.letter(), "episode": ep.index, "frame": f.frame,
+                    "robot_obs": f.robot_obs, "scene_obs": f.scene_obs, "actions": f.actions,
+                    "rel_actions": f.rel_actions, "so": f.so(ep.scene, a.block_order),
+                });
+                if let Err(e) = writeln!(out, "{line}") {
+                    // `dump | head` closes the pipe early: that is a normal end, not an error.
+                    if e.kind() == std::io::ErrorKind::BrokenPipe {
+                        return Ok(ExitCode::SUCCESS);
+                    }
+                    return Err(Error::msg(format!("stdout: {e}")));
+                }
+            }
+        }
+    }
+    match out.flush() {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(Error::msg(format!("stdout: {e}")))
+        }
+        _ => Ok(ExitCode::SUCCESS),
+    }
+}

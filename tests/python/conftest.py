@@ -1,0 +1,74 @@
+"""Shared fixtures for the Python checks: the calvin-tool binary and the datasets."""
+
+import json
+import os
+import subprocess
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+FIXTURES = REPO / "fixtures"
+# CALVIN's own simulator output; present in CI (shared/ beside the checkout), absent in a user's clone.
+SIM_SAMPLE = Path(os.environ.get("CALVIN_SIM_SAMPLE", REPO.parent / "shared" / "data" / "calvin_sim_sample"))
+
+
+def tool_path():
+    exe = os.environ.get("CALVIN_TOOL")
+    if exe:
+        return Path(exe)
+    exe = REPO / "target" / "debug" / "calvin-tool"
+    if not exe.exists():
+        subprocess.run(["cargo", "build", "--quiet"], cwd=REPO, check=True)
+    return exe
+
+
+@pytest.fixture(scope="session")
+def tool():
+    exe = tool_path()
+
+    def run(*args, check=True):
+        p = subprocess.run([str(exe), *map(str, args)], capture_output=True, text=True)
+        if check and p.returncode != 0:
+            raise AssertionError(f"calvin-tool {' '.join(map(str, args))} exited {p.returncode}:\n{p.stderr}")
+        return p
+
+    return run
+
+
+DATASETS = ["mini_D", "mini_ABC", "sim_sample"]
+
+
+def dataset_path(name):
+    if name == "sim_sample":
+        if not SIM_SAMPLE.is_dir():
+            pytest.skip(f"CALVIN simulator sample not found at {SIM_SAMPLE} (set CALVIN_SIM_SAMPLE); "
+                        "it ships with the team's shared/ folder, not with this repository")
+        return SIM_SAMPLE
+    return FIXTURES / name
+
+
+@pytest.fixture(params=DATASETS)
+def dataset(request):
+    return dataset_path(request.param)
+
+
+@pytest.fixture(scope="session")
+def converted(tool, tmp_path_factory):
+    """convert each dataset to Parquet once per session."""
+    cache = {}
+
+    def get(name, *extra):
+        key = (name, extra)
+        if key not in cache:
+            out = tmp_path_factory.mktemp(name)
+            tool("convert", dataset_path(name), "--out", out, "--quiet", *extra)
+            cache[key] = out
+        return cache[key]
+
+    return get
+
+
+def dump(tool, path, *extra):
+    p = tool("dump", path, *extra)
+    return [json.loads(line) for line in p.stdout.splitlines()]
