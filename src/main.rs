@@ -1,26 +1,15 @@
-//! calvin-tool: CALVIN dataset toolkit and log converter.
-//!
-//! Data flows one way: `source` (CALVIN npz) -> `model` (frames, episodes, annotations) ->
-//! `sink` (Parquet) and `derive` (scene diffs). `cli` only parses flags and wires them up.
-
-mod cli;
-mod derive;
-mod error;
-mod model;
-mod progress;
-mod schema;
-mod sink;
-mod source;
+//! The `calvin-tool` binary: parses the command line and runs one subcommand (see `cli/`).
 
 use std::process::ExitCode;
 
+use calvin_tool::cli;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
 #[command(
     name = "calvin-tool",
     version,
-    about = "CALVIN dataset toolkit: inspect, validate and convert CALVIN to Parquet"
+    about = "CALVIN dataset toolkit: inspect, validate and convert CALVIN to MCAP and Parquet"
 )]
 struct Cli {
     #[command(subcommand)]

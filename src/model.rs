@@ -135,6 +135,8 @@ pub struct Episode {
 }
 
 impl Episode {
+    /// Frames in the episode (never 0: both ends are inclusive).
+    #[allow(clippy::len_without_is_empty)]
     pub fn len(&self) -> u64 {
         self.end - self.start + 1
     }

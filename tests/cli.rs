@@ -103,6 +103,11 @@ fn convert_writes_ordered_frames_with_the_schema_of_schemas_dir() {
         listed,
         [
             "manifest.json",
+            "mcap/training/episode_0000070_0000149.mcap",
+            "mcap/training/episode_0000150_0000189.mcap",
+            "mcap/training/episode_0000260_0000339.mcap",
+            "mcap/validation/episode_0000000_0000069.mcap",
+            "mcap/validation/episode_0000190_0000259.mcap",
             "parquet/annotations.parquet",
             "parquet/episodes.parquet",
             "parquet/frames/split=training/part-00000.parquet",
@@ -189,7 +194,7 @@ fn convert_writes_ordered_frames_with_the_schema_of_schemas_dir() {
     let manifest: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
     assert_eq!(manifest["counts"]["training"]["frames"], 200);
-    assert_eq!(manifest["files"].as_array().unwrap().len(), 5);
+    assert_eq!(manifest["files"].as_array().unwrap().len(), 10);
 }
 
 #[test]

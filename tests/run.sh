@@ -5,7 +5,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PY=.venv/bin/python
-if [ ! -x "$PY" ] || ! "$PY" -c "import numpy, pyarrow, polars, yaml, omegaconf, pytest" 2>/dev/null; then
+if [ ! -x "$PY" ] || ! "$PY" -c "import numpy, pyarrow, polars, yaml, omegaconf, pytest, mcap, mcap_ros2, rerun" 2>/dev/null; then
   python3 -m venv .venv
   "$PY" -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
 fi

@@ -1,35 +1,38 @@
-//! `calvin-tool convert DATASET --out OUT [--to parquet] [--splits training,validation]
-//!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]`
+//! `calvin-tool convert DATASET --out OUT [--to parquet,mcap] [--splits training,validation]
+//!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]
+//!  [--images raw|none] [--tactile] [--mcap-max-frames N]`
 //!
-//! Writes, under OUT:
+//! DATASET is a CALVIN root or split folder, or our MCAP (a file or a folder of them). Writes:
+//! - `mcap/<split>/episode_<first>_<last>.mcap`: one file per recording (or slice), for Foxglove
+//!   and Rerun, and as the interchange format (docs/mcap.md)
 //! - `parquet/frames/split=<split>/part-NNNNN.parquet`: one row per frame, (episode, frame) order
 //! - `parquet/episodes.parquet`, `parquet/annotations.parquet`, `parquet/task_embeddings.parquet`
 //! - `manifest.json`: source, splits, counts, conventions, every file written (written last)
 //!
-//! Only the four state members of each npz are inflated; frames are read in parallel and
-//! written in order, a bounded chunk at a time. Every file is written under a hidden temporary
+//! For Parquet only the four state members of each npz are inflated; frames are read in parallel
+//! and written in order, a bounded chunk at a time. Every file is written under a hidden temporary
 //! name and renamed when complete. See docs/parquet.md for every table and column.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
-use rayon::prelude::*;
 use serde_json::json;
 
 use crate::derive::scene_diff;
 use crate::error::{Error, IoContext, Result};
-use crate::model::{BlockOrder, Frame};
+use crate::model::BlockOrder;
 use crate::progress;
 use crate::schema::{self, ObsSchema};
-use crate::sink::{parquet as pq, temp_name, Written};
-use crate::source::calvin::{npz, Dataset, DEFAULT_LANG};
+use crate::sink::{mcap as mcap_sink, parquet as pq, temp_name, Written};
+use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Target {
     Parquet,
+    Mcap,
 }
 
-/// Convert CALVIN npz episodes to Parquet.
+/// Convert CALVIN npz episodes (or our MCAP) to MCAP and Parquet.
 #[derive(clap::Args)]
 pub struct Args {
     /// CALVIN root or one training/ or validation/ folder
@@ -38,7 +41,7 @@ pub struct Args {
     #[arg(long)]
     pub out: PathBuf,
     /// Output formats
-    #[arg(long, value_delimiter = ',', default_value = "parquet")]
+    #[arg(long, value_delimiter = ',', default_value = "parquet,mcap")]
     pub to: Vec<Target>,
     /// Splits to convert (default: all present)
     #[arg(long, value_delimiter = ',')]
@@ -58,6 +61,15 @@ pub struct Args {
     /// Rows per frames file before a new part starts
     #[arg(long, default_value_t = 1 << 20)]
     pub rows_per_file: u64,
+    /// MCAP: camera images (raw) or a state-only file (none)
+    #[arg(long, value_enum, default_value = "raw")]
+    pub images: mcap_sink::Images,
+    /// MCAP: also the two DIGIT tactile sensors (rgb and depth)
+    #[arg(long)]
+    pub tactile: bool,
+    /// MCAP: at most this many frames per file (viewers hold a whole file in memory)
+    #[arg(long)]
+    pub mcap_max_frames: Option<u64>,
     /// Replace calvin-tool outputs already in OUT
     #[arg(long)]
     pub force: bool,
@@ -65,9 +77,6 @@ pub struct Args {
     #[arg(long, short)]
     pub quiet: bool,
 }
-
-/// Frames read per parallel batch: bounds memory, keeps both cores busy.
-const CHUNK: u64 = 2048;
 
 pub fn prepare_out(out: &Path, force: bool, ours: &[&str]) -> Result<()> {
     if out.exists() {
@@ -97,10 +106,7 @@ pub fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
     std::fs::rename(&tmp, path).at(path)
 }
 
-pub fn selected_splits<'a>(
-    ds: &'a Dataset,
-    names: &[String],
-) -> Result<Vec<&'a crate::source::calvin::Split>> {
+pub fn selected_splits<'a>(ds: &'a Dataset, names: &[String]) -> Result<Vec<&'a Split>> {
     if names.is_empty() {
         return Ok(ds.splits.iter().collect());
     }
@@ -131,12 +137,34 @@ pub fn run(a: Args) -> Result<ExitCode> {
             format!("no split has a {} folder", a.lang_folder),
         ));
     }
-    prepare_out(&a.out, a.force, &["parquet", "manifest.json"])?;
+    if a.mcap_max_frames == Some(0) {
+        return Err(Error::msg("--mcap-max-frames must be positive"));
+    }
+    let (to_parquet, to_mcap) = (
+        a.to.contains(&Target::Parquet),
+        a.to.contains(&Target::Mcap),
+    );
+    prepare_out(&a.out, a.force, &["parquet", "mcap", "manifest.json"])?;
     let pq_dir = a.out.join("parquet");
     let mut written: Vec<Written> = Vec::new();
     let mut counts = serde_json::Map::new();
+    let source = std::fs::canonicalize(&ds.root)
+        .unwrap_or(ds.root.clone())
+        .display()
+        .to_string();
 
     for s in &splits {
+        counts.insert(
+            s.name.clone(),
+            json!({"frames": s.frame_count(), "episodes": s.episodes.len(),
+                   "annotations": s.lang_folder(&a.lang_folder).map_or(0, |l| l.annotations.len())}),
+        );
+        if to_mcap {
+            written.extend(write_mcap(&a, s, &source)?);
+        }
+        if !to_parquet {
+            continue;
+        }
         let dir = pq_dir.join("frames").join(format!("split={}", s.name));
         let mut w = pq::FramesWriter::new(
             &dir,
@@ -146,17 +174,11 @@ pub fn run(a: Args) -> Result<ExitCode> {
             a.row_group_rows,
             a.rows_per_file,
         )?;
-        let pb = progress::bar(s.frame_count(), &s.name, a.quiet);
+        let pb = progress::bar(s.frame_count(), &format!("{} parquet", s.name), a.quiet);
         for ep in &s.episodes {
             let mut prev: Option<[f64; 24]> = None;
-            let mut start = ep.start;
-            while start <= ep.end {
-                let end = (start + CHUNK - 1).min(ep.end);
-                let frames: Vec<Frame> = (start..=end)
-                    .into_par_iter()
-                    .map(|f| npz::read_frame(&s.dir, f))
-                    .collect::<Result<_>>()?;
-                for f in &frames {
+            s.for_each_chunk(ep, |frames| {
+                for f in frames {
                     let so = f.so(ep.scene, a.block_order);
                     let (diff, sdiff) = diffs(prev.as_ref(), &so, a.block_order);
                     w.push(
@@ -168,16 +190,14 @@ pub fn run(a: Args) -> Result<ExitCode> {
                     prev = Some(so);
                 }
                 pb.inc(frames.len() as u64);
-                start = end + 1;
-            }
+                Ok(())
+            })?;
         }
         pb.finish_and_clear();
         written.extend(w.finish()?);
-        counts.insert(
-            s.name.clone(),
-            json!({"frames": s.frame_count(), "episodes": s.episodes.len(),
-                   "annotations": s.lang_folder(&a.lang_folder).map_or(0, |l| l.annotations.len())}),
-        );
+    }
+    if !to_parquet {
+        return finish(&a, &ds, &splits, &source, counts, written);
     }
 
     let eps: Vec<_> = splits.iter().flat_map(|s| s.episodes.iter()).collect();
@@ -203,18 +223,34 @@ pub fn run(a: Args) -> Result<ExitCode> {
         written.push(pq::write_table(&pq_dir.join("task_embeddings.parquet"), b)?);
     }
 
+    finish(&a, &ds, &splits, &source, counts, written)
+}
+
+fn finish(
+    a: &Args,
+    ds: &Dataset,
+    splits: &[&Split],
+    source: &str,
+    counts: serde_json::Map<String, serde_json::Value>,
+    written: Vec<Written>,
+) -> Result<ExitCode> {
     let rel = |w: &Written| {
         let p = Path::new(&w.path);
         let r = p.strip_prefix(&a.out).unwrap_or(p).display().to_string();
         json!({"path": r, "rows": w.rows, "bytes": w.bytes})
     };
+    let source_format = match splits.first().map(|s| &s.store) {
+        Some(FrameStore::Mcap(_)) => "calvin-tool-mcap",
+        _ => "calvin-npz",
+    };
     let manifest = json!({
         "tool": "calvin-tool",
         "version": env!("CARGO_PKG_VERSION"),
-        "source": std::fs::canonicalize(&ds.root).unwrap_or(ds.root.clone()).display().to_string(),
-        "source_format": "calvin-npz",
+        "source": source,
+        "source_format": source_format,
         "splits": splits.iter().map(|s| s.name.as_str()).collect::<Vec<_>>(),
         "counts": counts,
+        "outputs": a.to.iter().map(|t| format!("{t:?}").to_lowercase()).collect::<Vec<_>>(),
         "schema": a.schema.name(),
         "block_order": a.block_order,
         "lang_folder": a.lang_folder,
@@ -224,11 +260,61 @@ pub fn run(a: Args) -> Result<ExitCode> {
     write_json(&a.out.join("manifest.json"), &manifest)?;
     let frames: u64 = splits.iter().map(|s| s.frame_count()).sum();
     eprintln!(
-        "wrote {} files for {frames} frames to {}",
+        "wrote {} files for {frames} frames from {} to {}",
         written.len() + 1,
+        ds.root.display(),
         a.out.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+/// One MCAP file per recording of the split (sliced at `--mcap-max-frames`).
+fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
+    let dir = a.out.join("mcap").join(&s.name);
+    std::fs::create_dir_all(&dir).at(&dir)?;
+    let opts = mcap_sink::Options {
+        images: a.images,
+        tactile: a.tactile,
+        block_order: a.block_order,
+        lang_folder: a.lang_folder.clone(),
+        source: source.to_string(),
+    };
+    let lang = s.lang_folder(&a.lang_folder);
+    let stats = match &s.store {
+        FrameStore::Npz(d) if s.has_statistics => {
+            Some(std::fs::read(d.join("statistics.yaml")).at(&d.join("statistics.yaml"))?)
+        }
+        _ => None,
+    };
+    let pb = progress::bar(s.frame_count(), &format!("{} mcap", s.name), a.quiet);
+    let mut out = Vec::new();
+    for ep in &s.episodes {
+        let step = a.mcap_max_frames.unwrap_or(ep.len());
+        let mut first = ep.start;
+        while first <= ep.end {
+            let last = (first + step - 1).min(ep.end);
+            let slice = mcap_sink::Slice {
+                split: s,
+                episode: ep,
+                first,
+                last,
+                annotations: lang.map_or(vec![], |l| {
+                    l.annotations
+                        .iter()
+                        .filter(|x| first <= x.start && x.start <= last)
+                        .collect()
+                }),
+                task_embeddings: lang.and_then(|l| l.task_embeddings.as_ref()),
+                statistics_yaml: stats.clone(),
+            };
+            let path = dir.join(format!("episode_{first:07}_{last:07}.mcap"));
+            out.push(mcap_sink::write_slice(&path, &slice, &opts)?);
+            pb.inc(last - first + 1);
+            first = last + 1;
+        }
+    }
+    pb.finish_and_clear();
+    Ok(out)
 }
 
 /// Backward raw and scaled scene diffs of `so` against the previous frame of its episode.

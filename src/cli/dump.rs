@@ -1,5 +1,7 @@
 //! `calvin-tool dump DATASET [--splits training] [--episode N] [--block-order colour|raw]`
 //!
+//! DATASET may also be our MCAP (a file or a folder of them).
+//!
 //! Prints every frame as one JSON line: identity, the four raw vectors exactly as stored
 //! (`robot_obs`, `scene_obs`, `actions`, `rel_actions`) and the SO vector in the chosen block
 //! order. Floats print as the shortest text that parses back to the same f64, so the output
@@ -10,13 +12,12 @@ use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use rayon::prelude::*;
 use serde_json::json;
 
 use crate::cli::convert::selected_splits;
 use crate::error::{Error, Result};
-use crate::model::{BlockOrder, Frame};
-use crate::source::calvin::{npz, Dataset};
+use crate::model::BlockOrder;
+use crate::source::Dataset;
 
 /// Print frames as JSON lines (exact values).
 #[derive(clap::Args)]
@@ -44,23 +45,29 @@ pub fn run(a: Args) -> Result<ExitCode> {
             .iter()
             .filter(|e| a.episode.is_none_or(|i| i == e.index))
         {
-            let frames: Vec<Frame> = (ep.start..=ep.end)
-                .into_par_iter()
-                .map(|f| npz::read_frame(&s.dir, f))
-                .collect::<Result<_>>()?;
-            for f in frames {
-                let line = json!({
-                    "split": s.name, "scene": ep.scene.letter(), "episode": ep.index, "frame": f.frame,
-                    "robot_obs": f.robot_obs, "scene_obs": f.scene_obs, "actions": f.actions,
-                    "rel_actions": f.rel_actions, "so": f.so(ep.scene, a.block_order),
-                });
-                if let Err(e) = writeln!(out, "{line}") {
-                    // `dump | head` closes the pipe early: that is a normal end, not an error.
-                    if e.kind() == std::io::ErrorKind::BrokenPipe {
-                        return Ok(ExitCode::SUCCESS);
+            let mut closed = false;
+            s.for_each_chunk(ep, |frames| {
+                for f in frames {
+                    if closed {
+                        break;
                     }
-                    return Err(Error::msg(format!("stdout: {e}")));
+                    let line = json!({
+                        "split": s.name, "scene": ep.scene.letter(), "episode": ep.index, "frame": f.frame,
+                        "robot_obs": f.robot_obs, "scene_obs": f.scene_obs, "actions": f.actions,
+                        "rel_actions": f.rel_actions, "so": f.so(ep.scene, a.block_order),
+                    });
+                    if let Err(e) = writeln!(out, "{line}") {
+                        // `dump | head` closes the pipe early: that is a normal end, not an error.
+                        if e.kind() != std::io::ErrorKind::BrokenPipe {
+                            return Err(Error::msg(format!("stdout: {e}")));
+                        }
+                        closed = true;
+                    }
                 }
+                Ok(())
+            })?;
+            if closed {
+                return Ok(ExitCode::SUCCESS);
             }
         }
     }

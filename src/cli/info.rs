@@ -15,7 +15,7 @@ use crate::error::Result;
 use crate::model::TASKS;
 use crate::source::calvin::npy::shape_str;
 use crate::source::calvin::npz::{frame_file, Npz};
-use crate::source::calvin::{Dataset, Split};
+use crate::source::{Dataset, FrameStore, Split};
 
 /// Inspect a CALVIN dataset (side files and one frame).
 #[derive(clap::Args)]
@@ -39,6 +39,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
 }
 
 fn npz_keys(split: &Split) -> Result<Value> {
+    if !matches!(split.store, FrameStore::Npz(_)) {
+        return Ok(json!(null));
+    }
     let Some(ep) = split
         .episodes
         .iter()

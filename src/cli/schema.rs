@@ -12,6 +12,7 @@ use serde_json::{json, Value};
 
 use crate::error::{Error, IoContext, Result};
 use crate::model::BlockOrder;
+use crate::msg::topics;
 use crate::schema::{self, DiffDirection, ObsSchema};
 use crate::sink::parquet as pq;
 
@@ -80,9 +81,39 @@ pub fn files() -> Vec<(String, String)> {
         "parquet/task_embeddings.json".into(),
         arrow_json(&pq::task_embeddings_schema(384)),
     ));
-    out.into_iter()
+    // MCAP: the vector topics' field names (JointState name[]) and our message definitions.
+    let names = |v: Vec<schema::Field>| v.into_iter().map(|f| f.name).collect::<Vec<_>>();
+    let vector = |topic: &str, fields: Vec<schema::Field>| json!({"topic": topic, "schema": topics::JOINT_STATE, "encoding": "cdr", "name": names(fields)});
+    out.push((
+        "mcap/topics.json".into(),
+        json!({
+            "vectors": [
+                vector(topics::ROBOT_OBS, schema::ro()),
+                vector(topics::SCENE_OBS, schema::so(c)),
+                vector(topics::ACTIONS, schema::action()),
+                vector(topics::REL_ACTIONS, schema::rel_action()),
+            ],
+            "annotation": {"topic": topics::ANNOTATION, "schema": topics::ANNOTATION_TYPE, "encoding": "cdr"},
+            "foxglove": {"/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate", "/language": "foxglove.Log",
+                         "/rgb_static": "foxglove.RawImage", "/rgb_gripper": "foxglove.RawImage",
+                         "/depth_static": "foxglove.RawImage", "/depth_gripper": "foxglove.RawImage"},
+            "metadata": [topics::META_RECORDING, topics::META_ANNOTATIONS],
+            "attachments": [topics::ATT_STATISTICS, topics::ATT_TASK_EMBEDDINGS],
+        }),
+    ));
+    let mut text: Vec<(String, String)> = out
+        .into_iter()
         .map(|(p, v)| (p, serde_json::to_string_pretty(&v).expect("json") + "\n"))
-        .collect()
+        .collect();
+    text.push((
+        "mcap/sensor_msgs_JointState.msg".into(),
+        topics::joint_state_schema(),
+    ));
+    text.push((
+        "mcap/calvin_msgs_Annotation.msg".into(),
+        topics::annotation_schema(),
+    ));
+    text
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use crate::error::{Error, Result};
 use crate::progress;
 use crate::source::calvin::npz::{frame_file, Npz, KEYS};
-use crate::source::calvin::Dataset;
+use crate::source::{Dataset, FrameStore};
 
 /// Check every frame and side file of a CALVIN dataset.
 #[derive(clap::Args)]
@@ -60,6 +60,16 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let mut frames = 0u64;
     for s in &ds.splits {
         problems.extend(s.problems.iter().map(|p| p.to_string()));
+        if let FrameStore::Mcap(_) = s.store {
+            // Our MCAP: stream every file (chunk and data-section CRCs checked) through the reader.
+            for ep in &s.episodes {
+                frames += ep.len();
+                if let Err(e) = s.for_each_chunk(ep, |_| Ok(())) {
+                    problems.push(e.to_string());
+                }
+            }
+            continue;
+        }
         let ids: Vec<u64> = s.episodes.iter().flat_map(|e| e.start..=e.end).collect();
         frames += ids.len() as u64;
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);

@@ -1,2 +1,3 @@
 //! Values computed from the frame model.
+pub mod pose;
 pub mod scene_diff;

@@ -23,7 +23,7 @@ use super::{temp_name, Written};
 use crate::error::{Error, IoContext, Result};
 use crate::model::{Annotation, BlockOrder, Episode, Frame, Scene};
 use crate::schema::{self, ObsSchema};
-use crate::source::calvin::TaskEmbedding;
+use crate::source::TaskEmbedding;
 
 fn meta(unit: &str, source: &str) -> HashMap<String, String> {
     HashMap::from([

@@ -1,2 +1,182 @@
-//! Where frames come from: CALVIN's own npz layout (and, later, our MCAP).
+//! Where frames come from: CALVIN's own npz layout, or our MCAP read back. Both yield the same
+//! [`Dataset`]: splits of episodes (sorted by start) with their annotations; frames are read an
+//! episode at a time through [`Split::for_each_chunk`], so every sink and derivation runs the same
+//! code whatever the source.
+
 pub mod calvin;
+pub mod mcap;
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use crate::error::{Error, Result};
+use crate::model::{Annotation, Episode, Frame, Scene};
+pub use calvin::side::TaskEmbedding;
+
+pub const SPLITS: [&str; 2] = ["training", "validation"];
+pub const DEFAULT_LANG: &str = "lang_annotations";
+
+/// Where a split's frames are stored.
+#[derive(Debug)]
+pub enum FrameStore {
+    /// A CALVIN folder of `episode_XXXXXXX.npz`.
+    Npz(PathBuf),
+    /// Our MCAP: for each episode (by index), its slice files `(first, last, path)` in order.
+    Mcap(Vec<Vec<(u64, u64, PathBuf)>>),
+}
+
+/// Frames read per parallel batch: bounds memory, keeps both cores busy.
+pub const CHUNK: u64 = 2048;
+
+#[derive(Debug)]
+pub struct LangFolder {
+    pub name: String,
+    pub annotations: Vec<Annotation>,
+    /// Width D of `language.emb`, if the file has embeddings.
+    pub emb_dim: Option<usize>,
+    /// `embeddings.npy` (validation): per-task instruction embeddings.
+    pub task_embeddings: Option<(usize, Vec<TaskEmbedding>)>,
+}
+
+#[derive(Debug)]
+pub struct Split {
+    pub name: String,
+    pub dir: PathBuf,
+    /// `ep_start_end_ids.npy` rows as stored.
+    pub rows: Vec<(u64, u64)>,
+    /// Episodes sorted by start frame; `index` is the position here.
+    pub episodes: Vec<Episode>,
+    pub ep_lens: Option<Vec<i64>>,
+    pub scene_info: Option<Vec<(Scene, u64, u64)>>,
+    pub lang: Vec<LangFolder>,
+    pub has_statistics: bool,
+    /// Frame ids of the `episode_*.npz` files present, sorted.
+    pub frame_files: Vec<u64>,
+    pub problems: Vec<Error>,
+    /// Harmless oddities worth telling (an `ep_lens.npy` that disagrees, ...).
+    pub notes: Vec<String>,
+    pub store: FrameStore,
+}
+
+#[derive(Debug)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub splits: Vec<Split>,
+}
+
+impl Split {
+    /// Episode containing `frame` (binary search over sorted episodes).
+    pub fn episode_of(&self, frame: u64) -> Option<&Episode> {
+        let i = self.episodes.partition_point(|e| e.start <= frame);
+        self.episodes[..i].last().filter(|e| e.contains(frame))
+    }
+
+    pub fn lang_folder(&self, name: &str) -> Option<&LangFolder> {
+        self.lang.iter().find(|l| l.name == name)
+    }
+
+    /// npz files outside every episode (CALVIN's ABCD has four).
+    pub fn stray_frames(&self) -> Vec<u64> {
+        self.frame_files
+            .iter()
+            .copied()
+            .filter(|&f| self.episode_of(f).is_none())
+            .collect()
+    }
+
+    /// Frames of an episode with no npz file.
+    pub fn missing_frames(&self, ep: &Episode) -> u64 {
+        let lo = self.frame_files.partition_point(|&f| f < ep.start);
+        let hi = self.frame_files.partition_point(|&f| f <= ep.end);
+        ep.len() - (hi - lo) as u64
+    }
+
+    /// Frame-id ranges between consecutive episodes (inclusive), where the folder has none.
+    pub fn gaps(&self) -> Vec<(u64, u64)> {
+        self.episodes
+            .windows(2)
+            .filter(|w| w[1].start > w[0].end + 1)
+            .map(|w| (w[0].end + 1, w[1].start - 1))
+            .collect()
+    }
+
+    pub fn frame_count(&self) -> u64 {
+        self.episodes.iter().map(|e| e.len()).sum()
+    }
+}
+
+impl Dataset {
+    /// Open and require a consistent dataset.
+    pub fn open(path: &Path) -> Result<Dataset> {
+        let ds = Dataset::open_lenient(path)?;
+        let mut problems = ds.splits.iter().flat_map(|s| s.problems.iter());
+        if let Some(first) = problems.next() {
+            let more = problems.count();
+            let tail = if more > 0 {
+                format!(" (and {more} more problems)")
+            } else {
+                String::new()
+            };
+            return Err(Error {
+                path: first.path.clone(),
+                detail: format!(
+                    "{}{tail}; run `calvin-tool validate` for the full report",
+                    first.detail
+                ),
+            });
+        }
+        Ok(ds)
+    }
+
+    /// Open, collecting side-file problems instead of failing on them: a CALVIN root or split
+    /// folder, or our MCAP (one `.mcap` file or a folder holding them).
+    pub fn open_lenient(path: &Path) -> Result<Dataset> {
+        if mcap::is_mcap_input(path) {
+            mcap::open(path)
+        } else {
+            calvin::open(path)
+        }
+    }
+
+    pub fn split(&self, name: &str) -> Option<&Split> {
+        self.splits.iter().find(|s| s.name == name)
+    }
+}
+
+impl Split {
+    /// Hand the frames of `ep` to `f` in order, a bounded chunk at a time.
+    pub fn for_each_chunk(
+        &self,
+        ep: &Episode,
+        mut f: impl FnMut(&[Frame]) -> Result<()>,
+    ) -> Result<()> {
+        match &self.store {
+            FrameStore::Npz(dir) => {
+                let mut start = ep.start;
+                while start <= ep.end {
+                    let end = (start + CHUNK - 1).min(ep.end);
+                    let frames: Vec<Frame> = (start..=end)
+                        .into_par_iter()
+                        .map(|i| calvin::npz::read_frame(dir, i))
+                        .collect::<Result<_>>()?;
+                    f(&frames)?;
+                    start = end + 1;
+                }
+                Ok(())
+            }
+            FrameStore::Mcap(eps) => {
+                let slices = eps
+                    .get(ep.index)
+                    .ok_or_else(|| Error::msg(format!("episode {} has no MCAP file", ep.index)))?;
+                for (first, last, path) in slices {
+                    let frames = mcap::read_frames(path, ep.scene, *first, *last)?;
+                    for c in frames.chunks(CHUNK as usize) {
+                        f(c)?;
+                    }
+                }
+                Ok(())
+            }
+        }
+    }
+}

@@ -127,5 +127,6 @@ def test_field_and_file_metadata(converted):
     assert (frame_col.statistics.min, frame_col.statistics.max) == (70, 339)
     m = json.load(open(out / "manifest.json"))
     assert m["splits"] == ["training", "validation"] and m["schema"] == "rso"
-    assert sorted(x["path"] for x in m["files"]) == sorted(
-        str(p.relative_to(out)) for p in out.rglob("*.parquet"))
+    written = [p for p in out.rglob("*") if p.suffix in (".parquet", ".mcap")]
+    assert sorted(x["path"] for x in m["files"]) == sorted(str(p.relative_to(out)) for p in written)
+    assert all(x["bytes"] == (out / x["path"]).stat().st_size for x in m["files"])

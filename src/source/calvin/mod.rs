@@ -4,162 +4,54 @@
 //! Frames belong to episodes from `ep_start_end_ids.npy`, never to a glob: folders have gaps
 //! and stray frames. Side-file problems that leave the data usable (a scene not covered, an
 //! annotation outside its episode) are collected in [`Split::problems`] so that `validate` can
-//! report all of them; [`Dataset::open`] turns them into an error for commands that need a
-//! consistent dataset.
+//! report all of them.
 
 pub mod npy;
 pub mod npz;
 pub mod pickle;
 pub mod side;
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+use super::{Dataset, FrameStore, LangFolder, Split, DEFAULT_LANG, SPLITS};
 use crate::error::{Error, IoContext, Result};
 use crate::model::{task_id, Annotation, Episode, Scene};
-pub use side::TaskEmbedding;
 
-pub const SPLITS: [&str; 2] = ["training", "validation"];
-pub const DEFAULT_LANG: &str = "lang_annotations";
-
-#[derive(Debug)]
-pub struct LangFolder {
-    pub name: String,
-    pub annotations: Vec<Annotation>,
-    /// Width D of `language.emb`, if the file has embeddings.
-    pub emb_dim: Option<usize>,
-    /// `embeddings.npy` (validation): per-task instruction embeddings.
-    pub task_embeddings: Option<(usize, Vec<TaskEmbedding>)>,
-}
-
-#[derive(Debug)]
-pub struct Split {
-    pub name: String,
-    pub dir: PathBuf,
-    /// `ep_start_end_ids.npy` rows as stored.
-    pub rows: Vec<(u64, u64)>,
-    /// Episodes sorted by start frame; `index` is the position here.
-    pub episodes: Vec<Episode>,
-    pub ep_lens: Option<Vec<i64>>,
-    pub scene_info: Option<Vec<(Scene, u64, u64)>>,
-    pub lang: Vec<LangFolder>,
-    pub has_statistics: bool,
-    /// Frame ids of the `episode_*.npz` files present, sorted.
-    pub frame_files: Vec<u64>,
-    pub problems: Vec<Error>,
-    /// Harmless oddities worth telling (an `ep_lens.npy` that disagrees, ...).
-    pub notes: Vec<String>,
-}
-
-#[derive(Debug)]
-pub struct Dataset {
-    pub root: PathBuf,
-    pub splits: Vec<Split>,
-}
-
-impl Split {
-    /// Episode containing `frame` (binary search over sorted episodes).
-    pub fn episode_of(&self, frame: u64) -> Option<&Episode> {
-        let i = self.episodes.partition_point(|e| e.start <= frame);
-        self.episodes[..i].last().filter(|e| e.contains(frame))
+/// Open a CALVIN root or split folder.
+pub fn open(path: &Path) -> Result<Dataset> {
+    if !path.is_dir() {
+        return Err(Error::new(
+            path,
+            "not a directory (expected a CALVIN dataset root or split folder)",
+        ));
     }
-
-    pub fn lang_folder(&self, name: &str) -> Option<&LangFolder> {
-        self.lang.iter().find(|l| l.name == name)
-    }
-
-    /// npz files outside every episode (CALVIN's ABCD has four).
-    pub fn stray_frames(&self) -> Vec<u64> {
-        self.frame_files
-            .iter()
-            .copied()
-            .filter(|&f| self.episode_of(f).is_none())
-            .collect()
-    }
-
-    /// Frames of an episode with no npz file.
-    pub fn missing_frames(&self, ep: &Episode) -> u64 {
-        let lo = self.frame_files.partition_point(|&f| f < ep.start);
-        let hi = self.frame_files.partition_point(|&f| f <= ep.end);
-        ep.len() - (hi - lo) as u64
-    }
-
-    /// Frame-id ranges between consecutive episodes (inclusive), where the folder has none.
-    pub fn gaps(&self) -> Vec<(u64, u64)> {
-        self.episodes
-            .windows(2)
-            .filter(|w| w[1].start > w[0].end + 1)
-            .map(|w| (w[0].end + 1, w[1].start - 1))
-            .collect()
-    }
-
-    pub fn frame_count(&self) -> u64 {
-        self.episodes.iter().map(|e| e.len()).sum()
-    }
-}
-
-impl Dataset {
-    /// Open and require a consistent dataset.
-    pub fn open(path: &Path) -> Result<Dataset> {
-        let ds = Dataset::open_lenient(path)?;
-        let mut problems = ds.splits.iter().flat_map(|s| s.problems.iter());
-        if let Some(first) = problems.next() {
-            let more = problems.count();
-            let tail = if more > 0 {
-                format!(" (and {more} more problems)")
-            } else {
-                String::new()
-            };
-            return Err(Error {
-                path: first.path.clone(),
-                detail: format!(
-                    "{}{tail}; run `calvin-tool validate` for the full report",
-                    first.detail
-                ),
-            });
-        }
-        Ok(ds)
-    }
-
-    /// Open, collecting side-file problems instead of failing on them.
-    pub fn open_lenient(path: &Path) -> Result<Dataset> {
-        if !path.is_dir() {
-            return Err(Error::new(
-                path,
-                "not a directory (expected a CALVIN dataset root or split folder)",
-            ));
-        }
-        let mut splits = Vec::new();
-        if path.join("ep_start_end_ids.npy").is_file() {
-            let name = match path.file_name().and_then(|n| n.to_str()) {
-                Some(n @ ("training" | "validation")) => n.to_string(),
-                _ => "training".to_string(),
-            };
-            splits.push(open_split(path, &name)?);
-        } else {
-            for name in SPLITS {
-                let dir = path.join(name);
-                if dir.join("ep_start_end_ids.npy").is_file() {
-                    splits.push(open_split(&dir, name)?);
-                } else if dir.is_dir() {
-                    return Err(Error::new(dir.join("ep_start_end_ids.npy"), "missing"));
-                }
+    let mut splits = Vec::new();
+    if path.join("ep_start_end_ids.npy").is_file() {
+        let name = match path.file_name().and_then(|n| n.to_str()) {
+            Some(n @ ("training" | "validation")) => n.to_string(),
+            _ => "training".to_string(),
+        };
+        splits.push(open_split(path, &name)?);
+    } else {
+        for name in SPLITS {
+            let dir = path.join(name);
+            if dir.join("ep_start_end_ids.npy").is_file() {
+                splits.push(open_split(&dir, name)?);
+            } else if dir.is_dir() {
+                return Err(Error::new(dir.join("ep_start_end_ids.npy"), "missing"));
             }
         }
-        if splits.is_empty() {
-            return Err(Error::new(
-                path,
-                "no CALVIN split here: expected training/ and/or validation/ with ep_start_end_ids.npy",
-            ));
-        }
-        Ok(Dataset {
-            root: path.to_path_buf(),
-            splits,
-        })
     }
-
-    pub fn split(&self, name: &str) -> Option<&Split> {
-        self.splits.iter().find(|s| s.name == name)
+    if splits.is_empty() {
+        return Err(Error::new(
+            path,
+            "no CALVIN split here: expected training/ and/or validation/ with ep_start_end_ids.npy",
+        ));
     }
+    Ok(Dataset {
+        root: path.to_path_buf(),
+        splits,
+    })
 }
 
 fn open_split(dir: &Path, name: &str) -> Result<Split> {
@@ -282,6 +174,7 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
         frame_files,
         problems,
         notes,
+        store: FrameStore::Npz(dir.to_path_buf()),
     };
     split.lang = lang_folders(&mut split)?;
     Ok(split)

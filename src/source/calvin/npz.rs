@@ -248,6 +248,23 @@ impl Npz {
             .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
     }
 
+    /// The data bytes of a member (after its npy header), checked against its key.
+    pub fn data(&mut self, key: Key) -> Result<Vec<u8>> {
+        let buf = self.member_bytes(key.name, key.byte_limit())?;
+        let n =
+            Npy::parse(&buf).map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))?;
+        key.check(&n.header).map_err(|e| self.err(e))?;
+        let want = (n.header.count()? * n.header.item_size().unwrap_or(1)) as usize;
+        if n.data.len() < want {
+            return Err(self.err(format!(
+                "{}.npy: data truncated ({} of {want} bytes)",
+                key.name,
+                n.data.len()
+            )));
+        }
+        Ok(n.data[..want].to_vec())
+    }
+
     /// Read and fully check any key (decodes the data, so CRC and length are verified).
     pub fn check_key(&mut self, key: Key) -> Result<()> {
         let buf = self.member_bytes(key.name, key.byte_limit())?;

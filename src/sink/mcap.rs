@@ -1,0 +1,609 @@
+//! MCAP recordings for Foxglove and Rerun, and as calvin-tool's interchange format.
+//!
+//! One file per CALVIN recording (or per slice of `--mcap-max-frames`). Written with the `mcap`
+//! crate: zstd chunks, full summary and indexes, `finish()` called and checked, under a temporary
+//! name renamed when complete. Everything needed to rebuild the frame model is in the file:
+//! a `calvin.recording` Metadata record (split, scene, episode, ranges), `calvin.annotations`
+//! (every annotation starting in the file, embeddings included), the four state vectors as
+//! `sensor_msgs/msg/JointState`, and the split's task embeddings as an attachment. Metadata and
+//! attachments come first, so a reader learns the layout without inflating a chunk.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::Path;
+
+use foxglove::messages::{
+    Color, CubePrimitive, FrameTransform, FrameTransforms, Log, Pose, Quaternion, RawImage,
+    SceneEntity, SceneUpdate, Timestamp, Vector3,
+};
+use foxglove::Encode;
+use rayon::prelude::*;
+use serde_json::json;
+
+use super::{temp_name, Written};
+use crate::derive::pose::quat_from_euler;
+use crate::error::{Error, IoContext, Result};
+use crate::model::{Annotation, BlockOrder, Episode, Frame, Scene, COLOURS};
+use crate::msg::{cdr, topics};
+use crate::schema;
+use crate::source::calvin::npz::{self, Key, Npz};
+use crate::source::{FrameStore, Split, TaskEmbedding};
+
+/// Nominal time of a frame in ns: CALVIN stores no clock; frames are 30 Hz.
+pub fn frame_ns(frame: u64) -> u64 {
+    frame * 100_000_000 / 3
+}
+
+/// Which camera data goes into the file.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Images {
+    /// rgb_static, rgb_gripper as RawImage rgb8; depth_static, depth_gripper as RawImage 32FC1
+    Raw,
+    /// state only
+    None,
+}
+
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub images: Images,
+    pub tactile: bool,
+    pub block_order: BlockOrder,
+    pub lang_folder: String,
+    pub source: String,
+}
+
+/// Block box sizes (m) per scene in colour order (red, blue, pink), from each scene's
+/// `movable_objects` URDFs: small 0.05 cube, middle 0.07 x 0.05 x 0.05, big 0.10 x 0.05 x 0.05.
+fn block_sizes(scene: Scene) -> [[f64; 3]; 3] {
+    const S: [f64; 3] = [0.05, 0.05, 0.05];
+    const M: [f64; 3] = [0.07, 0.05, 0.05];
+    const B: [f64; 3] = [0.10, 0.05, 0.05];
+    match scene {
+        Scene::A => [M, B, S],
+        Scene::B => [S, B, M],
+        Scene::C => [B, S, M],
+        Scene::D => [M, S, B],
+    }
+}
+
+const RGBA: [[f64; 4]; 3] = [
+    [0.9, 0.1, 0.1, 1.0],
+    [0.1, 0.3, 0.9, 1.0],
+    [1.0, 0.4, 0.7, 1.0],
+];
+
+fn ts(ns: u64) -> Option<Timestamp> {
+    Some(Timestamp::new(
+        (ns / 1_000_000_000) as u32,
+        (ns % 1_000_000_000) as u32,
+    ))
+}
+
+fn pb<T: Encode>(m: &T) -> Vec<u8> {
+    let mut v = Vec::with_capacity(m.encoded_len().unwrap_or(64));
+    m.encode(&mut v).expect("a Vec grows");
+    v
+}
+
+fn transform(ns: u64, child: &str, p: &[f64]) -> FrameTransform {
+    let q = quat_from_euler(p[3], p[4], p[5]);
+    FrameTransform {
+        timestamp: ts(ns),
+        parent_frame_id: "world".into(),
+        child_frame_id: child.into(),
+        translation: Some(Vector3 {
+            x: p[0],
+            y: p[1],
+            z: p[2],
+        }),
+        rotation: Some(Quaternion {
+            x: q[0],
+            y: q[1],
+            z: q[2],
+            w: q[3],
+        }),
+    }
+}
+
+/// Channels in the order they are registered; messages name them by index.
+struct Channels {
+    ids: Vec<u16>,
+}
+
+#[derive(Clone, Copy)]
+enum Ch {
+    RobotObs = 0,
+    SceneObs,
+    Actions,
+    RelActions,
+    Tf,
+    Scene,
+    Language,
+    Annotation,
+    RgbStatic,
+    RgbGripper,
+    DepthStatic,
+    DepthGripper,
+    TactileRgb0,
+    TactileRgb1,
+    TactileDepth0,
+    TactileDepth1,
+}
+
+const IMAGE_TOPICS: [(&str, Ch); 8] = [
+    ("/rgb_static", Ch::RgbStatic),
+    ("/rgb_gripper", Ch::RgbGripper),
+    ("/depth_static", Ch::DepthStatic),
+    ("/depth_gripper", Ch::DepthGripper),
+    ("/tactile/rgb_0", Ch::TactileRgb0),
+    ("/tactile/rgb_1", Ch::TactileRgb1),
+    ("/tactile/depth_0", Ch::TactileDepth0),
+    ("/tactile/depth_1", Ch::TactileDepth1),
+];
+
+fn register<W: std::io::Write + std::io::Seek>(
+    w: &mut mcap::Writer<W>,
+    opts: &Options,
+) -> mcap::McapResult<Channels> {
+    let js = w.add_schema(
+        topics::JOINT_STATE,
+        "ros2msg",
+        topics::joint_state_schema().as_bytes(),
+    )?;
+    let ann = w.add_schema(
+        topics::ANNOTATION_TYPE,
+        "ros2msg",
+        topics::annotation_schema().as_bytes(),
+    )?;
+    let proto = |w: &mut mcap::Writer<W>, s: Option<foxglove::Schema>| -> mcap::McapResult<u16> {
+        let s = s.expect("foxglove messages have schemas");
+        w.add_schema(&s.name, &s.encoding, &s.data)
+    };
+    let tf = proto(w, FrameTransforms::get_schema())?;
+    let scene = proto(w, SceneUpdate::get_schema())?;
+    let log = proto(w, Log::get_schema())?;
+    let raw = proto(w, RawImage::get_schema())?;
+    let none = BTreeMap::new();
+    let mut ids = vec![
+        w.add_channel(js, topics::ROBOT_OBS, "cdr", &none)?,
+        w.add_channel(
+            js,
+            topics::SCENE_OBS,
+            "cdr",
+            &BTreeMap::from([(
+                "block_order".into(),
+                format!("{:?}", opts.block_order).to_lowercase(),
+            )]),
+        )?,
+        w.add_channel(js, topics::ACTIONS, "cdr", &none)?,
+        w.add_channel(js, topics::REL_ACTIONS, "cdr", &none)?,
+        w.add_channel(tf, topics::TF, "protobuf", &none)?,
+        w.add_channel(scene, topics::SCENE, "protobuf", &none)?,
+        w.add_channel(log, topics::LANGUAGE, "protobuf", &none)?,
+        w.add_channel(ann, topics::ANNOTATION, "cdr", &none)?,
+    ];
+    for (i, (topic, _)) in IMAGE_TOPICS.iter().enumerate() {
+        let wanted = opts.images == Images::Raw && (i < 4 || opts.tactile);
+        ids.push(if wanted {
+            w.add_channel(raw, topic, "protobuf", &none)?
+        } else {
+            u16::MAX
+        });
+    }
+    Ok(Channels { ids })
+}
+
+/// One frame's images, as stored.
+struct FrameImages {
+    planes: Vec<(Ch, RawImage)>,
+}
+
+fn raw_image(
+    ns: u64,
+    frame_id: &str,
+    h: u32,
+    w: u32,
+    encoding: &str,
+    bytes_per_px: u32,
+    data: Vec<u8>,
+) -> RawImage {
+    RawImage {
+        timestamp: ts(ns),
+        frame_id: frame_id.into(),
+        width: w,
+        height: h,
+        encoding: encoding.into(),
+        step: w * bytes_per_px,
+        data: data.into(),
+    }
+}
+
+/// Split a (H, W, 2C) tactile array into its two sensors' (H, W, C) planes.
+fn split_channels(data: &[u8], h: usize, w: usize, item: usize, c: usize) -> [Vec<u8>; 2] {
+    let px = c * item;
+    let mut a = Vec::with_capacity(h * w * px);
+    let mut b = Vec::with_capacity(h * w * px);
+    for p in data.chunks_exact(2 * px).take(h * w) {
+        a.extend_from_slice(&p[..px]);
+        b.extend_from_slice(&p[px..]);
+    }
+    [a, b]
+}
+
+fn read_images(dir: &Path, frame: u64, opts: &Options) -> Result<FrameImages> {
+    let path = npz::frame_file(dir, frame);
+    let mut z = Npz::open(&path)?;
+    let ns = frame_ns(frame);
+    let mut planes = Vec::new();
+    let mut get = |key: Key| -> Result<Vec<u8>> { z.data(key) };
+    planes.push((
+        Ch::RgbStatic,
+        raw_image(
+            ns,
+            "static_camera",
+            200,
+            200,
+            "rgb8",
+            3,
+            get(npz::RGB_STATIC)?,
+        ),
+    ));
+    planes.push((
+        Ch::RgbGripper,
+        raw_image(
+            ns,
+            "gripper_camera",
+            84,
+            84,
+            "rgb8",
+            3,
+            get(npz::RGB_GRIPPER)?,
+        ),
+    ));
+    planes.push((
+        Ch::DepthStatic,
+        raw_image(
+            ns,
+            "static_camera",
+            200,
+            200,
+            "32FC1",
+            4,
+            get(npz::DEPTH_STATIC)?,
+        ),
+    ));
+    planes.push((
+        Ch::DepthGripper,
+        raw_image(
+            ns,
+            "gripper_camera",
+            84,
+            84,
+            "32FC1",
+            4,
+            get(npz::DEPTH_GRIPPER)?,
+        ),
+    ));
+    if opts.tactile {
+        let [a, b] = split_channels(&get(npz::RGB_TACTILE)?, 160, 120, 1, 3);
+        planes.push((
+            Ch::TactileRgb0,
+            raw_image(ns, "tactile_0", 160, 120, "rgb8", 3, a),
+        ));
+        planes.push((
+            Ch::TactileRgb1,
+            raw_image(ns, "tactile_1", 160, 120, "rgb8", 3, b),
+        ));
+        let [a, b] = split_channels(&get(npz::DEPTH_TACTILE)?, 160, 120, 4, 1);
+        planes.push((
+            Ch::TactileDepth0,
+            raw_image(ns, "tactile_0", 160, 120, "32FC1", 4, a),
+        ));
+        planes.push((
+            Ch::TactileDepth1,
+            raw_image(ns, "tactile_1", 160, 120, "32FC1", 4, b),
+        ));
+    }
+    Ok(FrameImages { planes })
+}
+
+/// The encoded messages of one frame, in write order.
+fn frame_messages(
+    f: &Frame,
+    scene: Scene,
+    opts: &Options,
+    imgs: Option<FrameImages>,
+) -> Vec<(Ch, Vec<u8>)> {
+    let ns = frame_ns(f.frame);
+    let names = |v: Vec<schema::Field>| v.into_iter().map(|x| x.name).collect::<Vec<_>>();
+    let so = f.so(scene, opts.block_order);
+    let mut out = vec![
+        (
+            Ch::RobotObs,
+            cdr::joint_state(ns, &names(schema::ro()), &f.robot_obs),
+        ),
+        (
+            Ch::SceneObs,
+            cdr::joint_state(ns, &names(schema::so(opts.block_order)), &so),
+        ),
+        (
+            Ch::Actions,
+            cdr::joint_state(ns, &names(schema::action()), &f.actions),
+        ),
+        (
+            Ch::RelActions,
+            cdr::joint_state(ns, &names(schema::rel_action()), &f.rel_actions),
+        ),
+    ];
+    // TF: world -> tcp, and world -> each block by colour (whatever the SO order of the file).
+    let colour = f.so(scene, BlockOrder::Colour);
+    let mut tfs = vec![transform(ns, "tcp", &f.robot_obs[0..6])];
+    for (c, name) in COLOURS.iter().enumerate() {
+        tfs.push(transform(
+            ns,
+            &format!("{name}_block"),
+            &colour[6 + 6 * c..12 + 6 * c],
+        ));
+    }
+    out.push((Ch::Tf, pb(&FrameTransforms { transforms: tfs })));
+    if let Some(imgs) = imgs {
+        out.extend(imgs.planes.into_iter().map(|(ch, m)| (ch, pb(&m))));
+    }
+    out
+}
+
+fn scene_update(ns: u64, scene: Scene) -> Vec<u8> {
+    let sizes = block_sizes(scene);
+    let entities = COLOURS
+        .iter()
+        .enumerate()
+        .map(|(c, name)| SceneEntity {
+            timestamp: ts(ns),
+            frame_id: format!("{name}_block"),
+            id: format!("{name}_block"),
+            frame_locked: true,
+            cubes: vec![CubePrimitive {
+                pose: Some(Pose {
+                    position: Some(Vector3 {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.0,
+                    }),
+                    orientation: Some(Quaternion {
+                        x: 0.0,
+                        y: 0.0,
+                        z: 0.0,
+                        w: 1.0,
+                    }),
+                }),
+                size: Some(Vector3 {
+                    x: sizes[c][0],
+                    y: sizes[c][1],
+                    z: sizes[c][2],
+                }),
+                color: Some(Color {
+                    r: RGBA[c][0],
+                    g: RGBA[c][1],
+                    b: RGBA[c][2],
+                    a: RGBA[c][3],
+                }),
+            }],
+            ..Default::default()
+        })
+        .collect();
+    pb(&SceneUpdate {
+        deletions: vec![],
+        entities,
+    })
+}
+
+pub fn annotation_json(a: &Annotation) -> serde_json::Value {
+    json!({
+        "split": a.split, "lang_folder": a.lang_folder, "index": a.index, "task": a.task,
+        "task_id": a.task_id, "instruction": a.instruction, "start": a.start, "end": a.end,
+        "embedding": a.embedding,
+    })
+}
+
+fn annotation_cdr(a: &Annotation) -> Vec<u8> {
+    let mut w = cdr::Writer::new();
+    w.header(frame_ns(a.start), "world");
+    w.string(&a.split);
+    w.string(&a.lang_folder);
+    w.i64(a.index as i64);
+    w.string(&a.task);
+    w.i32(a.task_id.map_or(-1, |t| t as i32));
+    w.string(&a.instruction);
+    w.i64(a.start as i64);
+    w.i64(a.end as i64);
+    w.f32s(a.embedding.as_deref().unwrap_or(&[]));
+    w.finish()
+}
+
+/// What one file covers.
+pub struct Slice<'a> {
+    pub split: &'a Split,
+    pub episode: &'a Episode,
+    pub first: u64,
+    pub last: u64,
+    pub annotations: Vec<&'a Annotation>,
+    pub task_embeddings: Option<&'a (usize, Vec<TaskEmbedding>)>,
+    pub statistics_yaml: Option<Vec<u8>>,
+}
+
+/// Frames encoded per parallel batch (images make frames heavy: ~600 KB raw each).
+const BATCH: u64 = 64;
+
+pub fn write_slice(path: &Path, s: &Slice, opts: &Options) -> Result<Written> {
+    let tmp = temp_name(path);
+    let r = write_to(&tmp, s, opts);
+    if let Err(e) = r {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
+    std::fs::rename(&tmp, path).at(path)?;
+    let bytes = std::fs::metadata(path).at(path)?.len();
+    Ok(Written {
+        path: path.display().to_string(),
+        rows: s.last - s.first + 1,
+        bytes,
+    })
+}
+
+fn write_to(tmp: &Path, s: &Slice, opts: &Options) -> Result<()> {
+    let mcap_err = |e: mcap::McapError| Error::new(tmp, format!("MCAP: {e}"));
+    let file = File::create(tmp).at(tmp)?;
+    let mut w = mcap::WriteOptions::new()
+        .compression(Some(mcap::Compression::Zstd))
+        .profile("")
+        .library(format!("calvin-tool {}", env!("CARGO_PKG_VERSION")))
+        .create(BufWriter::with_capacity(1 << 20, file))
+        .map_err(mcap_err)?;
+    let ep = s.episode;
+
+    // Metadata and attachments first: a reader learns the layout without inflating a chunk.
+    let recording = BTreeMap::from([
+        ("split".to_string(), s.split.name.clone()),
+        ("scene".into(), ep.scene.letter().into()),
+        ("episode".into(), ep.index.to_string()),
+        ("episode_first_frame".into(), ep.start.to_string()),
+        ("episode_last_frame".into(), ep.end.to_string()),
+        ("first_frame".into(), s.first.to_string()),
+        ("last_frame".into(), s.last.to_string()),
+        (
+            "block_order".into(),
+            format!("{:?}", opts.block_order).to_lowercase(),
+        ),
+        ("lang_folder".into(), opts.lang_folder.clone()),
+        ("source".into(), opts.source.clone()),
+        (
+            "calvin_tool_version".into(),
+            env!("CARGO_PKG_VERSION").into(),
+        ),
+        (
+            "timestamp".into(),
+            "log_time = publish_time = frame * 1e9 / 30 ns (nominal 30 Hz; CALVIN stores no clock)"
+                .into(),
+        ),
+        (
+            "conventions".into(),
+            crate::cli::convert::conventions().to_string(),
+        ),
+    ]);
+    w.write_metadata(&mcap::records::Metadata {
+        name: topics::META_RECORDING.into(),
+        metadata: recording,
+    })
+    .map_err(mcap_err)?;
+    let anns: BTreeMap<String, String> = s
+        .annotations
+        .iter()
+        .map(|a| (format!("{:08}", a.index), annotation_json(a).to_string()))
+        .collect();
+    w.write_metadata(&mcap::records::Metadata {
+        name: topics::META_ANNOTATIONS.into(),
+        metadata: anns,
+    })
+    .map_err(mcap_err)?;
+    if let Some(yaml) = &s.statistics_yaml {
+        w.attach(&mcap::Attachment {
+            log_time: frame_ns(s.first),
+            create_time: frame_ns(s.first),
+            name: topics::ATT_STATISTICS.into(),
+            media_type: "application/yaml".into(),
+            data: yaml.as_slice().into(),
+        })
+        .map_err(mcap_err)?;
+    }
+    if let Some((dim, rows)) = s.task_embeddings {
+        let doc = json!({"lang_folder": opts.lang_folder, "embedding_dim": dim, "rows": rows.iter().map(|r| json!({
+            "task": r.task, "index": r.index, "instruction": r.instruction, "embedding": r.embedding})).collect::<Vec<_>>()});
+        let data = doc.to_string().into_bytes();
+        w.attach(&mcap::Attachment {
+            log_time: frame_ns(s.first),
+            create_time: frame_ns(s.first),
+            name: topics::ATT_TASK_EMBEDDINGS.into(),
+            media_type: "application/json".into(),
+            data: data.as_slice().into(),
+        })
+        .map_err(mcap_err)?;
+    }
+
+    let ch = register(&mut w, opts).map_err(mcap_err)?;
+    let dir = match &s.split.store {
+        FrameStore::Npz(d) => Some(d.clone()),
+        FrameStore::Mcap(_) => None,
+    };
+    if opts.images == Images::Raw && dir.is_none() {
+        return Err(Error::msg(
+            "images can only be converted from CALVIN npz (use --images none for an MCAP source)",
+        ));
+    }
+    let send =
+        |w: &mut mcap::Writer<BufWriter<File>>, c: Ch, frame: u64, data: &[u8]| -> Result<()> {
+            let ns = frame_ns(frame);
+            let header = mcap::records::MessageHeader {
+                channel_id: ch.ids[c as usize],
+                sequence: frame as u32,
+                log_time: ns,
+                publish_time: ns,
+            };
+            w.write_to_known_channel(&header, data).map_err(mcap_err)
+        };
+
+    // Frames: state from the split's store; images inflated and encoded in parallel batches.
+    let mut frames: Vec<Frame> = Vec::new();
+    s.split.for_each_chunk(ep, |c| {
+        frames.extend(
+            c.iter()
+                .filter(|f| s.first <= f.frame && f.frame <= s.last)
+                .cloned(),
+        );
+        Ok(())
+    })?;
+    let mut anns: Vec<&&Annotation> = s.annotations.iter().collect();
+    anns.sort_by_key(|a| (a.start, a.index));
+    let mut next_ann = 0;
+    for batch in frames.chunks(BATCH as usize) {
+        let encoded: Vec<Vec<(Ch, Vec<u8>)>> = batch
+            .par_iter()
+            .map(|f| {
+                let imgs = match (&dir, opts.images) {
+                    (Some(d), Images::Raw) => Some(read_images(d, f.frame, opts)?),
+                    _ => None,
+                };
+                Ok(frame_messages(f, ep.scene, opts, imgs))
+            })
+            .collect::<Result<_>>()?;
+        for (f, msgs) in batch.iter().zip(encoded) {
+            let ns = frame_ns(f.frame);
+            if f.frame == s.first {
+                send(&mut w, Ch::Scene, f.frame, &scene_update(ns, ep.scene))?;
+            }
+            for (c, data) in msgs {
+                send(&mut w, c, f.frame, &data)?;
+            }
+            while next_ann < anns.len() && anns[next_ann].start <= f.frame {
+                let a = anns[next_ann];
+                let log = Log {
+                    timestamp: ts(ns),
+                    level: 2, // INFO
+                    message: format!("{} [{}, {}): {}", a.task, a.start, a.end, a.instruction),
+                    name: a.task.clone(),
+                    file: a.lang_folder.clone(),
+                    line: a.index as u32,
+                };
+                send(&mut w, Ch::Language, f.frame, &pb(&log))?;
+                send(&mut w, Ch::Annotation, f.frame, &annotation_cdr(a))?;
+                next_ann += 1;
+            }
+        }
+    }
+    w.finish().map_err(mcap_err)?;
+    let buf = w.into_inner();
+    let file = buf
+        .into_inner()
+        .map_err(|e| Error::new(tmp, e.to_string()))?;
+    file.sync_all().at(tmp)
+}
