@@ -22,6 +22,9 @@ enum Cmd {
     Validate(cli::validate::Args),
     Convert(cli::convert::Args),
     Dump(cli::dump::Args),
+    Windows(cli::windows::Args),
+    Stats(cli::stats::Args),
+    Split(cli::split::Args),
     Schema(cli::schema::Args),
 }
 
@@ -32,6 +35,9 @@ fn main() -> ExitCode {
         Cmd::Validate(a) => cli::validate::run(a),
         Cmd::Convert(a) => cli::convert::run(a),
         Cmd::Dump(a) => cli::dump::run(a),
+        Cmd::Windows(a) => cli::windows::run(a),
+        Cmd::Stats(a) => cli::stats::run(a),
+        Cmd::Split(a) => cli::split::run(a),
         Cmd::Schema(a) => cli::schema::run(a),
     };
     match r {

@@ -123,6 +123,17 @@ impl Frame {
     }
 }
 
+/// CALVIN's stored `scene_obs` (scene-dependent slots) from an SO vector in `order`.
+pub fn raw_scene_obs(so: &[f64; 24], scene: Scene, order: BlockOrder) -> [f64; 24] {
+    let mut raw = *so;
+    if order == BlockOrder::Colour {
+        for (slot, &c) in scene.slot_colours().iter().enumerate() {
+            raw[6 + 6 * slot..12 + 6 * slot].copy_from_slice(&so[6 + 6 * c..12 + 6 * c]);
+        }
+    }
+    raw
+}
+
 /// One CALVIN recording ("episode" in `ep_start_end_ids.npy`), both ends inclusive.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize)]
 pub struct Episode {

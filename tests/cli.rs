@@ -11,7 +11,9 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 #[test]
 fn every_subcommand_has_help() {
     let tmp = tempfile::tempdir().unwrap();
-    for sub in ["info", "validate", "convert", "dump", "schema"] {
+    for sub in [
+        "info", "validate", "convert", "dump", "windows", "stats", "split", "schema",
+    ] {
         let r = run(&[sub, "--help"], tmp.path());
         assert_eq!(r.code, 0, "{sub}");
         assert!(

@@ -18,11 +18,11 @@ use std::process::ExitCode;
 
 use serde_json::json;
 
-use crate::derive::scene_diff;
+use crate::derive::features;
 use crate::error::{Error, IoContext, Result};
 use crate::model::BlockOrder;
 use crate::progress;
-use crate::schema::{self, ObsSchema};
+use crate::schema::{DiffDirection, ObsSchema};
 use crate::sink::{mcap as mcap_sink, parquet as pq, temp_name, Written};
 use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
@@ -176,22 +176,13 @@ pub fn run(a: Args) -> Result<ExitCode> {
         )?;
         let pb = progress::bar(s.frame_count(), &format!("{} parquet", s.name), a.quiet);
         for ep in &s.episodes {
-            let mut prev: Option<[f64; 24]> = None;
-            s.for_each_chunk(ep, |frames| {
-                for f in frames {
-                    let so = f.so(ep.scene, a.block_order);
-                    let (diff, sdiff) = diffs(prev.as_ref(), &so, a.block_order);
-                    w.push(
-                        ep.scene,
-                        ep.index,
-                        f.frame,
-                        pq::frame_values(f, &so, &diff, &sdiff, a.schema),
-                    )?;
-                    prev = Some(so);
-                }
-                pb.inc(frames.len() as u64);
-                Ok(())
-            })?;
+            // One recording at a time: its scene diffs need its neighbours, not the whole split.
+            let frames = s.episode_frames(ep, |n| pb.inc(n))?;
+            let rows =
+                features::episode_rows(&frames, ep.scene, a.block_order, DiffDirection::Backward);
+            for (f, row) in frames.iter().zip(&rows) {
+                w.push(ep.scene, ep.index, f.frame, pq::row_values(row, a.schema))?;
+            }
         }
         pb.finish_and_clear();
         written.extend(w.finish()?);
@@ -241,6 +232,7 @@ fn finish(
     };
     let source_format = match splits.first().map(|s| &s.store) {
         Some(FrameStore::Mcap(_)) => "calvin-tool-mcap",
+        Some(FrameStore::Parquet(_)) => "calvin-tool-parquet",
         _ => "calvin-npz",
     };
     let manifest = json!({
@@ -315,23 +307,6 @@ fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
     }
     pb.finish_and_clear();
     Ok(out)
-}
-
-/// Backward raw and scaled scene diffs of `so` against the previous frame of its episode.
-pub fn diffs(
-    prev: Option<&[f64; 24]>,
-    so: &[f64; 24],
-    order: BlockOrder,
-) -> ([f64; 24], [f64; 24]) {
-    let mut d = [0.0; 24];
-    let mut sd = [0.0; 24];
-    if let Some(p) = prev {
-        for (i, f) in schema::so(order).iter().enumerate() {
-            d[i] = scene_diff::raw(p[i], so[i], f.kind);
-            sd[i] = scene_diff::scale(d[i], f.kind);
-        }
-    }
-    (d, sd)
 }
 
 pub fn conventions() -> serde_json::Value {

@@ -3,4 +3,7 @@ pub mod convert;
 pub mod dump;
 pub mod info;
 pub mod schema;
+pub mod split;
+pub mod stats;
 pub mod validate;
+pub mod windows;

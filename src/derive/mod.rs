@@ -1,3 +1,7 @@
 //! Values computed from the frame model.
+pub mod features;
 pub mod pose;
 pub mod scene_diff;
+pub mod split;
+pub mod stats;
+pub mod windows;

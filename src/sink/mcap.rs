@@ -533,11 +533,11 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options) -> Result<()> {
     let ch = register(&mut w, opts).map_err(mcap_err)?;
     let dir = match &s.split.store {
         FrameStore::Npz(d) => Some(d.clone()),
-        FrameStore::Mcap(_) => None,
+        FrameStore::Mcap(_) | FrameStore::Parquet(_) => None,
     };
     if opts.images == Images::Raw && dir.is_none() {
         return Err(Error::msg(
-            "images can only be converted from CALVIN npz (use --images none for an MCAP source)",
+            "images can only be converted from CALVIN npz (use --images none for an MCAP or Parquet source)",
         ));
     }
     let send =

@@ -1,5 +1,6 @@
 //! Where frames go. Every sink writes under a temporary name and renames when complete.
 pub mod mcap;
+pub mod npy;
 pub mod parquet;
 
 use std::path::{Path, PathBuf};

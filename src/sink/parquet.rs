@@ -20,8 +20,9 @@ use parquet::file::properties::{EnabledStatistics, WriterProperties};
 use parquet::schema::types::ColumnPath;
 
 use super::{temp_name, Written};
+use crate::derive::features::WIDTH;
 use crate::error::{Error, IoContext, Result};
-use crate::model::{Annotation, BlockOrder, Episode, Frame, Scene};
+use crate::model::{Annotation, BlockOrder, Episode, Scene};
 use crate::schema::{self, ObsSchema};
 use crate::source::TaskEmbedding;
 
@@ -483,26 +484,18 @@ impl FramesWriter {
     }
 }
 
-/// Compute the f64 values of one frame row (in [`frame_value_fields`] order).
-pub fn frame_values<'a>(
-    f: &'a Frame,
-    so: &'a [f64; 24],
-    diff: &'a [f64; 24],
-    sdiff: &'a [f64; 24],
-    obs: ObsSchema,
-) -> impl Iterator<Item = f64> + 'a {
-    let ro: &[f64] = if obs.has_ro() { &f.robot_obs } else { &[] };
-    let (so, diff, sdiff): (&[f64], &[f64], &[f64]) = if obs.has_so() {
-        (so, diff, sdiff)
+/// The f64 values of one frame row (in [`frame_value_fields`] order) from its full feature row.
+pub fn row_values(row: &[f64; WIDTH], obs: ObsSchema) -> impl Iterator<Item = f64> + '_ {
+    let ro: &[f64] = if obs.has_ro() { &row[..15] } else { &[] };
+    let (so, diffs): (&[f64], &[f64]) = if obs.has_so() {
+        (&row[15..39], &row[53..])
     } else {
-        (&[], &[], &[])
+        (&[], &[])
     };
     ro.iter()
         .chain(so)
-        .chain(&f.actions)
-        .chain(&f.rel_actions)
-        .chain(diff)
-        .chain(sdiff)
+        .chain(&row[39..53])
+        .chain(diffs)
         .copied()
 }
 

@@ -16,7 +16,7 @@ use mcap::sans_io::linear_reader::{LinearReadEvent, LinearReader, LinearReaderOp
 
 use super::{Dataset, FrameStore, LangFolder, Split, TaskEmbedding, SPLITS};
 use crate::error::{Error, IoContext, Result};
-use crate::model::{task_id, Annotation, BlockOrder, Episode, Frame, Scene};
+use crate::model::{raw_scene_obs, task_id, Annotation, BlockOrder, Episode, Frame, Scene};
 use crate::msg::{cdr, topics};
 use crate::schema;
 
@@ -454,12 +454,7 @@ pub fn read_frames(path: &Path, scene: Scene, first: u64, last: u64) -> Result<V
                             f.scene_obs = so;
                         } else {
                             check(&so_colour)?;
-                            // back to CALVIN's slots: colour c sits in the slot whose colour is c
-                            for (slot, &c) in scene.slot_colours().iter().enumerate() {
-                                f.scene_obs[6 + 6 * slot..12 + 6 * slot]
-                                    .copy_from_slice(&so[6 + 6 * c..12 + 6 * c]);
-                            }
-                            f.scene_obs[..6].copy_from_slice(&so[..6]);
+                            f.scene_obs = raw_scene_obs(&so, scene, BlockOrder::Colour);
                         }
                     }
                     4 => {

@@ -5,6 +5,7 @@
 
 pub mod calvin;
 pub mod mcap;
+pub mod parquet;
 
 use std::path::{Path, PathBuf};
 
@@ -24,6 +25,8 @@ pub enum FrameStore {
     Npz(PathBuf),
     /// Our MCAP: for each episode (by index), its slice files `(first, last, path)` in order.
     Mcap(Vec<Vec<(u64, u64, PathBuf)>>),
+    /// Our Parquet: the split's `part-NNNNN.parquet` files.
+    Parquet(Vec<PathBuf>),
 }
 
 /// Frames read per parallel batch: bounds memory, keeps both cores busy.
@@ -130,9 +133,11 @@ impl Dataset {
     }
 
     /// Open, collecting side-file problems instead of failing on them: a CALVIN root or split
-    /// folder, or our MCAP (one `.mcap` file or a folder holding them).
+    /// folder, our Parquet output (`OUT` of `convert`), or our MCAP (a `.mcap` or a folder of them).
     pub fn open_lenient(path: &Path) -> Result<Dataset> {
-        if mcap::is_mcap_input(path) {
+        if parquet::is_parquet_output(path) {
+            parquet::open(path)
+        } else if mcap::is_mcap_input(path) {
             mcap::open(path)
         } else {
             calvin::open(path)
@@ -145,6 +150,21 @@ impl Dataset {
 }
 
 impl Split {
+    /// All frames of one episode, in order; `progress` hears how many arrived.
+    pub fn episode_frames(
+        &self,
+        ep: &Episode,
+        mut progress: impl FnMut(u64),
+    ) -> Result<Vec<Frame>> {
+        let mut frames = Vec::with_capacity(ep.len() as usize);
+        self.for_each_chunk(ep, |c| {
+            frames.extend_from_slice(c);
+            progress(c.len() as u64);
+            Ok(())
+        })?;
+        Ok(frames)
+    }
+
     /// Hand the frames of `ep` to `f` in order, a bounded chunk at a time.
     pub fn for_each_chunk(
         &self,
@@ -164,6 +184,10 @@ impl Split {
                     start = end + 1;
                 }
                 Ok(())
+            }
+            FrameStore::Parquet(parts) => {
+                let frames = parquet::read_episode(parts, ep)?;
+                frames.chunks(CHUNK as usize).try_for_each(f)
             }
             FrameStore::Mcap(eps) => {
                 let slices = eps

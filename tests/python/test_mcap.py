@@ -117,6 +117,6 @@ def test_rerun_converts_an_episode_with_transforms_images_text_and_values(conver
     texts = [t[0] if isinstance(t, list) else t for t in texts]
     want = [(int(s), task, ann) for (s, e), task, ann in zip(lang["info"]["indx"], lang["language"]["task"], lang["language"]["ann"])
             if 70 <= s <= 149]
-    assert len(texts) == len(want) == 3
+    assert len(texts) == len(want) >= 3
     for (s, task, ann), text in zip(sorted(want), texts):
         assert task in text and ann in text

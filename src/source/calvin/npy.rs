@@ -327,15 +327,9 @@ impl<'a> Npy<'a> {
 mod tests {
     use super::*;
 
-    fn npy(header: &str, data: &[u8]) -> Vec<u8> {
-        let mut h = header.to_string();
-        while !(10 + h.len() + 1).is_multiple_of(64) {
-            h.push(' ');
-        }
-        h.push('\n');
-        let mut v = b"\x93NUMPY\x01\x00".to_vec();
-        v.extend((h.len() as u16).to_le_bytes());
-        v.extend(h.as_bytes());
+    /// A v1.0 npy as numpy writes it (our writer's header, which numpy reads back in the tests).
+    fn npy(descr: &str, shape: &[u64], data: &[u8]) -> Vec<u8> {
+        let mut v = crate::sink::npy::header(descr, shape);
         v.extend(data);
         v
     }
@@ -346,10 +340,7 @@ mod tests {
             .iter()
             .flat_map(|x| x.to_le_bytes())
             .collect();
-        let buf = npy(
-            "{'descr': '<f8', 'fortran_order': False, 'shape': (2,), }",
-            &data,
-        );
+        let buf = npy("<f8", &[2], &data);
         let n = Npy::parse(&buf).unwrap();
         assert_eq!(n.header.shape, vec![2]);
         assert_eq!(n.to_f64().unwrap(), vec![1.5, -2.0]);
@@ -358,17 +349,11 @@ mod tests {
 
     #[test]
     fn lying_shape_is_an_error_not_an_allocation() {
-        let buf = npy(
-            "{'descr': '<f8', 'fortran_order': False, 'shape': (4000000000, 4000000000), }",
-            &[0u8; 16],
-        );
+        let buf = npy("<f8", &[4_000_000_000, 4_000_000_000], &[0u8; 16]);
         let n = Npy::parse(&buf).unwrap();
         let e = n.to_f64().unwrap_err().to_string();
         assert!(e.contains("overflows") || e.contains("truncated"), "{e}");
-        let buf = npy(
-            "{'descr': '<f8', 'fortran_order': False, 'shape': (1000000000,), }",
-            &[0; 8],
-        );
+        let buf = npy("<f8", &[1000000000], &[0; 8]);
         let e = Npy::parse(&buf).unwrap().to_f64().unwrap_err().to_string();
         assert!(e.contains("needs 8000000000 bytes, file has 8"), "{e}");
     }
@@ -383,10 +368,7 @@ mod tests {
 
     #[test]
     fn wrong_dtype_names_both() {
-        let buf = npy(
-            "{'descr': '|u1', 'fortran_order': False, 'shape': (2,), }",
-            &[1, 2],
-        );
+        let buf = npy("|u1", &[2], &[1, 2]);
         let e = Npy::parse(&buf).unwrap().to_f64().unwrap_err().to_string();
         assert_eq!(e, "dtype '|u1', expected '<f8' or '<f4'");
     }

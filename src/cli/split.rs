@@ -1,0 +1,196 @@
+//! `calvin-tool split DATASET --out OUT --n 1 [--n 2 --n 4] [--seed 0 ...] [--allow-short]`
+//!
+//! Few-shot training sets: N labeled training windows per task (34 classes), drawn uniformly
+//! without replacement with the documented SplitMix64 shuffle of `derive/split.rs`, so the same
+//! seed gives the same split on any machine and, for one seed, N=1 is inside N=2 inside N=4.
+//! Window ids are those of `calvin-tool windows` (rows of `labeled.npy`). Writes
+//! `OUT/splits/fewshot_n<N>_seed<S>.json` (+ `.parquet`) and `OUT/splits/eval.json` (every
+//! validation labeled window). A task with fewer than N windows is an error unless
+//! `--allow-short` (it then gives all it has); the report names the tasks.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Schema};
+use serde_json::json;
+
+use crate::cli::convert::write_json;
+use crate::derive::split::permutation;
+use crate::derive::windows::labeled_order;
+use crate::error::{Error, Result};
+use crate::model::{Annotation, TASKS};
+use crate::sink::parquet::write_table;
+use crate::source::{Dataset, Split, DEFAULT_LANG};
+
+/// Few-shot splits of the labeled windows.
+#[derive(clap::Args)]
+pub struct Args {
+    /// CALVIN root, our Parquet output (OUT of convert), or our MCAP
+    pub dataset: PathBuf,
+    /// Output folder (the splits go to OUT/splits/)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Windows per task; repeat for learning curves (--n 1 --n 2 --n 4)
+    #[arg(long = "n", required = true)]
+    pub n: Vec<usize>,
+    /// Seeds; repeat for several draws
+    #[arg(long = "seed", default_values_t = [0u64])]
+    pub seed: Vec<u64>,
+    /// Give a task with fewer than N windows all it has instead of failing
+    #[arg(long)]
+    pub allow_short: bool,
+    #[arg(long, default_value = DEFAULT_LANG)]
+    pub lang_folder: String,
+}
+
+fn windows<'a>(s: &'a Split, folder: &str) -> Vec<(usize, &'a Annotation)> {
+    let anns = s
+        .lang_folder(folder)
+        .map(|l| l.annotations.as_slice())
+        .unwrap_or(&[]);
+    labeled_order(s, anns)
+        .into_iter()
+        .enumerate()
+        .map(|(id, (_, a))| (id, a))
+        .collect()
+}
+
+fn record(id: usize, a: &Annotation, rank: Option<usize>) -> serde_json::Value {
+    json!({"window_id": id, "annotation": a.index, "task": a.task, "task_id": a.task_id, "episode": a.episode,
+           "first_frame": a.start, "end": a.end, "rank": rank})
+}
+
+pub fn run(a: Args) -> Result<ExitCode> {
+    let ds = Dataset::open(&a.dataset)?;
+    let train = ds
+        .split("training")
+        .ok_or_else(|| Error::new(&ds.root, "no training split"))?;
+    let wins = windows(train, &a.lang_folder);
+    let dir = a.out.join("splits");
+    std::fs::create_dir_all(&dir).map_err(|e| Error::new(&dir, e.to_string()))?;
+    let by_task: Vec<Vec<usize>> = (0..TASKS.len())
+        .map(|t| {
+            wins.iter()
+                .filter(|(_, w)| w.task_id == Some(t))
+                .map(|(id, _)| *id)
+                .collect()
+        })
+        .collect();
+    let mut short = Vec::new();
+    for &n in &a.n {
+        let s: Vec<String> = by_task
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.len() < n)
+            .map(|(t, v)| format!("{} ({})", TASKS[t], v.len()))
+            .collect();
+        if !s.is_empty() {
+            short.push((n, s));
+        }
+    }
+    if !short.is_empty() && !a.allow_short {
+        let msg: Vec<String> = short
+            .iter()
+            .map(|(n, s)| format!("N={n}: {} tasks short: {}", s.len(), s.join(", ")))
+            .collect();
+        return Err(Error::new(
+            &ds.root,
+            format!(
+                "tasks with fewer windows than N (use --allow-short to keep what they have): {}",
+                msg.join("; ")
+            ),
+        ));
+    }
+    for &seed in &a.seed {
+        let perms: Vec<Vec<usize>> = by_task
+            .iter()
+            .enumerate()
+            .map(|(t, ids)| permutation(ids, seed, t as u64))
+            .collect();
+        for &n in &a.n {
+            let mut recs = Vec::new();
+            let mut ids = Vec::new();
+            for p in &perms {
+                for (rank, &id) in p.iter().take(n).enumerate() {
+                    ids.push(id);
+                    recs.push((id, rank));
+                }
+            }
+            let stem = format!("fewshot_n{n}_seed{seed}");
+            let shorts = short
+                .iter()
+                .find(|(m, _)| *m == n)
+                .map(|(_, s)| s.clone())
+                .unwrap_or_default();
+            write_json(
+                &dir.join(format!("{stem}.json")),
+                &json!({
+                    "n": n, "seed": seed, "split": "training", "lang_folder": a.lang_folder,
+                    "rng": "SplitMix64 per task, state = seed * 0x9E3779B97F4A7C15 + task_id + 1; Fisher-Yates over window ids; first N (docs/windows.md)",
+                    "window_ids": ids,
+                    "windows": recs.iter().map(|&(id, r)| record(id, wins[id].1, Some(r))).collect::<Vec<_>>(),
+                    "short_tasks": shorts,
+                }),
+            )?;
+            let schema = Arc::new(Schema::new(vec![
+                Field::new("window_id", DataType::Int64, false),
+                Field::new("annotation", DataType::Int64, false),
+                Field::new("task", DataType::Utf8, false),
+                Field::new("task_id", DataType::Int32, false),
+                Field::new("rank", DataType::Int64, false),
+            ]));
+            let cols: Vec<ArrayRef> = vec![
+                Arc::new(Int64Array::from(
+                    recs.iter().map(|r| r.0 as i64).collect::<Vec<_>>(),
+                )),
+                Arc::new(Int64Array::from(
+                    recs.iter()
+                        .map(|r| wins[r.0].1.index as i64)
+                        .collect::<Vec<_>>(),
+                )),
+                Arc::new(StringArray::from(
+                    recs.iter()
+                        .map(|r| wins[r.0].1.task.as_str())
+                        .collect::<Vec<_>>(),
+                )),
+                Arc::new(Int32Array::from(
+                    recs.iter()
+                        .map(|r| wins[r.0].1.task_id.unwrap_or(0) as i32)
+                        .collect::<Vec<_>>(),
+                )),
+                Arc::new(Int64Array::from(
+                    recs.iter().map(|r| r.1 as i64).collect::<Vec<_>>(),
+                )),
+            ];
+            write_table(
+                &dir.join(format!("{stem}.parquet")),
+                RecordBatch::try_new(schema, cols).map_err(|e| Error::msg(e.to_string()))?,
+            )?;
+            eprintln!(
+                "{stem}: {} windows over {} tasks{}",
+                ids.len(),
+                perms.iter().filter(|p| !p.is_empty()).count(),
+                if shorts.is_empty() {
+                    String::new()
+                } else {
+                    format!("; short: {}", shorts.join(", "))
+                }
+            );
+        }
+    }
+    let val = ds
+        .split("validation")
+        .map(|v| windows(v, &a.lang_folder))
+        .unwrap_or_default();
+    write_json(
+        &dir.join("eval.json"),
+        &json!({
+            "split": "validation", "lang_folder": a.lang_folder,
+            "window_ids": val.iter().map(|(id, _)| id).collect::<Vec<_>>(),
+            "windows": val.iter().map(|(id, w)| record(*id, w, None)).collect::<Vec<_>>(),
+        }),
+    )?;
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,148 @@
+//! `calvin-tool stats DATASET --out OUT [--split training] [--scene-diff backward|forward]
+//!  [--block-order colour|raw] [--calvin-yaml]`
+//!
+//! For every numeric frame column (RO, SO, actions, relative actions, raw and scaled scene
+//! diffs) over one split (training by default): count, mean, std (population, ddof 0, as numpy
+//! and CALVIN), min, max, and exact 1/10/50/90/99 % quantiles (numpy's `linear`). Writes
+//! `OUT/stats.json`: `{"split", "frames", "columns": {name: {count, mean, std, min, max, q01,
+//! q10, q50, q90, q99}}, "partials": {name: exact mergeable sums}, ...}`. `--calvin-yaml` also
+//! writes `OUT/statistics.yaml` in CALVIN's structure (robot_obs and scene_obs NormalizeVector
+//! mean/std over CALVIN's raw vectors, act_min_bound/act_max_bound over `actions`).
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use serde_json::{json, Map, Value};
+
+use crate::cli::convert::write_json;
+use crate::derive::features;
+use crate::derive::stats::{Column, Partial};
+use crate::error::{Error, IoContext, Result};
+use crate::model::BlockOrder;
+use crate::progress;
+use crate::schema::DiffDirection;
+use crate::sink::temp_name;
+use crate::source::Dataset;
+
+/// Column statistics (and CALVIN's statistics.yaml) over a split.
+#[derive(clap::Args)]
+pub struct Args {
+    /// CALVIN root or split folder, our Parquet output, or our MCAP
+    pub dataset: PathBuf,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// The split to describe
+    #[arg(long, default_value = "training")]
+    pub split: String,
+    #[arg(long, value_enum, default_value = "backward")]
+    pub scene_diff: DiffDirection,
+    #[arg(long, value_enum, default_value = "colour")]
+    pub block_order: BlockOrder,
+    /// Also write OUT/statistics.yaml in CALVIN's own structure
+    #[arg(long)]
+    pub calvin_yaml: bool,
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+fn yaml_list(v: &[f64], indent: &str) -> String {
+    // `{:?}` prints the shortest text that parses back to the same f64 (YAML reads it as a float)
+    v.iter().map(|x| format!("{indent}- {x:?}\n")).collect()
+}
+
+pub fn run(a: Args) -> Result<ExitCode> {
+    let ds = Dataset::open(&a.dataset)?;
+    let s = ds
+        .split(&a.split)
+        .ok_or_else(|| Error::new(&ds.root, format!("no split {:?}", a.split)))?;
+    let fields = features::all_fields(a.block_order, a.scene_diff);
+    let mut cols: Vec<Column> = (0..fields.len()).map(|_| Column::default()).collect();
+    let mut raw_scene: Vec<Partial> = vec![Partial::default(); 24];
+    let pb = progress::bar(s.frame_count(), &a.split, a.quiet);
+    for ep in &s.episodes {
+        let frames = s.episode_frames(ep, |n| pb.inc(n))?;
+        for (f, row) in frames.iter().zip(features::episode_rows(
+            &frames,
+            ep.scene,
+            a.block_order,
+            a.scene_diff,
+        )) {
+            for (c, x) in cols.iter_mut().zip(row) {
+                c.add(x);
+            }
+            for (p, &x) in raw_scene.iter_mut().zip(&f.scene_obs) {
+                p.add(x);
+            }
+        }
+    }
+    pb.finish_and_clear();
+    let mut columns = Map::new();
+    let mut partials = Map::new();
+    for (f, c) in fields.iter().zip(cols.iter_mut()) {
+        partials.insert(f.name.clone(), c.partial.to_json());
+        columns.insert(f.name.clone(), c.summary());
+    }
+    let ro: Vec<&Partial> = cols[..15].iter().map(|c| &c.partial).collect();
+    let act: Vec<&Partial> = cols[39..46].iter().map(|c| &c.partial).collect();
+    let calvin = json!({
+        "robot_obs": {"mean": ro.iter().map(|p| p.mean()).collect::<Vec<_>>(), "std": ro.iter().map(|p| p.std()).collect::<Vec<_>>()},
+        "scene_obs": {"mean": raw_scene.iter().map(|p| p.mean()).collect::<Vec<_>>(), "std": raw_scene.iter().map(|p| p.std()).collect::<Vec<_>>(),
+                      "note": "CALVIN's raw scene_obs (scene-dependent block slots), as CALVIN's loaders normalise it"},
+        "act_min_bound": act.iter().map(|p| p.min).collect::<Vec<_>>(),
+        "act_max_bound": act.iter().map(|p| p.max).collect::<Vec<_>>(),
+    });
+    std::fs::create_dir_all(&a.out).at(&a.out)?;
+    let doc = json!({
+        "split": a.split,
+        "frames": s.frame_count(),
+        "episodes": s.episodes.len(),
+        "source": ds.root.display().to_string(),
+        "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
+        "scene_diff": a.scene_diff,
+        "block_order": a.block_order,
+        "std": "population (ddof = 0)",
+        "quantiles": "exact, numpy's linear method",
+        "columns": Value::Object(columns),
+        "calvin": calvin,
+        "partials": Value::Object(partials),
+    });
+    write_json(&a.out.join("stats.json"), &doc)?;
+    if a.calvin_yaml {
+        let target = "calvin_models.calvin_agent.utils.transforms.NormalizeVector";
+        let c = &doc["calvin"];
+        let v = |x: &Value| {
+            x.as_array()
+                .unwrap()
+                .iter()
+                .map(|y| y.as_f64().unwrap())
+                .collect::<Vec<_>>()
+        };
+        let mut y = String::new();
+        for key in ["robot_obs", "scene_obs"] {
+            y += &format!(
+                "{key}:\n- _target_: {target}\n  mean:\n{}  std:\n{}",
+                yaml_list(&v(&c[key]["mean"]), "  "),
+                yaml_list(&v(&c[key]["std"]), "  ")
+            );
+        }
+        y += &format!(
+            "act_min_bound:\n{}act_max_bound:\n{}",
+            yaml_list(&v(&c["act_min_bound"]), ""),
+            yaml_list(&v(&c["act_max_bound"]), "")
+        );
+        let path = a.out.join("statistics.yaml");
+        let tmp = temp_name(&path);
+        std::fs::write(&tmp, y).at(&tmp)?;
+        std::fs::rename(&tmp, &path).at(&path)?;
+    }
+    if !a.quiet {
+        eprintln!(
+            "wrote {} ({} columns over {} {} frames)",
+            a.out.join("stats.json").display(),
+            fields.len(),
+            s.frame_count(),
+            a.split
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}

@@ -1,0 +1,332 @@
+//! `calvin-tool windows DATASET --out OUT [--features tcp,rel_action6,scene_diff]
+//!  [--labeled-len 64] [--unlabeled-len 1024 --stride 1024] [--keep-tail] [--splits ...]
+//!  [--scene-diff backward|forward] [--normalize stats.json] [--block-order colour|raw]`
+//!
+//! Training-ready tensors, readable with numpy alone (docs/windows.md). Per split and kind
+//! (`labeled`, `unlabeled`): `OUT/windows/<split>/<kind>.npy` float32 `[N, T, F]` (C order,
+//! memory-mappable), `labeled_labels.npy` int64 task ids, and `<kind>_index.parquet` (one row per
+//! window). `OUT/windows/features.json` lists the features in tensor order. DATASET is a CALVIN
+//! root, our Parquet output or our MCAP: the same bytes from each. Written a window at a time;
+//! memory holds one episode, not N windows.
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+
+use arrow::array::{ArrayRef, BooleanArray, Int32Array, Int64Array, RecordBatch, StringArray};
+use arrow::datatypes::{DataType, Field, Schema};
+use serde_json::json;
+
+use crate::cli::convert::{selected_splits, write_json};
+use crate::derive::features::{self, WIDTH};
+use crate::derive::windows::{self, Window};
+use crate::error::{Error, Result};
+use crate::model::BlockOrder;
+use crate::schema::DiffDirection;
+use crate::sink::npy::NpyWriter;
+use crate::sink::parquet::write_table;
+use crate::source::{Dataset, DEFAULT_LANG};
+
+/// Cut labeled and unlabeled windows into .npy tensors.
+#[derive(clap::Args)]
+pub struct Args {
+    /// CALVIN root or split folder, our Parquet output (OUT of convert), or our MCAP
+    pub dataset: PathBuf,
+    /// Output folder (refused if it holds windows/ already, unless --force)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Feature groups, in tensor order: ro, so, rso, tcp, joints, gripper, action, rel_action,
+    /// rel_action6, scene_diff (scaled), scene_diff_raw
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "tcp,rel_action6,scene_diff"
+    )]
+    pub features: Vec<String>,
+    /// Frames per labeled window, ending where the annotation ends
+    #[arg(long, default_value_t = 64)]
+    pub labeled_len: u64,
+    /// Frames per unlabeled window
+    #[arg(long, default_value_t = 1024)]
+    pub unlabeled_len: u64,
+    /// Frames between unlabeled window starts
+    #[arg(long, default_value_t = 1024)]
+    pub stride: u64,
+    /// Keep the last, shorter unlabeled window of an episode, padded (repeating its last frame)
+    #[arg(long)]
+    pub keep_tail: bool,
+    /// Splits (default: all present)
+    #[arg(long, value_delimiter = ',')]
+    pub splits: Vec<String>,
+    /// Scene-diff convention: backward (so_t - so_{t-1}) or forward (so_{t+1} - so_t)
+    #[arg(long, value_enum, default_value = "backward")]
+    pub scene_diff: DiffDirection,
+    /// z-score every feature with this stats.json (from `calvin-tool stats`); std 0 counts as 1
+    #[arg(long)]
+    pub normalize: Option<PathBuf>,
+    #[arg(long, value_enum, default_value = "colour")]
+    pub block_order: BlockOrder,
+    /// Language folder of the labels
+    #[arg(long, default_value = DEFAULT_LANG)]
+    pub lang_folder: String,
+    #[arg(long)]
+    pub force: bool,
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+struct Selection {
+    cols: Vec<usize>,
+    mean: Vec<f64>,
+    scale: Vec<f64>,
+}
+
+impl Selection {
+    fn row(&self, r: &[f64; WIDTH], out: &mut Vec<f32>) {
+        for (k, &c) in self.cols.iter().enumerate() {
+            out.push(((r[c] - self.mean[k]) / self.scale[k]) as f32);
+        }
+    }
+}
+
+fn index_schema() -> Arc<Schema> {
+    Arc::new(Schema::new(vec![
+        Field::new("window", DataType::Int64, false),
+        Field::new("split", DataType::Utf8, false),
+        Field::new("episode", DataType::Int64, false),
+        Field::new("scene", DataType::Utf8, false),
+        Field::new("first_frame", DataType::Int64, false),
+        Field::new("last_frame", DataType::Int64, false),
+        Field::new("padded", DataType::Boolean, false),
+        Field::new("pad_frames", DataType::Int64, false),
+        Field::new("task", DataType::Utf8, true),
+        Field::new("task_id", DataType::Int32, true),
+        Field::new("instruction", DataType::Utf8, true),
+        Field::new("annotation", DataType::Int64, true),
+    ]))
+}
+
+#[derive(Default)]
+struct Index {
+    episode: Vec<i64>,
+    scene: Vec<&'static str>,
+    first: Vec<i64>,
+    last: Vec<i64>,
+    pad: Vec<i64>,
+    task: Vec<Option<String>>,
+    task_id: Vec<Option<i32>>,
+    instruction: Vec<Option<String>>,
+    annotation: Vec<Option<i64>>,
+}
+
+impl Index {
+    fn batch(self, split: &str) -> Result<RecordBatch> {
+        let n = self.episode.len();
+        let cols: Vec<ArrayRef> = vec![
+            Arc::new(Int64Array::from((0..n as i64).collect::<Vec<_>>())),
+            Arc::new(StringArray::from(vec![split; n])),
+            Arc::new(Int64Array::from(self.episode)),
+            Arc::new(StringArray::from(self.scene)),
+            Arc::new(Int64Array::from(self.first)),
+            Arc::new(Int64Array::from(self.last)),
+            Arc::new(BooleanArray::from(
+                self.pad.iter().map(|&p| p > 0).collect::<Vec<_>>(),
+            )),
+            Arc::new(Int64Array::from(self.pad)),
+            Arc::new(StringArray::from(self.task)),
+            Arc::new(Int32Array::from(self.task_id)),
+            Arc::new(StringArray::from(self.instruction)),
+            Arc::new(Int64Array::from(self.annotation)),
+        ];
+        RecordBatch::try_new(index_schema(), cols).map_err(|e| Error::msg(e.to_string()))
+    }
+}
+
+fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::new(path, e.to_string()))?;
+    let doc: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| Error::new(path, e.to_string()))?;
+    let mut mean = Vec::new();
+    let mut scale = Vec::new();
+    for n in names {
+        let c = &doc["columns"][n];
+        let (m, s) = (c["mean"].as_f64(), c["std"].as_f64());
+        match (m, s) {
+            (Some(m), Some(s)) => {
+                mean.push(m);
+                scale.push(if s == 0.0 { 1.0 } else { s });
+            }
+            _ => return Err(Error::new(path, format!("no mean/std for feature {n:?} (run `calvin-tool stats` with the same --scene-diff)"))),
+        }
+    }
+    Ok((mean, scale))
+}
+
+pub fn run(a: Args) -> Result<ExitCode> {
+    let ds = Dataset::open(&a.dataset)?;
+    let splits = selected_splits(&ds, &a.splits)?;
+    if a.labeled_len == 0 || a.unlabeled_len == 0 || a.stride == 0 {
+        return Err(Error::msg(
+            "--labeled-len, --unlabeled-len and --stride must be positive",
+        ));
+    }
+    let all = features::all_fields(a.block_order, a.scene_diff);
+    let mut cols = Vec::new();
+    let mut groups = Vec::new();
+    for g in &a.features {
+        for c in features::group(g)? {
+            cols.push(c);
+            groups.push(g.clone());
+        }
+    }
+    let names: Vec<String> = cols.iter().map(|&c| all[c].name.clone()).collect();
+    let (mean, scale) = match &a.normalize {
+        Some(p) => load_norm(p, &names)?,
+        None => (vec![0.0; cols.len()], vec![1.0; cols.len()]),
+    };
+    let sel = Selection { cols, mean, scale };
+    std::fs::create_dir_all(&a.out).map_err(|e| Error::new(&a.out, e.to_string()))?;
+    let root = a.out.join("windows");
+    if root.exists() {
+        if !a.force {
+            return Err(Error::new(&root, "exists (use --force to replace it)"));
+        }
+        std::fs::remove_dir_all(&root).map_err(|e| Error::new(&root, e.to_string()))?;
+    }
+    let f = sel.cols.len() as u64;
+    let mut written = Vec::new();
+    let mut counts = serde_json::Map::new();
+    for s in &splits {
+        let dir = root.join(&s.name);
+        std::fs::create_dir_all(&dir).map_err(|e| Error::new(&dir, e.to_string()))?;
+        let anns = s
+            .lang_folder(&a.lang_folder)
+            .map(|l| l.annotations.as_slice())
+            .unwrap_or(&[]);
+        let order = windows::labeled_order(s, anns);
+        let plans: Vec<_> = s
+            .episodes
+            .iter()
+            .map(|e| windows::unlabeled_starts(e, a.unlabeled_len, a.stride, a.keep_tail))
+            .collect();
+        let n_unl: u64 = plans
+            .iter()
+            .map(|(st, tail)| st.len() as u64 + tail.is_some() as u64)
+            .sum();
+        let mut lab = NpyWriter::create(
+            &dir.join("labeled.npy"),
+            "<f4",
+            &[order.len() as u64, a.labeled_len, f],
+        )?;
+        let mut labels = NpyWriter::create(
+            &dir.join("labeled_labels.npy"),
+            "<i8",
+            &[order.len() as u64],
+        )?;
+        let mut unl = NpyWriter::create(
+            &dir.join("unlabeled.npy"),
+            "<f4",
+            &[n_unl, a.unlabeled_len, f],
+        )?;
+        let (mut li, mut ui) = (Index::default(), Index::default());
+        let mut buf = Vec::new();
+        let mut next = 0;
+        for (ep, (starts, tail)) in s.episodes.iter().zip(&plans) {
+            let mine = order[next..]
+                .iter()
+                .take_while(|(e, _)| e.index == ep.index)
+                .count();
+            if starts.is_empty() && tail.is_none() && mine == 0 {
+                continue;
+            }
+            let frames = s.episode_frames(ep, |_| ())?;
+            let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
+            let mut emit = |w: &Window, out: &mut NpyWriter, idx: &mut Index| -> Result<()> {
+                buf.clear();
+                for fr in &w.frames {
+                    sel.row(&rows[(fr - ep.start) as usize], &mut buf);
+                }
+                out.push_f32(&buf)?;
+                idx.episode.push(ep.index as i64);
+                idx.scene.push(ep.scene.letter());
+                idx.first.push(w.frames[0] as i64); // the first real frame (padding repeats it)
+                idx.last.push(*w.frames.last().unwrap() as i64);
+                idx.pad.push(w.pad as i64);
+                Ok(())
+            };
+            for (_, ann) in &order[next..next + mine] {
+                let w = windows::labeled(ep, ann, a.labeled_len);
+                emit(&w, &mut lab, &mut li)?;
+                let tid = ann.task_id.ok_or_else(|| {
+                    Error::msg(format!(
+                        "annotation {}: unknown task {:?}",
+                        ann.index, ann.task
+                    ))
+                })?;
+                labels.push_i64(tid as i64)?;
+                li.task.push(Some(ann.task.clone()));
+                li.task_id.push(Some(tid as i32));
+                li.instruction.push(Some(ann.instruction.clone()));
+                li.annotation.push(Some(ann.index as i64));
+            }
+            next += mine;
+            for st in starts.iter().copied().chain(*tail) {
+                emit(
+                    &windows::unlabeled(ep, st, a.unlabeled_len),
+                    &mut unl,
+                    &mut ui,
+                )?;
+                ui.task.push(None);
+                ui.task_id.push(None);
+                ui.instruction.push(None);
+                ui.annotation.push(None);
+            }
+        }
+        written.push(lab.finish()?);
+        written.push(labels.finish()?);
+        written.push(unl.finish()?);
+        counts.insert(
+            s.name.clone(),
+            json!({"labeled": li.episode.len(), "unlabeled": ui.episode.len()}),
+        );
+        written.push(write_table(
+            &dir.join("labeled_index.parquet"),
+            li.batch(&s.name)?,
+        )?);
+        written.push(write_table(
+            &dir.join("unlabeled_index.parquet"),
+            ui.batch(&s.name)?,
+        )?);
+    }
+    let feats: Vec<_> = sel
+        .cols
+        .iter()
+        .zip(&groups)
+        .enumerate()
+        .map(|(k, (&c, g))| json!({"index": k, "name": all[c].name, "group": g, "unit": all[c].unit, "source": all[c].source}))
+        .collect();
+    let doc = json!({
+        "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
+        "source": ds.root.display().to_string(),
+        "dtype": "float32", "layout": "[N, T, F], C order",
+        "features": feats,
+        "groups": a.features,
+        "scene_diff": a.scene_diff,
+        "block_order": a.block_order,
+        "labeled": {"length": a.labeled_len, "anchor": "frames [end - T, end) of CALVIN's (start, end); padded at an episode start by repeating its first frame", "labels": "task id, CALVIN's order (34 classes)"},
+        "unlabeled": {"length": a.unlabeled_len, "stride": a.stride, "keep_tail": a.keep_tail, "anchor": "starts at each episode's first frame; never across episodes; the tail is dropped unless keep_tail (padded by repeating the last frame)"},
+        "normalized": a.normalize.as_ref().map(|p| json!({"stats": p.display().to_string(), "mean": sel.mean, "std": sel.scale, "rule": "(x - mean) / std, std 0 -> 1"})),
+        "counts": counts,
+        "files": written.iter().map(|w| json!({"path": Path::new(&w.path).strip_prefix(&a.out).unwrap_or(Path::new(&w.path)).display().to_string(), "rows": w.rows, "bytes": w.bytes})).collect::<Vec<_>>(),
+    });
+    write_json(&root.join("features.json"), &doc)?;
+    if !a.quiet {
+        eprintln!(
+            "wrote {} windows files and features.json ({} features) to {}",
+            written.len(),
+            sel.cols.len(),
+            root.display()
+        );
+    }
+    Ok(ExitCode::SUCCESS)
+}
