@@ -245,3 +245,21 @@ def test_pytorch_dataset_from_the_docs_runs_with_numpy(tool, tmp_path, windows_o
     few = ns["CalvinWindows"].few_shot(windows_out, n=2, seed=0)
     assert len(few) == 2 + 2 + 1 + 1 + 1  # two for open_drawer and push_blue_block_left, one for three others
     assert ns["CalvinWindows"](windows_out, kind="unlabeled")[0][1] == -1
+
+
+def test_an_episode_shorter_than_w_gives_no_window_or_one_padded(tool, tmp_path):
+    for keep in (False, True):
+        out = tmp_path / str(keep)
+        tool("windows", D, "--out", out, "--splits", "training", "--unlabeled-len", 64, "--stride", 64, "--quiet",
+             *(["--keep-tail"] if keep else []))
+        idx = pl.read_parquet(out / "windows" / "training" / "unlabeled_index.parquet")
+        short = idx.filter(pl.col("episode") == 1)  # frames 150-189: 40 < 64
+        if keep:
+            assert short.rows(named=True) == [{**short.row(0, named=True), "first_frame": 150, "last_frame": 189, "pad_frames": 24, "padded": True}]
+        else:
+            assert short.height == 0
+        x = np.load(out / "windows" / "training" / "unlabeled.npy")
+        assert x.shape == (len(idx), 64, 36)
+        if keep:
+            row = x[short["window"][0]]
+            assert (row[40:] == row[39]).all()  # padded by repeating the episode's last frame
