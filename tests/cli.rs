@@ -289,3 +289,37 @@ fn schema_files_match_the_code() {
         r.stdout
     );
 }
+
+#[test]
+fn validate_reads_our_outputs_back() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("out");
+    let r = run(
+        &[
+            "convert",
+            fixture("mini_ABC").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+            "--images",
+            "none",
+        ],
+        tmp.path(),
+    );
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    for src in [out.clone(), out.join("mcap")] {
+        let r = run(&["validate", src.to_str().unwrap()], tmp.path());
+        assert_eq!(r.code, 0, "{}: {}{}", src.display(), r.stdout, r.stderr);
+        assert!(r.stderr.contains("ok: 200 frames"), "{}", r.stderr);
+    }
+    let part = out.join("parquet/frames/split=training/part-00000.parquet");
+    let bytes = std::fs::read(&part).unwrap();
+    std::fs::write(&part, &bytes[..bytes.len() / 2]).unwrap();
+    let r = run(&["validate", out.to_str().unwrap()], tmp.path());
+    assert_ne!(r.code, 0);
+    assert!(
+        format!("{}{}", r.stdout, r.stderr).contains("part-00000.parquet"),
+        "{}{}",
+        r.stdout,
+        r.stderr
+    );
+}

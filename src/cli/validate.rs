@@ -5,6 +5,7 @@
 //! reads just the npy headers), that every annotation window lies inside one episode, and that
 //! `scene_info.npy` covers every training episode. Prints every problem with its file and exits
 //! 0 only when there is none (1 with problems, 2 when the dataset cannot be read at all).
+//! For our MCAP or Parquet output it reads every episode back through the source.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -60,8 +61,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let mut frames = 0u64;
     for s in &ds.splits {
         problems.extend(s.problems.iter().map(|p| p.to_string()));
-        if let FrameStore::Mcap(_) = s.store {
-            // Our MCAP: stream every file (chunk and data-section CRCs checked) through the reader.
+        if !matches!(s.store, FrameStore::Npz(_)) {
+            // Our MCAP (chunk and data-section CRCs checked) or Parquet: stream every episode
+            // through the reader, which checks names, counts and frame order.
             for ep in &s.episodes {
                 frames += ep.len();
                 if let Err(e) = s.for_each_chunk(ep, |_| Ok(())) {
