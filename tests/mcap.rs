@@ -289,3 +289,48 @@ fn a_corrupt_mcap_is_a_clear_error() {
     assert_ne!(r.code, 0);
     assert!(format!("{}{}", r.stdout, r.stderr).contains("episode_0000100_0000149.mcap"));
 }
+
+#[test]
+fn tactile_sensors_are_split_from_calvins_stacked_channels() {
+    let ds = fixture("mini_ABC");
+    let (_tmp, out) = convert(&[
+        ds.to_str().unwrap(),
+        "--to",
+        "mcap",
+        "--tactile",
+        "--mcap-max-frames",
+        "5",
+    ]);
+    let buf = std::fs::read(out.join("mcap/training/episode_0000000_0000004.mcap")).unwrap();
+    let stream =
+        mcap::MessageStream::new_with_options(&buf, mcap::read::Options::ValidateChunkCrcs.into())
+            .unwrap();
+    let mut seen = 0;
+    for m in stream {
+        let m = m.unwrap();
+        let (sensor, key, px) = match m.channel.topic.as_str() {
+            "/tactile/rgb_0" => (0, npz::RGB_TACTILE, 3),
+            "/tactile/rgb_1" => (1, npz::RGB_TACTILE, 3),
+            "/tactile/depth_0" => (0, npz::DEPTH_TACTILE, 4),
+            "/tactile/depth_1" => (1, npz::DEPTH_TACTILE, 4),
+            _ => continue,
+        };
+        let img = RawImage::decode(&m.data[..]).unwrap();
+        assert_eq!(
+            (img.width, img.height, img.step),
+            (120, 160, 120 * px as u32)
+        );
+        let all = Npz::open(&npz::frame_file(&ds.join("training"), m.sequence as u64))
+            .unwrap()
+            .data(key)
+            .unwrap();
+        // CALVIN stacks the sensors on the channel axis: pixel p holds sensor 0 then sensor 1
+        let want: Vec<u8> = all
+            .chunks_exact(2 * px)
+            .flat_map(|p| p[sensor * px..(sensor + 1) * px].to_vec())
+            .collect();
+        assert_eq!(&img.data[..], &want[..], "{}", m.channel.topic);
+        seen += 1;
+    }
+    assert_eq!(seen, 5 * 4);
+}

@@ -231,79 +231,80 @@ fn split_channels(data: &[u8], h: usize, w: usize, item: usize, c: usize) -> [Ve
     [a, b]
 }
 
+/// Cameras as RawImage: (channel, npz key, frame id, encoding, bytes per pixel).
+const CAMERAS: [(Ch, Key, &str, &str, u32); 4] = [
+    (Ch::RgbStatic, npz::RGB_STATIC, "static_camera", "rgb8", 3),
+    (
+        Ch::RgbGripper,
+        npz::RGB_GRIPPER,
+        "gripper_camera",
+        "rgb8",
+        3,
+    ),
+    (
+        Ch::DepthStatic,
+        npz::DEPTH_STATIC,
+        "static_camera",
+        "32FC1",
+        4,
+    ),
+    (
+        Ch::DepthGripper,
+        npz::DEPTH_GRIPPER,
+        "gripper_camera",
+        "32FC1",
+        4,
+    ),
+];
+
+/// The two DIGIT sensors, stacked on channels in CALVIN: (channels, key, encoding, item bytes,
+/// channels per sensor).
+const TACTILE: [([Ch; 2], Key, &str, usize, usize); 2] = [
+    (
+        [Ch::TactileRgb0, Ch::TactileRgb1],
+        npz::RGB_TACTILE,
+        "rgb8",
+        1,
+        3,
+    ),
+    (
+        [Ch::TactileDepth0, Ch::TactileDepth1],
+        npz::DEPTH_TACTILE,
+        "32FC1",
+        4,
+        1,
+    ),
+];
+
 fn read_images(dir: &Path, frame: u64, opts: &Options) -> Result<FrameImages> {
     let path = npz::frame_file(dir, frame);
     let mut z = Npz::open(&path)?;
     let ns = frame_ns(frame);
     let mut planes = Vec::new();
-    let mut get = |key: Key| -> Result<Vec<u8>> { z.data(key) };
-    planes.push((
-        Ch::RgbStatic,
-        raw_image(
-            ns,
-            "static_camera",
-            200,
-            200,
-            "rgb8",
-            3,
-            get(npz::RGB_STATIC)?,
-        ),
-    ));
-    planes.push((
-        Ch::RgbGripper,
-        raw_image(
-            ns,
-            "gripper_camera",
-            84,
-            84,
-            "rgb8",
-            3,
-            get(npz::RGB_GRIPPER)?,
-        ),
-    ));
-    planes.push((
-        Ch::DepthStatic,
-        raw_image(
-            ns,
-            "static_camera",
-            200,
-            200,
-            "32FC1",
-            4,
-            get(npz::DEPTH_STATIC)?,
-        ),
-    ));
-    planes.push((
-        Ch::DepthGripper,
-        raw_image(
-            ns,
-            "gripper_camera",
-            84,
-            84,
-            "32FC1",
-            4,
-            get(npz::DEPTH_GRIPPER)?,
-        ),
-    ));
+    for (ch, key, frame_id, encoding, bpp) in CAMERAS {
+        let (h, w) = (key.shape[0] as u32, key.shape[1] as u32);
+        planes.push((
+            ch,
+            raw_image(ns, frame_id, h, w, encoding, bpp, z.data(key)?),
+        ));
+    }
     if opts.tactile {
-        let [a, b] = split_channels(&get(npz::RGB_TACTILE)?, 160, 120, 1, 3);
-        planes.push((
-            Ch::TactileRgb0,
-            raw_image(ns, "tactile_0", 160, 120, "rgb8", 3, a),
-        ));
-        planes.push((
-            Ch::TactileRgb1,
-            raw_image(ns, "tactile_1", 160, 120, "rgb8", 3, b),
-        ));
-        let [a, b] = split_channels(&get(npz::DEPTH_TACTILE)?, 160, 120, 4, 1);
-        planes.push((
-            Ch::TactileDepth0,
-            raw_image(ns, "tactile_0", 160, 120, "32FC1", 4, a),
-        ));
-        planes.push((
-            Ch::TactileDepth1,
-            raw_image(ns, "tactile_1", 160, 120, "32FC1", 4, b),
-        ));
+        for (chs, key, encoding, item, c) in TACTILE {
+            let (h, w) = (key.shape[0] as usize, key.shape[1] as usize);
+            let sensors = split_channels(&z.data(key)?, h, w, item, c);
+            for (k, (ch, data)) in chs.into_iter().zip(sensors).enumerate() {
+                let img = raw_image(
+                    ns,
+                    &format!("tactile_{k}"),
+                    h as u32,
+                    w as u32,
+                    encoding,
+                    (item * c) as u32,
+                    data,
+                );
+                planes.push((ch, img));
+            }
+        }
     }
     Ok(FrameImages { planes })
 }
