@@ -109,7 +109,7 @@ def test_hive_partitioned_group_by_scene(converted):
     got = (pl.scan_parquet(frames, hive_partitioning=True).group_by("scene").agg(pl.len().alias("n"))
            .sort("scene").collect())
     assert got.rows() == [("A", 50), ("B", 100), ("C", 50)]
-    ctx = pl.SQLContext(frames=pl.scan_parquet(frames, hive_partitioning=True))  # as docs/parquet.md shows
+    ctx = pl.SQLContext({"frames": pl.scan_parquet(frames, hive_partitioning=True)})  # as docs/parquet.md shows
     sql = ctx.execute("SELECT scene, count(*) AS n FROM frames GROUP BY scene ORDER BY scene").collect()
     assert sql.rows() == got.rows()
     ds = pads.dataset(frames, format="parquet", partitioning="hive")
