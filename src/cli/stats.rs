@@ -8,6 +8,11 @@
 //! q10, q50, q90, q99}}, "partials": {name: exact mergeable sums}, ...}`. `--calvin-yaml` also
 //! writes `OUT/statistics.yaml` in CALVIN's structure (robot_obs and scene_obs NormalizeVector
 //! mean/std over CALVIN's raw vectors, act_min_bound/act_max_bound over `actions`).
+//!
+//! Sharded runs: `--episodes A..B` describes only those episodes (indices, end exclusive);
+//! `stats --merge S1/stats.json S2/stats.json ... --out OUT` combines their exact partials into the
+//! same mean/std/min/max/count, bit for bit, as one run over all of them. Quantiles cannot be merged
+//! exactly and are written as null by a merge.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -34,6 +39,12 @@ pub struct Args {
     /// The split to describe
     #[arg(long, default_value = "training")]
     pub split: String,
+    /// Only these episodes (a shard): START..END, indices sorted by start frame, END exclusive
+    #[arg(long, value_parser = parse_range)]
+    pub episodes: Option<(usize, usize)>,
+    /// Combine the stats.json files of shards (DATASET is then the first of them)
+    #[arg(long, num_args = 1.., value_name = "STATS_JSON")]
+    pub merge: Vec<PathBuf>,
     #[arg(long, value_enum, default_value = "backward")]
     pub scene_diff: DiffDirection,
     #[arg(long, value_enum, default_value = "colour")]
@@ -50,7 +61,73 @@ fn yaml_list(v: &[f64], indent: &str) -> String {
     v.iter().map(|x| format!("{indent}- {x:?}\n")).collect()
 }
 
+fn parse_range(s: &str) -> std::result::Result<(usize, usize), String> {
+    let (a, b) = s.split_once("..").ok_or("expected START..END")?;
+    let (a, b) = (
+        a.parse::<usize>().map_err(|e| e.to_string())?,
+        b.parse::<usize>().map_err(|e| e.to_string())?,
+    );
+    if a >= b {
+        return Err("START must be below END".into());
+    }
+    Ok((a, b))
+}
+
+/// `--merge`: add the shards' partials; mean/std/min/max/count as a single run gives them.
+fn merge(a: &Args) -> Result<ExitCode> {
+    let files: Vec<PathBuf> = std::iter::once(a.dataset.clone())
+        .chain(a.merge.iter().cloned())
+        .collect();
+    let mut total: Vec<(String, Partial)> = Vec::new();
+    let mut frames = 0;
+    for f in &files {
+        let text = std::fs::read_to_string(f).at(f)?;
+        let doc: Value = serde_json::from_str(&text).map_err(|e| Error::new(f, e.to_string()))?;
+        frames += doc["frames"].as_u64().unwrap_or(0);
+        let parts = doc["partials"]
+            .as_object()
+            .ok_or_else(|| Error::new(f, "no partials (not a calvin-tool stats.json)"))?;
+        if total.is_empty() {
+            total = parts
+                .keys()
+                .map(|k| (k.clone(), Partial::default()))
+                .collect();
+        }
+        for (name, p) in total.iter_mut() {
+            let q = parts
+                .get(name)
+                .and_then(Partial::from_json)
+                .ok_or_else(|| Error::new(f, format!("no partial for {name}")))?;
+            p.merge(&q);
+        }
+    }
+    let mut columns = Map::new();
+    let mut partials = Map::new();
+    for (name, p) in &total {
+        let mut c =
+            json!({"count": p.count, "mean": p.mean(), "std": p.std(), "min": p.min, "max": p.max});
+        for (k, _) in crate::derive::stats::QUANTILES {
+            c[k] = Value::Null;
+        }
+        columns.insert(name.clone(), c);
+        partials.insert(name.clone(), p.to_json());
+    }
+    std::fs::create_dir_all(&a.out).at(&a.out)?;
+    write_json(
+        &a.out.join("stats.json"),
+        &json!({
+            "split": a.split, "frames": frames, "merged_from": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
+            "quantiles": "null: exact quantiles cannot be merged from shards; run stats over the whole split for them",
+            "std": "population (ddof = 0)", "columns": Value::Object(columns), "partials": Value::Object(partials),
+        }),
+    )?;
+    Ok(ExitCode::SUCCESS)
+}
+
 pub fn run(a: Args) -> Result<ExitCode> {
+    if !a.merge.is_empty() {
+        return merge(&a);
+    }
     let ds = Dataset::open(&a.dataset)?;
     let s = ds
         .split(&a.split)
@@ -58,8 +135,21 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let fields = features::all_fields(a.block_order, a.scene_diff);
     let mut cols: Vec<Column> = (0..fields.len()).map(|_| Column::default()).collect();
     let mut raw_scene: Vec<Partial> = vec![Partial::default(); 24];
-    let pb = progress::bar(s.frame_count(), &a.split, a.quiet);
-    for ep in &s.episodes {
+    let (lo, hi) = a.episodes.unwrap_or((0, s.episodes.len()));
+    let episodes = s.episodes.get(lo..hi.min(s.episodes.len())).unwrap_or(&[]);
+    if episodes.is_empty() {
+        return Err(Error::new(
+            &ds.root,
+            format!(
+                "no episodes in {lo}..{hi} of {} ({} episodes)",
+                a.split,
+                s.episodes.len()
+            ),
+        ));
+    }
+    let n_frames: u64 = episodes.iter().map(|e| e.len()).sum();
+    let pb = progress::bar(n_frames, &a.split, a.quiet);
+    for ep in episodes {
         let frames = s.episode_frames(ep, |n| pb.inc(n))?;
         for (f, row) in frames.iter().zip(features::episode_rows(
             &frames,
@@ -94,8 +184,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
     std::fs::create_dir_all(&a.out).at(&a.out)?;
     let doc = json!({
         "split": a.split,
-        "frames": s.frame_count(),
-        "episodes": s.episodes.len(),
+        "frames": n_frames,
+        "episodes": episodes.len(),
+        "episode_range": [lo, lo + episodes.len()],
         "source": ds.root.display().to_string(),
         "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
         "scene_diff": a.scene_diff,
@@ -137,10 +228,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
     }
     if !a.quiet {
         eprintln!(
-            "wrote {} ({} columns over {} {} frames)",
+            "wrote {} ({} columns over {n_frames} {} frames)",
             a.out.join("stats.json").display(),
             fields.len(),
-            s.frame_count(),
             a.split
         );
     }

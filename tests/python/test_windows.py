@@ -263,3 +263,19 @@ def test_an_episode_shorter_than_w_gives_no_window_or_one_padded(tool, tmp_path)
         if keep:
             row = x[short["window"][0]]
             assert (row[40:] == row[39]).all()  # padded by repeating the episode's last frame
+
+
+def test_sharded_stats_merge_bit_for_bit(tool, tmp_path):
+    tool("stats", D, "--out", tmp_path / "all", "--quiet")
+    tool("stats", D, "--episodes", "0..1", "--out", tmp_path / "a", "--quiet")
+    tool("stats", D, "--episodes", "1..3", "--out", tmp_path / "b", "--quiet")
+    tool("stats", tmp_path / "b" / "stats.json", "--merge", tmp_path / "a" / "stats.json", "--out", tmp_path / "m")
+    whole = json.loads((tmp_path / "all" / "stats.json").read_text())["columns"]
+    a = json.loads((tmp_path / "a" / "stats.json").read_text())
+    assert a["frames"] == 80 and a["columns"]["tcp_pos_x"]["count"] == 80  # the shard is one episode
+    merged = json.loads((tmp_path / "m" / "stats.json").read_text())
+    assert merged["frames"] == 200
+    for name, c in whole.items():
+        for k in ("count", "mean", "std", "min", "max"):
+            assert merged["columns"][name][k] == c[k], (name, k)  # exact, whatever the shard order
+        assert merged["columns"][name]["q50"] is None
