@@ -52,6 +52,9 @@ pub struct Args {
     /// Block columns by colour (default) or in CALVIN's raw per-scene slot order
     #[arg(long, value_enum, default_value = "colour")]
     pub block_order: BlockOrder,
+    /// Scene-diff convention of the diff columns: backward (diff_*, sdiff_*) or forward (fdiff_*, fsdiff_*)
+    #[arg(long, value_enum, default_value = "backward")]
+    pub scene_diff: DiffDirection,
     /// Language folder for annotations.parquet (lang_annotations or lang_<model>)
     #[arg(long, default_value = DEFAULT_LANG)]
     pub lang_folder: String,
@@ -166,20 +169,18 @@ pub fn run(a: Args) -> Result<ExitCode> {
             continue;
         }
         let dir = pq_dir.join("frames").join(format!("split={}", s.name));
-        let mut w = pq::FramesWriter::new(
-            &dir,
-            &s.name,
-            a.schema,
-            a.block_order,
-            a.row_group_rows,
-            a.rows_per_file,
-        )?;
+        let layout = pq::FrameLayout {
+            obs: a.schema,
+            order: a.block_order,
+            diff: a.scene_diff,
+        };
+        let mut w =
+            pq::FramesWriter::new(&dir, &s.name, layout, a.row_group_rows, a.rows_per_file)?;
         let pb = progress::bar(s.frame_count(), &format!("{} parquet", s.name), a.quiet);
         for ep in &s.episodes {
             // One recording at a time: its scene diffs need its neighbours, not the whole split.
             let frames = s.episode_frames(ep, |n| pb.inc(n))?;
-            let rows =
-                features::episode_rows(&frames, ep.scene, a.block_order, DiffDirection::Backward);
+            let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
             for (f, row) in frames.iter().zip(&rows) {
                 w.push(ep.scene, ep.index, f.frame, pq::row_values(row, a.schema))?;
             }
@@ -246,6 +247,7 @@ fn finish(
         "schema": a.schema.name(),
         "block_order": a.block_order,
         "lang_folder": a.lang_folder,
+        "scene_diff": a.scene_diff,
         "conventions": conventions(),
         "files": written.iter().map(rel).collect::<Vec<_>>(),
     });
@@ -314,7 +316,7 @@ pub fn conventions() -> serde_json::Value {
         "episode_ranges": "ep_start_end_ids.npy rows are inclusive [first, last]; episodes sorted by first frame",
         "annotation_ranges": "auto_lang_ann indx (start, end) means frames [start, end); last_frame = end - 1",
         "timestamp": "nominal 30 Hz: frame / 30 s (CALVIN stores no clock)",
-        "scene_diff": "backward: diff_t = so_t - so_{t-1} within an episode, 0 at its first frame; angles wrapped to (-pi, pi]; sdiff scales positions/joints clip +-0.02 /0.02, angles clip +-0.05 /0.05, lights unscaled",
+        "scene_diff": "backward (default): diff_t = so_t - so_{t-1} within an episode, 0 at its first frame; forward (--scene-diff forward, fdiff_*/fsdiff_*): so_{t+1} - so_t, 0 at its last frame; angles wrapped to (-pi, pi]; sdiff scales positions/joints clip +-0.02 /0.02, angles clip +-0.05 /0.05, lights unscaled",
         "block_order": "SO names blocks by colour; CALVIN's slots (A: pink, blue, red; B, D: red, blue, pink; C: blue, red, pink) are reordered by the frame's scene",
         "actions": "action_* = absolute target TCP pose = next frame's TCP state; rel_action_* = CALVIN's clipped, scaled relative action",
         "dtype": "state vectors float64 (float32 sources widen exactly); embeddings float32",

@@ -65,7 +65,11 @@ pub fn files() -> Vec<(String, String)> {
     for obs in [ObsSchema::Ro, ObsSchema::So, ObsSchema::Rso] {
         out.push((
             format!("parquet/frames_{}.json", obs.name()),
-            arrow_json(&pq::frames_schema(obs, c)),
+            arrow_json(&pq::frames_schema(pq::FrameLayout {
+                obs,
+                order: c,
+                diff: DiffDirection::Backward,
+            })),
         ));
     }
     out.push((

@@ -23,7 +23,7 @@ use super::{temp_name, Written};
 use crate::derive::features::WIDTH;
 use crate::error::{Error, IoContext, Result};
 use crate::model::{Annotation, BlockOrder, Episode, Scene};
-use crate::schema::{self, ObsSchema};
+use crate::schema::{self, DiffDirection, ObsSchema};
 use crate::source::TaskEmbedding;
 
 fn meta(unit: &str, source: &str) -> HashMap<String, String> {
@@ -37,8 +37,17 @@ fn field(name: &str, dt: DataType, nullable: bool, unit: &str, source: &str) -> 
     Field::new(name, dt, nullable).with_metadata(meta(unit, source))
 }
 
+/// What a frames table holds: observation columns, block order, scene-diff convention.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameLayout {
+    pub obs: ObsSchema,
+    pub order: BlockOrder,
+    pub diff: DiffDirection,
+}
+
 /// The f64 fields of a frame row after the identity columns, in column order.
-pub fn frame_value_fields(obs: ObsSchema, order: BlockOrder) -> Vec<schema::Field> {
+pub fn frame_value_fields(l: FrameLayout) -> Vec<schema::Field> {
+    let (obs, order) = (l.obs, l.order);
     let mut v = Vec::new();
     if obs.has_ro() {
         v.extend(schema::ro());
@@ -49,14 +58,15 @@ pub fn frame_value_fields(obs: ObsSchema, order: BlockOrder) -> Vec<schema::Fiel
     v.extend(schema::action());
     v.extend(schema::rel_action());
     if obs.has_so() {
-        v.extend(schema::diff(order, schema::DiffDirection::Backward, false));
-        v.extend(schema::diff(order, schema::DiffDirection::Backward, true));
+        v.extend(schema::diff(order, l.diff, false));
+        v.extend(schema::diff(order, l.diff, true));
     }
     v
 }
 
 /// File-level metadata every frames file carries.
-pub fn frames_metadata(obs: ObsSchema, order: BlockOrder) -> HashMap<String, String> {
+pub fn frames_metadata(l: FrameLayout) -> HashMap<String, String> {
+    let (obs, order) = (l.obs, l.order);
     let slots = serde_json::json!({
         "A": ["pink", "blue", "red"], "B": ["red", "blue", "pink"],
         "C": ["blue", "red", "pink"], "D": ["red", "blue", "pink"],
@@ -70,12 +80,15 @@ pub fn frames_metadata(obs: ObsSchema, order: BlockOrder) -> HashMap<String, Str
             BlockOrder::Raw => "raw: CALVIN's stored slot order (slotN_block_*), which differs per scene".into(),
         }),
         ("calvin_tool.calvin_slot_colours".into(), slots.to_string()),
-        ("calvin_tool.scene_diff".into(), "backward: diff_t = so_t - so_{t-1}, 0 at an episode's first frame, angles wrapped to (-pi, pi]".into()),
+        ("calvin_tool.scene_diff".into(), match l.diff {
+            DiffDirection::Backward => "backward: diff_t = so_t - so_{t-1}, 0 at an episode's first frame, angles wrapped to (-pi, pi]",
+            DiffDirection::Forward => "forward: fdiff_t = so_{t+1} - so_t, 0 at an episode's last frame, angles wrapped to (-pi, pi]",
+        }.into()),
         ("calvin_tool.timestamp".into(), "nominal 30 Hz: frame / 30 seconds (CALVIN stores no clock)".into()),
     ])
 }
 
-pub fn frames_schema(obs: ObsSchema, order: BlockOrder) -> SchemaRef {
+pub fn frames_schema(l: FrameLayout) -> SchemaRef {
     let mut fields = vec![
         field(
             "split",
@@ -113,13 +126,10 @@ pub fn frames_schema(obs: ObsSchema, order: BlockOrder) -> SchemaRef {
             "frame / 30 (nominal 30 Hz)",
         ),
     ];
-    for f in frame_value_fields(obs, order) {
+    for f in frame_value_fields(l) {
         fields.push(field(&f.name, DataType::Float64, false, &f.unit, &f.source));
     }
-    Arc::new(Schema::new_with_metadata(
-        fields,
-        frames_metadata(obs, order),
-    ))
+    Arc::new(Schema::new_with_metadata(fields, frames_metadata(l)))
 }
 
 pub fn episodes_schema() -> SchemaRef {
@@ -382,13 +392,12 @@ impl FramesWriter {
     pub fn new(
         dir: &Path,
         split: &str,
-        obs: ObsSchema,
-        order: BlockOrder,
+        layout: FrameLayout,
         row_group_rows: usize,
         rows_per_file: u64,
     ) -> Result<Self> {
         std::fs::create_dir_all(dir).at(dir)?;
-        let schema = frames_schema(obs, order);
+        let schema = frames_schema(layout);
         let n = schema.fields().len() - 5;
         let batch_rows = row_group_rows.min(8192);
         Ok(FramesWriter {

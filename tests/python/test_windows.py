@@ -24,9 +24,8 @@ def episode_table(folder, a, b, scene, forward=False):
     act = np.stack([r["actions"] for r in rows])
     rel = np.stack([r["rel_actions"] for r in rows])
     if forward:  # so_{t+1} - so_t, 0 at the last frame
-        d, s = cn.scene_diff(so[::-1])
-        d, s = -d[::-1], -s[::-1]
-        d = np.zeros_like(so); d[:-1] = so[1:] - so[:-1]
+        d = np.zeros_like(so)
+        d[:-1] = so[1:] - so[:-1]
         d[:, cn.ANGLES] = cn.wrap(d[:, cn.ANGLES])
         s = np.clip(d, -0.02, 0.02) / 0.02
         s[:, cn.ANGLES] = np.clip(d[:, cn.ANGLES], -0.05, 0.05) / 0.05
@@ -279,3 +278,20 @@ def test_sharded_stats_merge_bit_for_bit(tool, tmp_path):
         for k in ("count", "mean", "std", "min", "max"):
             assert merged["columns"][name][k] == c[k], (name, k)  # exact, whatever the shard order
         assert merged["columns"][name]["q50"] is None
+
+
+def test_convert_forward_scene_diff_columns(tool, tmp_path):
+    tool("convert", D, "--to", "parquet", "--scene-diff", "forward", "--out", tmp_path, "--quiet")
+    t = pl.read_parquet(tmp_path / "parquet" / "frames" / "split=training" / "*.parquet")
+    assert "diff_drawer" not in t.columns and json.loads((tmp_path / "manifest.json").read_text())["scene_diff"] == "forward"
+    f = json.load(open(cn.FIXTURES.parent / "schemas" / "fields.json"))
+    names = [x["name"] for x in f["so"]]
+    folder = D / "training"
+    eps, scenes = cn.episodes(folder)
+    ref = [episode_table(folder, a, b, sc, forward=True) for (a, b), sc in zip(eps, scenes)]
+    got_d = t.select([f"fdiff_{n}" for n in names]).to_numpy()
+    got_s = t.select([f"fsdiff_{n}" for n in names]).to_numpy()
+    assert got_d.tobytes() == np.concatenate([r["diff"] for r in ref]).tobytes()
+    assert got_s.tobytes() == np.concatenate([r["sdiff"] for r in ref]).tobytes()
+    last_rows = np.cumsum([b - a + 1 for a, b in eps]) - 1
+    assert (got_d[last_rows] == 0).all()  # 0 at each episode's last frame
