@@ -507,28 +507,31 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options) -> Result<()> {
         metadata: anns,
     })
     .map_err(mcap_err)?;
+    // Attachments stamped at the file's first frame.
+    let attach =
+        |w: &mut mcap::Writer<BufWriter<File>>, name: &str, media_type: &str, data: &[u8]| {
+            let t = frame_ns(s.first);
+            let a = mcap::Attachment {
+                log_time: t,
+                create_time: t,
+                name: name.into(),
+                media_type: media_type.into(),
+                data: data.into(),
+            };
+            w.attach(&a).map_err(mcap_err)
+        };
     if let Some(yaml) = &s.statistics_yaml {
-        w.attach(&mcap::Attachment {
-            log_time: frame_ns(s.first),
-            create_time: frame_ns(s.first),
-            name: topics::ATT_STATISTICS.into(),
-            media_type: "application/yaml".into(),
-            data: yaml.as_slice().into(),
-        })
-        .map_err(mcap_err)?;
+        attach(&mut w, topics::ATT_STATISTICS, "application/yaml", yaml)?;
     }
     if let Some((dim, rows)) = s.task_embeddings {
         let doc = json!({"lang_folder": opts.lang_folder, "embedding_dim": dim, "rows": rows.iter().map(|r| json!({
             "task": r.task, "index": r.index, "instruction": r.instruction, "embedding": r.embedding})).collect::<Vec<_>>()});
-        let data = doc.to_string().into_bytes();
-        w.attach(&mcap::Attachment {
-            log_time: frame_ns(s.first),
-            create_time: frame_ns(s.first),
-            name: topics::ATT_TASK_EMBEDDINGS.into(),
-            media_type: "application/json".into(),
-            data: data.as_slice().into(),
-        })
-        .map_err(mcap_err)?;
+        attach(
+            &mut w,
+            topics::ATT_TASK_EMBEDDINGS,
+            "application/json",
+            doc.to_string().as_bytes(),
+        )?;
     }
 
     let ch = register(&mut w, opts).map_err(mcap_err)?;
