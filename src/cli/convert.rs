@@ -19,12 +19,13 @@ use std::process::ExitCode;
 use serde_json::json;
 
 use crate::derive::features;
+use crate::derive::features::WIDTH;
 use crate::error::{Error, IoContext, Result};
-use crate::model::BlockOrder;
+use crate::model::{BlockOrder, Episode, Frame};
 use crate::progress;
 use crate::schema::{DiffDirection, ObsSchema};
 use crate::sink::{mcap as mcap_sink, parquet as pq, temp_name, Written};
-use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
+use crate::source::{Dataset, FrameStore, Split, CHUNK, DEFAULT_LANG};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Target {
@@ -58,8 +59,8 @@ pub struct Args {
     /// Language folder for annotations.parquet (lang_annotations or lang_<model>)
     #[arg(long, default_value = DEFAULT_LANG)]
     pub lang_folder: String,
-    /// Rows per Parquet row group
-    #[arg(long, default_value_t = 65536)]
+    /// Rows per Parquet row group (8192: measured fastest and a third of the memory of 65536)
+    #[arg(long, default_value_t = 8192)]
     pub row_group_rows: usize,
     /// Rows per frames file before a new part starts
     #[arg(long, default_value_t = 1 << 20)]
@@ -177,14 +178,13 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let mut w =
             pq::FramesWriter::new(&dir, &s.name, layout, a.row_group_rows, a.rows_per_file)?;
         let pb = progress::bar(s.frame_count(), &format!("{} parquet", s.name), a.quiet);
-        for ep in &s.episodes {
-            // One recording at a time: its scene diffs need its neighbours, not the whole split.
-            let frames = s.episode_frames(ep, |n| pb.inc(n))?;
-            let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
-            for (f, row) in frames.iter().zip(&rows) {
+        pipelined_rows(s, CHUNK, a.block_order, a.scene_diff, |ep, frames, rows| {
+            for (f, row) in frames.iter().zip(rows) {
                 w.push(ep.scene, ep.index, f.frame, pq::row_values(row, a.schema))?;
             }
-        }
+            pb.inc(frames.len() as u64);
+            Ok(())
+        })?;
         pb.finish_and_clear();
         written.extend(w.finish()?);
     }
@@ -262,6 +262,60 @@ fn finish(
     Ok(ExitCode::SUCCESS)
 }
 
+type RowChunk = (usize, Vec<Frame>, Vec<[f64; WIDTH]>);
+
+/// Every episode's frames and feature rows, in order, a chunk at a time. A producer thread reads
+/// (inflating in parallel on the rayon pool) and computes the rows while `f` runs here, so
+/// reading overlaps with encoding and compressing the output. Scene diffs need a frame's
+/// neighbours: the last frame of each chunk is held back until the next one arrives.
+fn pipelined_rows(
+    s: &Split,
+    chunk: u64,
+    order: BlockOrder,
+    diff: DiffDirection,
+    mut f: impl FnMut(&Episode, &[Frame], &[[f64; WIDTH]]) -> Result<()>,
+) -> Result<()> {
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<RowChunk>>(2);
+        scope.spawn(move || {
+            for (k, ep) in s.episodes.iter().enumerate() {
+                let mut prev: Option<Frame> = None;
+                let mut pending: Vec<Frame> = Vec::new();
+                // Rows of all pending frames but the last `hold`, with `prev` as context.
+                let emit = |pending: &mut Vec<Frame>, prev: &mut Option<Frame>, hold: usize| {
+                    let n = pending.len().saturating_sub(hold);
+                    if n == 0 {
+                        return Ok(());
+                    }
+                    let ctx: Vec<Frame> = prev.iter().chain(pending.iter()).cloned().collect();
+                    let off = usize::from(prev.is_some());
+                    let rows =
+                        features::episode_rows(&ctx, ep.scene, order, diff)[off..off + n].to_vec();
+                    let frames: Vec<Frame> = pending.drain(..n).collect();
+                    *prev = frames.last().cloned();
+                    tx.send(Ok((k, frames, rows)))
+                        .map_err(|_| Error::msg("the writer stopped"))
+                };
+                let r = s
+                    .for_each_chunk_of(ep, chunk, |c| {
+                        pending.extend_from_slice(c);
+                        emit(&mut pending, &mut prev, 1)
+                    })
+                    .and_then(|_| emit(&mut pending, &mut prev, 0));
+                if let Err(e) = r {
+                    let _ = tx.send(Err(e));
+                    return;
+                }
+            }
+        });
+        for m in rx {
+            let (k, frames, rows) = m?;
+            f(&s.episodes[k], &frames, &rows)?;
+        }
+        Ok(())
+    })
+}
+
 /// One MCAP file per recording of the split (sliced at `--mcap-max-frames`).
 fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
     let dir = a.out.join("mcap").join(&s.name);
@@ -280,14 +334,13 @@ fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
         }
         _ => None,
     };
-    let pb = progress::bar(s.frame_count(), &format!("{} mcap", s.name), a.quiet);
-    let mut out = Vec::new();
+    let mut slices = Vec::new();
     for ep in &s.episodes {
         let step = a.mcap_max_frames.unwrap_or(ep.len());
         let mut first = ep.start;
         while first <= ep.end {
             let last = (first + step - 1).min(ep.end);
-            let slice = mcap_sink::Slice {
+            slices.push(mcap_sink::Slice {
                 split: s,
                 episode: ep,
                 first,
@@ -300,16 +353,49 @@ fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
                 }),
                 task_embeddings: lang.and_then(|l| l.task_embeddings.as_ref()),
                 statistics_yaml: stats.clone(),
-            };
-            let path = dir.join(format!("episode_{first:07}_{last:07}.mcap"));
-            out.push(mcap_sink::write_slice(&path, &slice, &opts)?);
-            pb.inc(last - first + 1);
+            });
             first = last + 1;
         }
     }
+    // Files are written PARALLEL_FILES at a time: each file's zstd runs serially in its writer
+    // thread, and with one writer the inflating cores wait on it (docs/BENCHMARKS.md). Every
+    // writer shares the rayon pool for reading and encoding.
+    let pb = progress::bar(s.frame_count(), &format!("{} mcap", s.name), a.quiet);
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let failed = std::sync::atomic::AtomicBool::new(false);
+    let workers = PARALLEL_FILES.min(slices.len()).max(1);
+    let results: Vec<Vec<(usize, Result<Written>)>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..workers)
+            .map(|_| {
+                scope.spawn(|| {
+                    let mut done = Vec::new();
+                    use std::sync::atomic::Ordering::SeqCst;
+                    while !failed.load(SeqCst) {
+                        let i = next.fetch_add(1, SeqCst);
+                        let Some(sl) = slices.get(i) else { break };
+                        let path = dir.join(format!("episode_{:07}_{:07}.mcap", sl.first, sl.last));
+                        let r = mcap_sink::write_slice(&path, sl, &opts, &|n| pb.inc(n));
+                        failed.fetch_or(r.is_err(), SeqCst);
+                        done.push((i, r));
+                    }
+                    done
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("an MCAP writer thread panicked"))
+            .collect()
+    });
     pb.finish_and_clear();
-    Ok(out)
+    let mut all: Vec<(usize, Result<Written>)> = results.into_iter().flatten().collect();
+    all.sort_by_key(|(i, _)| *i);
+    all.into_iter().map(|(_, r)| r).collect()
 }
+
+/// MCAP files written at once (see `write_mcap`); two keep both cores busy on this 2-core design
+/// target, and more only add memory (each holds a few batches of frames in flight).
+const PARALLEL_FILES: usize = 2;
 
 pub fn conventions() -> serde_json::Value {
     json!({
@@ -321,4 +407,45 @@ pub fn conventions() -> serde_json::Value {
         "actions": "action_* = absolute target TCP pose = next frame's TCP state; rel_action_* = CALVIN's clipped, scaled relative action",
         "dtype": "state vectors float64 (float32 sources widen exactly); embeddings float32",
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Chunk boundaries inside an episode must not change a row: the pipelined rows equal the
+    /// rows of each whole episode, in both diff directions, whatever the chunk size.
+    #[test]
+    fn pipelined_rows_match_whole_episodes_across_chunk_boundaries() {
+        let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/mini_D");
+        let ds = Dataset::open(&root).unwrap();
+        let s = ds.split("training").unwrap();
+        for diff in [DiffDirection::Backward, DiffDirection::Forward] {
+            let mut want: Vec<(u64, [f64; WIDTH])> = Vec::new();
+            for ep in &s.episodes {
+                let frames = s.episode_frames(ep, |_| ()).unwrap();
+                let rows = features::episode_rows(&frames, ep.scene, BlockOrder::Colour, diff);
+                want.extend(frames.iter().map(|f| f.frame).zip(rows));
+            }
+            assert!(want.iter().any(|(_, r)| r[53..].iter().any(|&d| d != 0.0)));
+            for chunk in [1, 2, 7, 64, CHUNK] {
+                let mut got = Vec::new();
+                pipelined_rows(s, chunk, BlockOrder::Colour, diff, |_, frames, rows| {
+                    got.extend(frames.iter().map(|f| f.frame).zip(rows.iter().copied()));
+                    Ok(())
+                })
+                .unwrap();
+                assert_eq!(got.len(), want.len(), "chunk {chunk}");
+                for (g, w) in got.iter().zip(&want) {
+                    assert_eq!(g.0, w.0, "chunk {chunk}");
+                    assert_eq!(
+                        g.1.map(f64::to_bits),
+                        w.1.map(f64::to_bits),
+                        "frame {} chunk {chunk} {diff:?}",
+                        g.0
+                    );
+                }
+            }
+        }
+    }
 }

@@ -18,7 +18,6 @@ use foxglove::messages::{
     SceneEntity, SceneUpdate, Timestamp, Vector3,
 };
 use foxglove::Encode;
-use rayon::prelude::*;
 use serde_json::json;
 
 use super::{temp_name, Written};
@@ -194,29 +193,37 @@ fn register<W: std::io::Write + std::io::Seek>(
     Ok(Channels { ids })
 }
 
-/// One frame's images, as stored.
-struct FrameImages {
-    planes: Vec<(Ch, RawImage)>,
-}
-
-fn raw_image(
+/// A RawImage message, encoded with the pixels copied once: the other fields by the foxglove
+/// schema's encoder, then `data` (field 6) appended (protobuf fields may come in any order).
+fn image_message(
     ns: u64,
     frame_id: &str,
     h: u32,
     w: u32,
     encoding: &str,
     bytes_per_px: u32,
-    data: Vec<u8>,
-) -> RawImage {
-    RawImage {
+    data: &[u8],
+) -> Vec<u8> {
+    let head = RawImage {
         timestamp: ts(ns),
         frame_id: frame_id.into(),
         width: w,
         height: h,
         encoding: encoding.into(),
         step: w * bytes_per_px,
-        data: data.into(),
+        data: Default::default(),
+    };
+    let mut v = Vec::with_capacity(head.encoded_len().unwrap_or(64) + 11 + data.len());
+    head.encode(&mut v).expect("a Vec grows");
+    v.push(6 << 3 | 2); // field 6, length-delimited
+    let mut n = data.len() as u64;
+    while n >= 0x80 {
+        v.push(n as u8 | 0x80);
+        n >>= 7;
     }
+    v.push(n as u8);
+    v.extend_from_slice(data);
+    v
 }
 
 /// Split a (H, W, 2C) tactile array into its two sensors' (H, W, C) planes.
@@ -276,37 +283,45 @@ const TACTILE: [([Ch; 2], Key, &str, usize, usize); 2] = [
     ),
 ];
 
-fn read_images(dir: &Path, frame: u64, opts: &Options) -> Result<FrameImages> {
-    let path = npz::frame_file(dir, frame);
-    let mut z = Npz::open(&path)?;
+/// Everything one npz frame contributes, from a single open and one read of the file: the state
+/// vectors and the camera (and tactile) members, encoded.
+fn npz_frame_messages(
+    dir: &Path,
+    frame: u64,
+    scene: Scene,
+    opts: &Options,
+) -> Result<Vec<(Ch, Vec<u8>)>> {
+    let z = Npz::open(&npz::frame_file(dir, frame))?;
+    let mut keys: Vec<Key> = npz::STATE.to_vec();
+    keys.extend(CAMERAS.iter().map(|c| c.1));
+    if opts.tactile {
+        keys.extend(TACTILE.iter().map(|t| t.1));
+    }
+    let bufs = z.members(&keys)?;
+    let f = z.frame_from(frame, &bufs[..4])?;
     let ns = frame_ns(frame);
-    let mut planes = Vec::new();
-    for (ch, key, frame_id, encoding, bpp) in CAMERAS {
+    let mut planes = Vec::with_capacity(8);
+    for ((ch, key, frame_id, encoding, bpp), buf) in CAMERAS.into_iter().zip(&bufs[4..]) {
         let (h, w) = (key.shape[0] as u32, key.shape[1] as u32);
+        let r = z.data_in(key, buf)?;
         planes.push((
             ch,
-            raw_image(ns, frame_id, h, w, encoding, bpp, z.data(key)?),
+            image_message(ns, frame_id, h, w, encoding, bpp, &buf[r]),
         ));
     }
     if opts.tactile {
-        for (chs, key, encoding, item, c) in TACTILE {
+        for ((chs, key, encoding, item, c), buf) in TACTILE.into_iter().zip(&bufs[8..]) {
             let (h, w) = (key.shape[0] as usize, key.shape[1] as usize);
-            let sensors = split_channels(&z.data(key)?, h, w, item, c);
+            let r = z.data_in(key, buf)?;
+            let sensors = split_channels(&buf[r], h, w, item, c);
             for (k, (ch, data)) in chs.into_iter().zip(sensors).enumerate() {
-                let img = raw_image(
-                    ns,
-                    &format!("tactile_{k}"),
-                    h as u32,
-                    w as u32,
-                    encoding,
-                    (item * c) as u32,
-                    data,
-                );
-                planes.push((ch, img));
+                let (fid, px) = (format!("tactile_{k}"), (item * c) as u32);
+                let m = image_message(ns, &fid, h as u32, w as u32, encoding, px, &data);
+                planes.push((ch, m));
             }
         }
     }
-    Ok(FrameImages { planes })
+    Ok(frame_messages(&f, scene, opts, planes))
 }
 
 /// The encoded messages of one frame, in write order.
@@ -314,7 +329,7 @@ fn frame_messages(
     f: &Frame,
     scene: Scene,
     opts: &Options,
-    imgs: Option<FrameImages>,
+    images: Vec<(Ch, Vec<u8>)>,
 ) -> Vec<(Ch, Vec<u8>)> {
     let ns = frame_ns(f.frame);
     let names = |v: Vec<schema::Field>| v.into_iter().map(|x| x.name).collect::<Vec<_>>();
@@ -348,9 +363,7 @@ fn frame_messages(
         ));
     }
     out.push((Ch::Tf, pb(&FrameTransforms { transforms: tfs })));
-    if let Some(imgs) = imgs {
-        out.extend(imgs.planes.into_iter().map(|(ch, m)| (ch, pb(&m))));
-    }
+    out.extend(images);
     out
 }
 
@@ -433,12 +446,55 @@ pub struct Slice<'a> {
     pub statistics_yaml: Option<Vec<u8>>,
 }
 
-/// Frames encoded per parallel batch (images make frames heavy: ~600 KB raw each).
-const BATCH: u64 = 64;
+/// Frames read and encoded ahead of the writer (images make a frame ~600 KB of messages): bounds
+/// memory to ~40 MB a file whatever its length, and keeps the pool fed while zstd runs.
+const IN_FLIGHT: usize = 64;
+const CHUNK_BYTES: u64 = 8 << 20;
 
-pub fn write_slice(path: &Path, s: &Slice, opts: &Options) -> Result<Written> {
+/// A counting semaphore: the feeder takes a slot per frame it starts, the writer gives one back
+/// per frame it has written. `stop` wakes and ends the feeder.
+struct Slots {
+    state: std::sync::Mutex<(usize, bool)>,
+    cv: std::sync::Condvar,
+}
+
+impl Slots {
+    fn new(n: usize) -> Slots {
+        Slots {
+            state: std::sync::Mutex::new((n, false)),
+            cv: std::sync::Condvar::new(),
+        }
+    }
+    fn acquire(&self) -> bool {
+        let mut g = self.state.lock().expect("slots");
+        while g.0 == 0 && !g.1 {
+            g = self.cv.wait(g).expect("slots");
+        }
+        if g.1 {
+            return false;
+        }
+        g.0 -= 1;
+        true
+    }
+    fn release(&self) {
+        self.state.lock().expect("slots").0 += 1;
+        self.cv.notify_one();
+    }
+    fn stop(&self) {
+        self.state.lock().expect("slots").1 = true;
+        self.cv.notify_all();
+    }
+}
+
+/// Write one file; `progress` hears how many frames were written, as they are.
+pub fn write_slice(
+    path: &Path,
+    s: &Slice,
+    opts: &Options,
+    progress: &(dyn Fn(u64) + Sync),
+) -> Result<Written> {
     let tmp = temp_name(path);
-    let r = write_to(&tmp, s, opts);
+    let r = write_to(&tmp, s, opts, progress);
     if let Err(e) = r {
         let _ = std::fs::remove_file(&tmp);
         return Err(e);
@@ -452,11 +508,17 @@ pub fn write_slice(path: &Path, s: &Slice, opts: &Options) -> Result<Written> {
     })
 }
 
-fn write_to(tmp: &Path, s: &Slice, opts: &Options) -> Result<()> {
+fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Sync)) -> Result<()> {
     let mcap_err = |e: mcap::McapError| Error::new(tmp, format!("MCAP: {e}"));
     let file = File::create(tmp).at(tmp)?;
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
+        // zstd in this thread: the rayon pool is already busy inflating and encoding the next
+        // batch, so zstd worker threads would only add contention.
+        .compression_threads(0)
+        // 8 MiB chunks (~13 frames with images): zstd finds more across frames than in 1 MiB
+        // (296 vs 387 MB for 2,000 bench frames) and runs 8% faster; viewers still seek finely.
+        .chunk_size(Some(CHUNK_BYTES))
         .profile("")
         .library(format!("calvin-tool {}", env!("CARGO_PKG_VERSION")))
         .create(BufWriter::with_capacity(1 << 20, file))
@@ -556,54 +618,95 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options) -> Result<()> {
             w.write_to_known_channel(&header, data).map_err(mcap_err)
         };
 
-    // Frames: state from the split's store; images inflated and encoded in parallel batches.
+    // Frames are read, inflated and encoded as independent rayon tasks, at most IN_FLIGHT at a
+    // time, while this thread writes (and zstd-compresses) them in frame order as they complete.
+    // No batch barrier: a pool thread never waits for a slow frame of its batch.
+    let npz_dir = dir.filter(|_| opts.images == Images::Raw);
     let mut frames: Vec<Frame> = Vec::new();
-    s.split.for_each_chunk(ep, |c| {
-        frames.extend(
-            c.iter()
-                .filter(|f| s.first <= f.frame && f.frame <= s.last)
-                .cloned(),
-        );
-        Ok(())
-    })?;
+    if npz_dir.is_none() {
+        s.split.for_each_chunk(ep, |c| {
+            frames.extend(
+                c.iter()
+                    .filter(|f| s.first <= f.frame && f.frame <= s.last)
+                    .cloned(),
+            );
+            Ok(())
+        })?;
+    }
+    let ids: Vec<u64> = match &npz_dir {
+        Some(_) => (s.first..=s.last).collect(),
+        None => frames.iter().map(|f| f.frame).collect(),
+    };
     let mut anns: Vec<&&Annotation> = s.annotations.iter().collect();
     anns.sort_by_key(|a| (a.start, a.index));
     let mut next_ann = 0;
-    for batch in frames.chunks(BATCH as usize) {
-        let encoded: Vec<Vec<(Ch, Vec<u8>)>> = batch
-            .par_iter()
-            .map(|f| {
-                let imgs = match (&dir, opts.images) {
-                    (Some(d), Images::Raw) => Some(read_images(d, f.frame, opts)?),
-                    _ => None,
-                };
-                Ok(frame_messages(f, ep.scene, opts, imgs))
-            })
-            .collect::<Result<_>>()?;
-        for (f, msgs) in batch.iter().zip(encoded) {
-            let ns = frame_ns(f.frame);
-            if f.frame == s.first {
-                send(&mut w, Ch::Scene, f.frame, &scene_update(ns, ep.scene))?;
-            }
-            for (c, data) in msgs {
-                send(&mut w, c, f.frame, &data)?;
-            }
-            while next_ann < anns.len() && anns[next_ann].start <= f.frame {
-                let a = anns[next_ann];
-                let log = Log {
-                    timestamp: ts(ns),
-                    level: 2, // INFO
-                    message: format!("{} [{}, {}): {}", a.task, a.start, a.end, a.instruction),
-                    name: a.task.clone(),
-                    file: a.lang_folder.clone(),
-                    line: a.index as u32,
-                };
-                send(&mut w, Ch::Language, f.frame, &pb(&log))?;
-                send(&mut w, Ch::Annotation, f.frame, &annotation_cdr(a))?;
-                next_ann += 1;
+    let slots = Slots::new(IN_FLIGHT);
+    let encode = |i: usize| -> Result<Vec<(Ch, Vec<u8>)>> {
+        Ok(match &npz_dir {
+            Some(d) => npz_frame_messages(d, ids[i], ep.scene, opts)?,
+            None => frame_messages(&frames[i], ep.scene, opts, Vec::new()),
+        })
+    };
+    let r = std::thread::scope(|scope| -> Result<()> {
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Vec<(Ch, Vec<u8>)>>)>();
+        let (slots, encode, n) = (&slots, &encode, ids.len());
+        scope.spawn(move || {
+            // Spawns from this (non-pool) thread; the pool runs them.
+            rayon::in_place_scope(|pool| {
+                for i in 0..n {
+                    if !slots.acquire() {
+                        break;
+                    }
+                    let tx = tx.clone();
+                    pool.spawn(move |_| {
+                        let _ = tx.send((i, encode(i)));
+                    });
+                }
+            });
+        });
+        let mut ready: BTreeMap<usize, Result<Vec<(Ch, Vec<u8>)>>> = BTreeMap::new();
+        let mut next = 0;
+        let mut unreported = 0u64;
+        for (i, r) in rx {
+            ready.insert(i, r);
+            while let Some(r) = ready.remove(&next) {
+                let msgs = r?;
+                let frame = ids[next];
+                let ns = frame_ns(frame);
+                if frame == s.first {
+                    send(&mut w, Ch::Scene, frame, &scene_update(ns, ep.scene))?;
+                }
+                for (c, data) in msgs {
+                    send(&mut w, c, frame, &data)?;
+                }
+                while next_ann < anns.len() && anns[next_ann].start <= frame {
+                    let a = anns[next_ann];
+                    let log = Log {
+                        timestamp: ts(ns),
+                        level: 2, // INFO
+                        message: format!("{} [{}, {}): {}", a.task, a.start, a.end, a.instruction),
+                        name: a.task.clone(),
+                        file: a.lang_folder.clone(),
+                        line: a.index as u32,
+                    };
+                    send(&mut w, Ch::Language, frame, &pb(&log))?;
+                    send(&mut w, Ch::Annotation, frame, &annotation_cdr(a))?;
+                    next_ann += 1;
+                }
+                slots.release();
+                next += 1;
+                unreported += 1;
+                if unreported == 64 || next == ids.len() {
+                    progress(unreported);
+                    unreported = 0;
+                }
             }
         }
-    }
+        Ok(())
+    });
+    // On an error the feeder must not wait for slots that will never be released.
+    slots.stop();
+    r?;
     w.finish().map_err(mcap_err)?;
     let buf = w.into_inner();
     let file = buf

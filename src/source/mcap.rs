@@ -37,7 +37,12 @@ fn mcap_files(path: &Path) -> Vec<PathBuf> {
         for e in rd.flatten() {
             let p = e.path();
             let hidden = e.file_name().to_string_lossy().starts_with('.');
-            if p.is_dir() && depth > 0 && !hidden {
+            // file_type() comes with the directory listing: no stat per entry, which matters in
+            // a CALVIN split of 500k npz files.
+            let is_dir = e
+                .file_type()
+                .is_ok_and(|t| t.is_dir() || t.is_symlink() && p.is_dir());
+            if is_dir && depth > 0 && !hidden {
                 walk(&p, depth - 1, out);
             } else if p.extension().is_some_and(|x| x == "mcap") && !hidden {
                 out.push(p);

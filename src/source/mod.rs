@@ -135,7 +135,13 @@ impl Dataset {
     /// Open, collecting side-file problems instead of failing on them: a CALVIN root or split
     /// folder, our Parquet output (`OUT` of `convert`), or our MCAP (a `.mcap` or a folder of them).
     pub fn open_lenient(path: &Path) -> Result<Dataset> {
-        if parquet::is_parquet_output(path) {
+        // A CALVIN split marker first: looking for MCAP files would list a folder of 500k npz.
+        let calvin_marker = std::iter::once(path.to_path_buf())
+            .chain(SPLITS.iter().map(|s| path.join(s)))
+            .any(|d| d.join("ep_start_end_ids.npy").is_file());
+        if calvin_marker {
+            calvin::open(path)
+        } else if parquet::is_parquet_output(path) {
             parquet::open(path)
         } else if mcap::is_mcap_input(path) {
             mcap::open(path)
@@ -169,13 +175,24 @@ impl Split {
     pub fn for_each_chunk(
         &self,
         ep: &Episode,
+        f: impl FnMut(&[Frame]) -> Result<()>,
+    ) -> Result<()> {
+        self.for_each_chunk_of(ep, CHUNK, f)
+    }
+
+    /// [`Split::for_each_chunk`] with chunks of at most `chunk` frames (tests use small ones).
+    pub fn for_each_chunk_of(
+        &self,
+        ep: &Episode,
+        chunk: u64,
         mut f: impl FnMut(&[Frame]) -> Result<()>,
     ) -> Result<()> {
+        let chunk = chunk.max(1);
         match &self.store {
             FrameStore::Npz(dir) => {
                 let mut start = ep.start;
                 while start <= ep.end {
-                    let end = (start + CHUNK - 1).min(ep.end);
+                    let end = (start + chunk - 1).min(ep.end);
                     let frames: Vec<Frame> = (start..=end)
                         .into_par_iter()
                         .map(|i| calvin::npz::read_frame(dir, i))
@@ -187,7 +204,7 @@ impl Split {
             }
             FrameStore::Parquet(parts) => {
                 let frames = parquet::read_episode(parts, ep)?;
-                frames.chunks(CHUNK as usize).try_for_each(f)
+                frames.chunks(chunk as usize).try_for_each(f)
             }
             FrameStore::Mcap(eps) => {
                 let slices = eps
@@ -195,7 +212,7 @@ impl Split {
                     .ok_or_else(|| Error::msg(format!("episode {} has no MCAP file", ep.index)))?;
                 for (first, last, path) in slices {
                     let frames = mcap::read_frames(path, ep.scene, *first, *last)?;
-                    for c in frames.chunks(CHUNK as usize) {
+                    for c in frames.chunks(chunk as usize) {
                         f(c)?;
                     }
                 }

@@ -6,6 +6,7 @@
 //! annotation outside its episode) are collected in [`Split::problems`] so that `validate` can
 //! report all of them.
 
+pub mod archive;
 pub mod npy;
 pub mod npz;
 pub mod pickle;
@@ -185,9 +186,14 @@ fn lang_folders(split: &mut Split) -> Result<Vec<LangFolder>> {
     let mut names: Vec<String> = std::fs::read_dir(&split.dir)
         .at(&split.dir)?
         .filter_map(|e| e.ok())
+        // Name first: the split holds one npz per frame, and each stat costs a syscall.
+        .filter(|e| {
+            e.file_name()
+                .to_str()
+                .is_some_and(|n| n.starts_with("lang_"))
+        })
         .filter(|e| e.path().join("auto_lang_ann.npy").is_file())
         .filter_map(|e| e.file_name().to_str().map(String::from))
-        .filter(|n| n.starts_with("lang_"))
         .collect();
     names.sort_by_key(|n| (n != DEFAULT_LANG, n.clone()));
     let mut out = Vec::new();

@@ -1,11 +1,10 @@
 //! One `episode_XXXXXXX.npz` (one frame): a zip of `.npy` members, read through the central
-//! directory (numpy writes zip64 local headers), DEFLATE or STORED. Only the members a command
+//! directory by [`super::archive`] (numpy writes zip64 local headers), DEFLATE or STORED. Only the members a command
 //! asks for are inflated, each into a buffer bounded by what a CALVIN member of that key can be.
 
-use std::fs::File;
-use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
+use super::archive::Archive;
 use super::npy::{self, Header, Npy};
 use crate::error::{Error, Result};
 use crate::model::Frame;
@@ -131,7 +130,7 @@ impl Key {
 
 pub struct Npz {
     path: PathBuf,
-    zip: zip::ZipArchive<BufReader<File>>,
+    zip: Archive,
 }
 
 /// Frame id from a file name `episode_0001234.npz`.
@@ -147,29 +146,23 @@ pub fn frame_file(dir: &Path, frame: u64) -> PathBuf {
     dir.join(format!("episode_{frame:07}.npz"))
 }
 
+/// The four state vectors, in [`Frame`] order: all a state-only command inflates.
+pub const STATE: [Key; 4] = [ROBOT_OBS, SCENE_OBS, ACTIONS, REL_ACTIONS];
+
 impl Npz {
     pub fn open(path: &Path) -> Result<Npz> {
-        let f = File::open(path).map_err(|e| match e.kind() {
-            std::io::ErrorKind::NotFound => Error::new(path, "missing frame file"),
-            _ => Error::new(path, format!("cannot open: {e}")),
-        })?;
-        let zip = zip::ZipArchive::new(BufReader::with_capacity(64 * 1024, f))
-            .map_err(|e| Error::new(path, format!("not a readable npz (zip): {e}")))?;
         Ok(Npz {
             path: path.to_path_buf(),
-            zip,
+            zip: Archive::open(path)?,
         })
     }
 
     /// Member names without `.npy`, in archive order.
     pub fn keys(&self) -> Vec<String> {
         self.zip
-            .file_names_raw()
-            .map(|n| {
-                String::from_utf8_lossy(n)
-                    .trim_end_matches(".npy")
-                    .to_string()
-            })
+            .entries
+            .iter()
+            .map(|e| e.name.trim_end_matches(".npy").to_string())
             .collect()
     }
 
@@ -177,83 +170,79 @@ impl Npz {
         Error::new(&self.path, detail)
     }
 
-    /// Inflate one member whole, refusing more than `limit` bytes (checked while reading,
-    /// so a lying size field cannot make us allocate).
+    /// Inflate members whole (fetched together where they lie together), each refused above
+    /// its key's limit before anything is allocated.
+    pub fn members(&self, keys: &[Key]) -> Result<Vec<Vec<u8>>> {
+        let mut wanted = Vec::with_capacity(keys.len());
+        for k in keys {
+            let member = format!("{}.npy", k.name);
+            let e = self
+                .zip
+                .entry(&member)
+                .ok_or_else(|| self.err(format!("missing member {member}")))?;
+            wanted.push((e, k.byte_limit()));
+        }
+        self.zip.read_members(&wanted).map_err(|e| self.err(e))
+    }
+
+    /// Inflate one member whole, refusing more than `limit` bytes.
     pub fn member_bytes(&mut self, name: &str, limit: u64) -> Result<Vec<u8>> {
         let member = format!("{name}.npy");
-        let path = self.path.clone();
-        let mut entry = match self.zip.by_name(&member) {
-            Ok(e) => e,
-            Err(zip::result::ZipError::FileNotFound) => {
-                return Err(Error::new(&path, format!("missing member {member}")))
-            }
-            Err(e) => return Err(Error::new(&path, format!("{member}: {e}"))),
-        };
-        let declared = entry.size();
-        if declared > limit {
-            return Err(Error::new(
-                &path,
-                format!("{member}: {declared} bytes, more than a CALVIN {name} can hold ({limit})"),
-            ));
-        }
-        let mut buf = Vec::with_capacity(declared as usize);
-        (&mut entry)
-            .take(limit + 1)
-            .read_to_end(&mut buf)
-            .map_err(|e| Error::new(&path, format!("{member}: corrupt data: {e}")))?;
-        if buf.len() as u64 > limit {
-            return Err(Error::new(
-                &path,
-                format!("{member}: more than {limit} bytes"),
-            ));
-        }
-        Ok(buf)
+        let e = self
+            .zip
+            .entry(&member)
+            .ok_or_else(|| self.err(format!("missing member {member}")))?;
+        let mut v = self
+            .zip
+            .read_members(&[(e, limit)])
+            .map_err(|e| self.err(e))?;
+        Ok(v.pop().expect("one member"))
     }
 
     /// Only the npy header of a member: inflates the first few hundred bytes, not the image.
     pub fn member_header(&mut self, name: &str) -> Result<Header> {
         let member = format!("{name}.npy");
-        let path = self.path.clone();
-        let mut entry = self
+        let e = self
             .zip
-            .by_name(&member)
-            .map_err(|e| Error::new(&path, format!("{member}: {e}")))?;
-        let mut pre = [0u8; npy::PREAMBLE];
-        entry
-            .read_exact(&mut pre[..10])
-            .map_err(|e| Error::new(&path, format!("{member}: {e}")))?;
-        if pre[6] != 1 {
-            entry
-                .read_exact(&mut pre[10..])
-                .map_err(|e| Error::new(&path, format!("{member}: {e}")))?;
+            .entry(&member)
+            .ok_or_else(|| self.err(format!("missing member {member}")))?;
+        let pre = self
+            .zip
+            .member_prefix(e, npy::PREAMBLE)
+            .map_err(|e| self.err(e))?;
+        if pre.len() < 10 {
+            return Err(self.err(format!("{member}: header truncated")));
         }
         let total = npy::header_len_from_preamble(&pre)
-            .map_err(|e| Error::new(&path, format!("{member}: {}", e.detail)))?;
-        let have = if pre[6] == 1 { 10 } else { 12 };
-        let mut buf = pre[..have].to_vec();
-        buf.resize(total, 0);
-        entry
-            .read_exact(&mut buf[have..])
-            .map_err(|e| Error::new(&path, format!("{member}: header truncated: {e}")))?;
-        npy::parse_header(&buf).map_err(|e| Error::new(&path, format!("{member}: {}", e.detail)))
+            .map_err(|e| self.err(format!("{member}: {}", e.detail)))?;
+        let buf = self.zip.member_prefix(e, total).map_err(|e| self.err(e))?;
+        if buf.len() < total {
+            return Err(self.err(format!("{member}: header truncated")));
+        }
+        npy::parse_header(&buf[..total]).map_err(|e| self.err(format!("{member}: {}", e.detail)))
+    }
+
+    fn parse<'a>(&self, key: Key, buf: &'a [u8]) -> Result<Npy<'a>> {
+        let n = Npy::parse(buf).map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))?;
+        key.check(&n.header).map_err(|e| self.err(e))?;
+        Ok(n)
+    }
+
+    fn to_f64(&self, key: Key, buf: &[u8]) -> Result<Vec<f64>> {
+        self.parse(key, buf)?
+            .to_f64()
+            .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
     }
 
     /// A member checked against its key, as f64.
     pub fn vector(&mut self, key: Key) -> Result<Vec<f64>> {
         let buf = self.member_bytes(key.name, key.byte_limit())?;
-        let n =
-            Npy::parse(&buf).map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))?;
-        key.check(&n.header).map_err(|e| self.err(e))?;
-        n.to_f64()
-            .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
+        self.to_f64(key, &buf)
     }
 
-    /// The data bytes of a member (after its npy header), checked against its key.
-    pub fn data(&mut self, key: Key) -> Result<Vec<u8>> {
-        let buf = self.member_bytes(key.name, key.byte_limit())?;
-        let n =
-            Npy::parse(&buf).map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))?;
-        key.check(&n.header).map_err(|e| self.err(e))?;
+    /// The member bytes with the npy header checked against its key, and where its data starts.
+    pub fn data_in(&self, key: Key, buf: &[u8]) -> Result<std::ops::Range<usize>> {
+        let n = self.parse(key, buf)?;
         let want = (n.header.count()? * n.header.item_size().unwrap_or(1)) as usize;
         if n.data.len() < want {
             return Err(self.err(format!(
@@ -262,15 +251,21 @@ impl Npz {
                 n.data.len()
             )));
         }
-        Ok(n.data[..want].to_vec())
+        let start = buf.len() - n.data.len();
+        Ok(start..start + want)
+    }
+
+    /// The data bytes of a member (after its npy header), checked against its key.
+    pub fn data(&mut self, key: Key) -> Result<Vec<u8>> {
+        let buf = self.member_bytes(key.name, key.byte_limit())?;
+        let r = self.data_in(key, &buf)?;
+        Ok(buf[r].to_vec())
     }
 
     /// Read and fully check any key (decodes the data, so CRC and length are verified).
     pub fn check_key(&mut self, key: Key) -> Result<()> {
         let buf = self.member_bytes(key.name, key.byte_limit())?;
-        let n =
-            Npy::parse(&buf).map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))?;
-        key.check(&n.header).map_err(|e| self.err(e))?;
+        let n = self.parse(key, &buf)?;
         let r = match n.header.descr.as_str() {
             "|u1" => n.to_u8().map(|_| ()),
             "<f4" => n.to_f32().map(|_| ()),
@@ -279,8 +274,8 @@ impl Npz {
         r.map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
     }
 
-    /// The four state vectors: all a state-only command needs (no image is inflated).
-    pub fn frame(&mut self, frame: u64) -> Result<Frame> {
+    /// A frame's state from the buffers of [`STATE`], as [`Npz::members`] returns them.
+    pub fn frame_from(&self, frame: u64, bufs: &[Vec<u8>]) -> Result<Frame> {
         let mut f = Frame {
             frame,
             robot_obs: [0.0; 15],
@@ -288,11 +283,20 @@ impl Npz {
             actions: [0.0; 7],
             rel_actions: [0.0; 7],
         };
-        f.robot_obs.copy_from_slice(&self.vector(ROBOT_OBS)?);
-        f.scene_obs.copy_from_slice(&self.vector(SCENE_OBS)?);
-        f.actions.copy_from_slice(&self.vector(ACTIONS)?);
-        f.rel_actions.copy_from_slice(&self.vector(REL_ACTIONS)?);
+        f.robot_obs
+            .copy_from_slice(&self.to_f64(ROBOT_OBS, &bufs[0])?);
+        f.scene_obs
+            .copy_from_slice(&self.to_f64(SCENE_OBS, &bufs[1])?);
+        f.actions.copy_from_slice(&self.to_f64(ACTIONS, &bufs[2])?);
+        f.rel_actions
+            .copy_from_slice(&self.to_f64(REL_ACTIONS, &bufs[3])?);
         Ok(f)
+    }
+
+    /// The four state vectors: all a state-only command needs (no image is inflated).
+    pub fn frame(&mut self, frame: u64) -> Result<Frame> {
+        let bufs = self.members(&STATE)?;
+        self.frame_from(frame, &bufs)
     }
 }
 

@@ -3,7 +3,7 @@
 Per frame, `np.load` the npz and read only the four state arrays (NpzFile is lazy, like calvin-tool);
 build RO/SO/actions/diff columns; write one zstd Parquet file. Single process, like most scripts.
 
-    python3 docs/bench/baseline.py DATASET/training OUT.parquet
+    python3 bench/baseline_parquet.py DATASET/training OUT.parquet
 """
 import sys
 

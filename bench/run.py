@@ -1,0 +1,302 @@
+#!/usr/bin/env python3
+"""Benchmark runner: calvin-tool against its Python baselines and the npz lower bound, on the same data in
+the same run. Each command is timed as a whole process (fork to exit), median of --runs runs after one
+warm-up run (which also warms the page cache), with its peak RSS from wait4(2).
+
+    python3 bench/run.py [--frames 20000] [--scale-frames 80000] [--runs 5] [--write docs/BENCHMARKS.md]
+    python3 bench/run.py --smoke      # tiny: checks every command runs and agrees, times nothing
+
+Data is made by bench/make_data.py under --data-root (default /tmp/calvin-bench-<frames>) if absent.
+Binaries: target/release (built here) or, with --smoke, target/debug (built by `cargo test`).
+"""
+import argparse
+import datetime
+import json
+import os
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+BEGIN, END = "<!-- bench:begin (written by bench/run.py) -->", "<!-- bench:end -->"
+
+
+GNU_TIME = "/usr/bin/time"
+
+
+def run_once(cmd, env=None):
+    """(seconds, peak RSS in MiB) of one whole process; raises with its stderr if it fails.
+
+    The peak RSS comes from GNU time (Debian's `time`), which forks the command itself: a child forked
+    from this Python process would report Python's own RSS as its floor (Linux carries the pre-exec
+    high-water mark into ru_maxrss). Without GNU time it is reported as 0. Its fork+wait adds ~1 ms."""
+    use_time = os.access(GNU_TIME, os.X_OK)
+    with tempfile.TemporaryFile() as err, tempfile.NamedTemporaryFile("r") as rss:
+        full = [GNU_TIME, "-f", "%M", "-o", rss.name] + cmd if use_time else cmd
+        t0 = time.perf_counter()
+        p = subprocess.run(full, stdout=subprocess.DEVNULL, stderr=err, env=env)
+        dt = time.perf_counter() - t0
+        if p.returncode != 0:
+            err.seek(0)
+            raise SystemExit(f"bench: {' '.join(cmd)} failed ({p.returncode}):\n{err.read().decode()[-2000:]}")
+        kb = int(rss.read().split()[-1]) if use_time else 0
+    return dt, kb / 1024
+
+
+class Bench:
+    def __init__(self, a, data, work):
+        self.a, self.data, self.work = a, data, work
+        self.rows = []  # (section, label, frames, seconds, rss, ratio_to, note)
+        prof = "debug" if a.smoke else "release"
+        self.tool = os.path.join(ROOT, "target", prof, "calvin-tool")
+        self.floor = os.path.join(ROOT, "target", prof, "examples", "npz_floor")
+        self.py = sys.executable
+
+    def time(self, label, cmd, clean=(), runs=None, warmup=True):
+        runs = 1 if self.a.smoke else (runs or self.a.runs)
+        times, rss = [], 0.0
+        for k in range(runs + (1 if warmup and not self.a.smoke else 0)):
+            for c in clean:
+                shutil.rmtree(c, ignore_errors=True) if os.path.isdir(c) else (os.path.exists(c) and os.remove(c))
+            dt, r = run_once(cmd)
+            if k > 0 or not warmup or self.a.smoke:
+                times.append(dt)
+            rss = max(rss, r)
+        med = statistics.median(times)
+        print(f"  {label:<58} {med:8.3f} s  (runs {', '.join(f'{t:.3f}' for t in times)})  {rss:7.1f} MiB", flush=True)
+        return med, rss
+
+
+def frames_of(data):
+    import numpy as np
+    eps = np.load(os.path.join(data, "training", "ep_start_end_ids.npy"))
+    return int((eps[:, 1] - eps[:, 0] + 1).sum())
+
+
+def ensure_data(path, frames, episode_len):
+    if not os.path.isfile(os.path.join(path, "training", "ep_start_end_ids.npy")):
+        subprocess.run([sys.executable, os.path.join(HERE, "make_data.py"), path, "--frames", str(frames),
+                        "--episode-len", str(episode_len)], check=True)
+    if frames_of(path) != frames:
+        raise SystemExit(f"bench: {path} holds {frames_of(path)} frames, not {frames}; remove it or pick --data-root")
+
+
+def machine():
+    cpu = next((line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")), "?")
+    mem = next((int(line.split()[1]) for line in open("/proc/meminfo") if line.startswith("MemTotal")), 0) / 2**20
+    rustc = subprocess.run(["rustc", "-V"], capture_output=True, text=True).stdout.strip()
+    import mcap
+    import numpy
+    import pyarrow
+    return (f"{os.cpu_count()} cores ({cpu}), {mem:.0f} GiB RAM, Linux {platform.release()}; {rustc}; "
+            f"Python {platform.python_version()}, numpy {numpy.__version__}, pyarrow {pyarrow.__version__}, "
+            f"mcap {mcap.__version__}")
+
+
+def check_outputs(b, frames):
+    """Smoke: the outputs are real and agree (row counts, every MCAP channel and count)."""
+    import pyarrow.parquet as pq
+    from mcap.reader import make_reader
+    t = pq.read_table(os.path.join(b.work, "pq", "parquet", "frames", "split=training"))
+    assert t.num_rows == frames, (t.num_rows, frames)
+    base = pq.read_table(os.path.join(b.work, "baseline.parquet"))
+    assert base.num_rows == frames
+
+    def counts(folder):
+        out = {}
+        for root, _, files in os.walk(folder):
+            for f in files:
+                if f.endswith(".mcap"):
+                    with open(os.path.join(root, f), "rb") as fh:
+                        s = make_reader(fh, validate_crcs=True).get_summary()
+                        for cid, n in s.statistics.channel_message_counts.items():
+                            topic = s.channels[cid].topic
+                            out[topic] = out.get(topic, 0) + n
+        return out
+
+    ours, theirs = counts(os.path.join(b.work, "mcap_all")), counts(os.path.join(b.work, "base_mcap_all"))
+    # The baseline writes the same channels (less our annotation topics, which this data has no use for).
+    for topic, n in theirs.items():
+        assert ours.get(topic) == n, (topic, ours.get(topic), n)
+    assert ours["/tactile/rgb_1"] == frames and ours["/robot_obs"] == frames, ours
+    st = json.load(open(os.path.join(b.work, "stats", "stats.json")))
+    bs = json.load(open(os.path.join(b.work, "base_stats.json")))
+    common = set(bs["columns"]) & set(st["columns"])
+    assert len(common) >= 100, sorted(common)
+    for name in common:
+        v = bs["columns"][name]
+        assert abs(st["columns"][name]["mean"] - v["mean"]) <= 1e-12 * max(1, abs(v["mean"])), name
+        assert st["columns"][name]["q50"] == v["q50"], name
+    print("  smoke: outputs read back and agree (Parquet rows, MCAP channels and counts, stats)")
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--frames", type=int, default=20000)
+    p.add_argument("--episode-len", type=int, default=5000)
+    p.add_argument("--scale-frames", type=int, default=0, help="also measure peak RSS on this many frames")
+    p.add_argument("--runs", type=int, default=5)
+    p.add_argument("--baseline-runs", type=int, default=3, help="runs of the slow Python baselines")
+    p.add_argument("--data-root", default="/tmp")
+    p.add_argument("--write", help="put the tables into this markdown file, between the bench markers")
+    p.add_argument("--smoke", action="store_true")
+    a = p.parse_args()
+    if a.smoke:
+        a.frames, a.episode_len, a.scale_frames = 120, 60, 0
+        sample = os.environ.get("CALVIN_SIM_SAMPLE") or os.path.join(ROOT, "..", "shared", "data", "calvin_sim_sample")
+        if not os.path.isdir(sample):
+            if os.environ.get("CALVIN_SIM_SAMPLE"):
+                raise SystemExit(f"bench: CALVIN_SIM_SAMPLE={sample} is not a folder")
+            print("bench smoke: skipped, no calvin_sim_sample beside the checkout (set CALVIN_SIM_SAMPLE)")
+            return
+    else:
+        subprocess.run(["cargo", "build", "--release", "--locked", "--quiet", "--bin", "calvin-tool",
+                        "--example", "npz_floor"], cwd=ROOT, check=True)
+    work = tempfile.mkdtemp(prefix="calvin-bench-out-")
+    data = (tempfile.mkdtemp(prefix="calvin-bench-smoke-") if a.smoke
+            else os.path.join(a.data_root, f"calvin-bench-{a.frames}"))
+    try:
+        ensure_data(data, a.frames, a.episode_len)
+        b = Bench(a, data, work)
+        results = measure(b, data, a.frames)
+        if a.smoke:
+            check_outputs(b, a.frames)
+            return
+        scale = None
+        if a.scale_frames:
+            big = os.path.join(a.data_root, f"calvin-bench-{a.scale_frames}")
+            ensure_data(big, a.scale_frames, a.episode_len)
+            scale = measure_scale(b, big, a.scale_frames)
+        text = report(results, scale, a)
+        print(text)
+        if a.write:
+            path = os.path.join(ROOT, a.write) if not os.path.isabs(a.write) else a.write
+            doc = open(path).read()
+            i, j = doc.index(BEGIN), doc.index(END)
+            with open(path, "w") as f:
+                f.write(doc[:i + len(BEGIN)] + "\n" + text + "\n" + doc[j:])
+            print(f"wrote {path}")
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        if a.smoke:
+            shutil.rmtree(data, ignore_errors=True)
+
+
+def measure(b, data, n):
+    w, tr = b.work, os.path.join(data, "training")
+    conv = [b.tool, "convert", data, "--force", "--quiet"]
+    r = {"frames": n}
+    print(f"{n} frames in {data}")
+    print("state only: frames table")
+    r["state"] = [
+        ("calvin-tool `convert --to parquet`", b.time("calvin-tool convert --to parquet",
+                                                      conv + ["--to", "parquet", "--out", f"{w}/pq"])),
+        ("Python: `np.load` 4 vectors/frame + pyarrow", b.time("python baseline_parquet.py",
+         [b.py, f"{HERE}/baseline_parquet.py", tr, f"{w}/baseline.parquet"], runs=b.a.baseline_runs)),
+        ("lower bound: open + inflate 4 vectors", b.time("npz_floor state", [b.floor, tr, "state"])),
+        ("lower bound via the `zip` crate", b.time("npz_floor state --zip-crate", [b.floor, tr, "state", "--zip-crate"])),
+    ]
+    print("full: every member to MCAP (--tactile)")
+    r["full"] = [
+        ("calvin-tool `convert --to mcap --tactile`", b.time("calvin-tool convert --to mcap --tactile",
+         conv + ["--to", "mcap", "--tactile", "--out", f"{w}/mcap_all"], clean=[f"{w}/mcap_all"], runs=3)),
+        ("Python: `np.load` every member + `mcap` writer", b.time("python baseline_mcap.py --tactile",
+         [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap_all", "--tactile"], clean=[f"{w}/base_mcap_all"],
+         runs=b.a.baseline_runs, warmup=False)),
+        ("lower bound: open + inflate all 10 members", b.time("npz_floor all", [b.floor, tr, "all"], runs=3)),
+        ("lower bound via the `zip` crate", b.time("npz_floor all --zip-crate", [b.floor, tr, "all", "--zip-crate"], runs=3)),
+    ]
+    print("cameras: default MCAP (state + 2 RGB + 2 depth)")
+    r["cameras"] = [
+        ("calvin-tool `convert --to mcap`", b.time("calvin-tool convert --to mcap",
+         conv + ["--to", "mcap", "--out", f"{w}/mcap"], clean=[f"{w}/mcap"], runs=3)),
+        ("Python: `np.load` 8 members + `mcap` writer", b.time("python baseline_mcap.py",
+         [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap"], clean=[f"{w}/base_mcap"],
+         runs=b.a.baseline_runs, warmup=False)),
+        ("lower bound: open + inflate 8 members", b.time("npz_floor images", [b.floor, tr, "images"], runs=3)),
+    ]
+    shutil.rmtree(f"{w}/base_mcap", ignore_errors=True)
+    shutil.rmtree(f"{w}/mcap", ignore_errors=True)
+    print("derived: on the Parquet output")
+    pq = f"{w}/pq"
+    r["derived"] = [
+        ("calvin-tool `stats`", b.time("calvin-tool stats", [b.tool, "stats", pq, "--out", f"{w}/stats", "--quiet"])),
+        ("Python: pyarrow + numpy stats", b.time("python baseline_stats.py",
+         [b.py, f"{HERE}/baseline_stats.py", f"{pq}/parquet/frames/split=training", f"{w}/base_stats.json"],
+         runs=b.a.baseline_runs)),
+        ("calvin-tool `windows` (labeled 64 + unlabeled 1024)", b.time("calvin-tool windows",
+         [b.tool, "windows", pq, "--out", f"{w}/win", "--quiet"], clean=[f"{w}/win"])),
+        ("calvin-tool `windows` from the npz", b.time("calvin-tool windows (npz)",
+         [b.tool, "windows", data, "--out", f"{w}/win2", "--quiet"], clean=[f"{w}/win2"])),
+    ]
+    return r
+
+
+def measure_scale(b, big, n):
+    print(f"peak RSS at {n} frames (one run each)")
+    w = b.work
+    out = []
+    for label, args, clean in [
+        ("`convert --to parquet`", ["--to", "parquet", "--out", f"{w}/big_pq"], f"{w}/big_pq"),
+        ("`convert --to mcap --tactile`", ["--to", "mcap", "--tactile", "--out", f"{w}/big_mcap"], f"{w}/big_mcap"),
+    ]:
+        t, rss = b.time(f"{n}: calvin-tool convert {args[1]}", [b.tool, "convert", big, "--force", "--quiet"] + args,
+                        clean=[clean], runs=1, warmup=False)
+        shutil.rmtree(clean, ignore_errors=True)
+        out.append((label, n, t, rss))
+    t, rss = b.time(f"{n}: npz_floor all", [b.floor, os.path.join(big, "training"), "all"], runs=1, warmup=False)
+    out.append(("lower bound, all members", n, t, rss))
+    return out
+
+
+def report(r, scale, a):
+    n = r["frames"]
+    fps = lambda t: f"{n / t:,.0f}"  # noqa: E731
+    lines = [f"Measured {datetime.date.today().isoformat()} by `python3 bench/run.py --frames {a.frames}"
+             f"{f' --scale-frames {a.scale_frames}' if a.scale_frames else ''} --runs {a.runs}"
+             f" --write docs/BENCHMARKS.md` on: {machine()}.", "",
+             f"{n:,} frames; times are the median of {a.runs} runs (Python baselines: {a.baseline_runs}; MCAP and "
+             "lower bounds of full and cameras: 3) after a warm-up run, warm page cache. Ratios: the baseline's time "
+             "over calvin-tool's (higher is better for us), and calvin-tool's time over the lower bound's "
+             "(1.0 is the floor).", ""]
+    for key, title in (("state", "State only (Parquet)"), ("full", "Full: every member to MCAP"),
+                       ("cameras", "Cameras: the default MCAP")):
+        rows = r[key]
+        ours = rows[0][1][0]
+        lines += [f"### {title}", "", "| command | time | frames/s | peak RSS | ratio |", "|:---|---:|---:|---:|---:|"]
+        for label, (t, rss) in rows:
+            if label.startswith("calvin-tool"):
+                ratio = "1.00"
+            elif label.startswith("Python"):
+                ratio = f"baseline / calvin-tool = **{t / ours:.1f}x**"
+            else:
+                ratio = f"calvin-tool / bound = **{ours / t:.2f}x**"
+            lines.append(f"| {label} | {t:.3f} s | {fps(t)} | {rss:.0f} MiB | {ratio} |")
+        lines.append("")
+    rows = r["derived"]
+    lines += ["### Derived outputs (from the Parquet output)", "", "| command | time | frames/s | peak RSS | ratio |",
+              "|:---|---:|---:|---:|---:|"]
+    st = rows[0][1][0]
+    for label, (t, rss) in rows:
+        ratio = f"baseline / calvin-tool = **{t / st:.1f}x**" if label.startswith("Python") else ""
+        lines.append(f"| {label} | {t:.3f} s | {fps(t)} | {rss:.0f} MiB | {ratio} |")
+    lines.append("")
+    if scale:
+        small = {r["state"][0][0]: r["state"][0][1], r["full"][0][0]: r["full"][0][1]}
+        lines += [f"### Peak RSS as the data grows ({n:,} vs {scale[0][1]:,} frames)", "",
+                  f"| command | RSS at {n:,} | RSS at {scale[0][1]:,} | time at {scale[0][1]:,} | frames/s |",
+                  "|:---|---:|---:|---:|---:|"]
+        small_rss = [small.get(f"calvin-tool {lbl}", (0, 0))[1] for lbl, *_ in scale[:2]] + [r["full"][2][1][1]]
+        for (label, m, t, rss), srss in zip(scale, small_rss):
+            lines.append(f"| {label} | {srss:.0f} MiB | {rss:.0f} MiB | {t:.2f} s | {m / t:,.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

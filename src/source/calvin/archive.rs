@@ -1,0 +1,344 @@
+//! The zip container of an npz, read with as few system calls as the job allows: one `pread` of
+//! the file's tail (end-of-central-directory record, zip64 records and the central directory of a
+//! CALVIN frame fit in 4 KiB), then one `pread` per run of wanted members that lie close together.
+//! A state-only job costs open + fstat + 2 reads + close per frame; a generic zip reader seeks and
+//! refills a buffer for every record (25+ calls a frame, measured in docs/BENCHMARKS.md).
+//!
+//! Every size comes from the file, so each is checked against the file's length and the caller's
+//! per-member limit before anything is allocated. DEFLATE (numpy's `savez_compressed`) and STORED
+//! (`savez`) members, CRC-32 verified. Whole members are inflated by libdeflate; npy headers alone
+//! (`validate --headers-only`) by flate2's streaming zlib-rs, which can stop after a few bytes.
+
+use std::fs::File;
+use std::os::unix::fs::FileExt;
+use std::path::Path;
+
+use flate2::{Decompress, FlushDecompress};
+
+use crate::error::{Error, Result};
+
+const EOCD_SIG: u32 = 0x0605_4b50;
+const ZIP64_LOCATOR_SIG: u32 = 0x0706_4b50;
+const ZIP64_EOCD_SIG: u32 = 0x0606_4b50;
+const CENTRAL_SIG: u32 = 0x0201_4b50;
+const LOCAL_SIG: u32 = 0x0403_4b50;
+const LOCAL_FIXED: usize = 30;
+/// A CALVIN npz has 10 members; anything with this many is not an npz we read.
+const MAX_ENTRIES: u64 = 1024;
+/// First tail read; CALVIN's central directory is about 1 KiB.
+const TAIL: u64 = 4096;
+/// Wanted members closer than this are fetched by one read (the gap is read and dropped).
+const COALESCE_GAP: u64 = 64 * 1024;
+/// Local header guess: fixed part, name, and numpy's 20-byte zip64 extra field.
+const LOCAL_GUESS: u64 = 128;
+
+#[derive(Debug, Clone)]
+pub struct Entry {
+    pub name: String,
+    method: u16,
+    crc: u32,
+    compressed: u64,
+    pub size: u64,
+    local_offset: u64,
+}
+
+pub struct Archive {
+    file: File,
+    len: u64,
+    pub entries: Vec<Entry>,
+}
+
+fn u16_at(b: &[u8], i: usize) -> u16 {
+    u16::from_le_bytes([b[i], b[i + 1]])
+}
+fn u32_at(b: &[u8], i: usize) -> u32 {
+    u32::from_le_bytes(b[i..i + 4].try_into().expect("4 bytes"))
+}
+fn u64_at(b: &[u8], i: usize) -> u64 {
+    u64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"))
+}
+
+/// A zip problem, phrased for the user (the caller adds the file name).
+type ZResult<T> = std::result::Result<T, String>;
+
+impl Archive {
+    /// Open and read the central directory. Errors name `path`.
+    pub fn open(path: &Path) -> Result<Archive> {
+        let file = File::open(path).map_err(|e| match e.kind() {
+            std::io::ErrorKind::NotFound => Error::new(path, "missing frame file"),
+            _ => Error::new(path, format!("cannot open: {e}")),
+        })?;
+        let len = file
+            .metadata()
+            .map_err(|e| Error::new(path, format!("cannot stat: {e}")))?
+            .len();
+        let mut a = Archive {
+            file,
+            len,
+            entries: Vec::new(),
+        };
+        a.entries = a
+            .central_directory()
+            .map_err(|e| Error::new(path, format!("not a readable npz (zip): {e}")))?;
+        Ok(a)
+    }
+
+    fn read_at(&self, offset: u64, n: u64) -> ZResult<Vec<u8>> {
+        if offset.checked_add(n).is_none_or(|end| end > self.len) {
+            return Err(format!(
+                "record at {offset} (+{n} bytes) runs past the end of the {}-byte file",
+                self.len
+            ));
+        }
+        let mut buf = vec![0u8; n as usize];
+        self.file
+            .read_exact_at(&mut buf, offset)
+            .map_err(|e| format!("read failed: {e}"))?;
+        Ok(buf)
+    }
+
+    fn central_directory(&self) -> ZResult<Vec<Entry>> {
+        if self.len < 22 {
+            return Err(format!("{} bytes, too short for a zip", self.len));
+        }
+        // numpy writes no archive comment, so the EOCD is the last 22 bytes; a commented zip
+        // needs up to 64 KiB more, read only then.
+        let far_start = self.len - (22 + 0xFFFF).min(self.len);
+        let mut tail_start_used = self.len - TAIL.min(self.len);
+        let mut tail = self.read_at(tail_start_used, self.len - tail_start_used)?;
+        let find = |t: &[u8]| {
+            (0..=t.len() - 22).rev().find(|&i| {
+                u32_at(t, i) == EOCD_SIG && i + 22 + u16_at(t, i + 20) as usize == t.len()
+            })
+        };
+        let mut at = find(&tail);
+        if at.is_none() && far_start < tail_start_used {
+            tail_start_used = far_start;
+            tail = self.read_at(far_start, self.len - far_start)?;
+            at = find(&tail);
+        }
+        let e = at.ok_or("no end-of-central-directory record (truncated?)")?;
+        let mut count = u16_at(&tail, e + 10) as u64;
+        let mut cd_size = u32_at(&tail, e + 12) as u64;
+        let mut cd_offset = u32_at(&tail, e + 16) as u64;
+        if count == 0xFFFF || cd_size == 0xFFFF_FFFF || cd_offset == 0xFFFF_FFFF {
+            if e < 20 || u32_at(&tail, e - 20) != ZIP64_LOCATOR_SIG {
+                return Err("zip64 sizes without a zip64 locator".into());
+            }
+            let z = u64_at(&tail, e - 20 + 8);
+            let rec = self.read_at(z, 56)?;
+            if u32_at(&rec, 0) != ZIP64_EOCD_SIG {
+                return Err("bad zip64 end-of-central-directory record".into());
+            }
+            count = u64_at(&rec, 32);
+            cd_size = u64_at(&rec, 40);
+            cd_offset = u64_at(&rec, 48);
+        }
+        if count > MAX_ENTRIES {
+            return Err(format!("{count} members claimed (an npz has a few)"));
+        }
+        if cd_offset.checked_add(cd_size).is_none_or(|x| x > self.len) || cd_size > 1 << 20 {
+            return Err("central directory outside the file".into());
+        }
+        // Usually inside the tail already read.
+        let cd = if cd_offset >= tail_start_used {
+            let s = (cd_offset - tail_start_used) as usize;
+            tail[s..s + cd_size as usize].to_vec()
+        } else {
+            self.read_at(cd_offset, cd_size)?
+        };
+        let mut entries = Vec::with_capacity(count as usize);
+        let mut p = 0usize;
+        for _ in 0..count {
+            if p + 46 > cd.len() || u32_at(&cd, p) != CENTRAL_SIG {
+                return Err("corrupt central directory".into());
+            }
+            let (n, x, c) = (
+                u16_at(&cd, p + 28) as usize,
+                u16_at(&cd, p + 30) as usize,
+                u16_at(&cd, p + 32) as usize,
+            );
+            if p + 46 + n + x + c > cd.len() {
+                return Err("corrupt central directory".into());
+            }
+            let mut ent = Entry {
+                name: String::from_utf8_lossy(&cd[p + 46..p + 46 + n]).into_owned(),
+                method: u16_at(&cd, p + 10),
+                crc: u32_at(&cd, p + 16),
+                compressed: u32_at(&cd, p + 20) as u64,
+                size: u32_at(&cd, p + 24) as u64,
+                local_offset: u32_at(&cd, p + 42) as u64,
+            };
+            zip64_extra(&cd[p + 46 + n..p + 46 + n + x], &mut ent)?;
+            if u16_at(&cd, p + 8) & 1 != 0 {
+                return Err(format!("{}: encrypted member", ent.name));
+            }
+            entries.push(ent);
+            p += 46 + n + x + c;
+        }
+        Ok(entries)
+    }
+
+    pub fn entry(&self, name: &str) -> Option<&Entry> {
+        self.entries.iter().find(|e| e.name == name)
+    }
+
+    /// Inflate the named members, each refused above its `limit` (before allocating). Members
+    /// near each other are fetched by one read. Results in the order asked.
+    pub fn read_members(&self, wanted: &[(&Entry, u64)]) -> ZResult<Vec<Vec<u8>>> {
+        for (e, limit) in wanted {
+            if e.size > *limit {
+                return Err(format!(
+                    "{}: {} bytes, more than a CALVIN {} can hold ({limit})",
+                    e.name,
+                    e.size,
+                    e.name.trim_end_matches(".npy")
+                ));
+            }
+            if e.compressed > self.len {
+                return Err(format!("{}: compressed size beyond the file", e.name));
+            }
+        }
+        let mut order: Vec<usize> = (0..wanted.len()).collect();
+        order.sort_by_key(|&i| wanted[i].0.local_offset);
+        let mut out: Vec<Vec<u8>> = vec![Vec::new(); wanted.len()];
+        let mut k = 0;
+        while k < order.len() {
+            // One span: members whose local records follow each other within COALESCE_GAP.
+            let lo = wanted[order[k]].0.local_offset;
+            let mut hi = self.record_end_guess(wanted[order[k]].0);
+            let mut j = k + 1;
+            while j < order.len() {
+                let e = wanted[order[j]].0;
+                if e.local_offset > hi + COALESCE_GAP {
+                    break;
+                }
+                hi = hi.max(self.record_end_guess(e));
+                j += 1;
+            }
+            let span = self.read_at(lo, hi - lo)?;
+            for &i in &order[k..j] {
+                let e = wanted[i].0;
+                out[i] = self.member_from_span(e, &span, lo)?;
+            }
+            k = j;
+        }
+        Ok(out)
+    }
+
+    /// End of a member's local record if its local header is no longer than LOCAL_GUESS.
+    fn record_end_guess(&self, e: &Entry) -> u64 {
+        (e.local_offset + LOCAL_GUESS + e.compressed).min(self.len)
+    }
+
+    fn member_from_span(&self, e: &Entry, span: &[u8], span_at: u64) -> ZResult<Vec<u8>> {
+        let s = (e.local_offset - span_at) as usize;
+        if s + LOCAL_FIXED > span.len() || u32_at(span, s) != LOCAL_SIG {
+            return Err(format!("{}: bad local header", e.name));
+        }
+        let hdr = LOCAL_FIXED + u16_at(span, s + 26) as usize + u16_at(span, s + 28) as usize;
+        let data_at = e.local_offset + hdr as u64;
+        let owned;
+        let data: &[u8] = if s + hdr + e.compressed as usize <= span.len() {
+            &span[s + hdr..s + hdr + e.compressed as usize]
+        } else {
+            // A local header longer than guessed: fetch this member alone.
+            owned = self.read_at(data_at, e.compressed)?;
+            &owned
+        };
+        let bytes = match e.method {
+            0 => {
+                if e.compressed != e.size {
+                    return Err(format!("{}: stored member with two sizes", e.name));
+                }
+                data.to_vec()
+            }
+            8 => inflate(data, e.size).map_err(|m| format!("{}: corrupt data: {m}", e.name))?,
+            m => {
+                return Err(format!(
+                    "{}: compression method {m} (npz uses DEFLATE)",
+                    e.name
+                ))
+            }
+        };
+        if crc32fast::hash(&bytes) != e.crc {
+            return Err(format!("{}: corrupt data: CRC-32 mismatch", e.name));
+        }
+        Ok(bytes)
+    }
+
+    /// The first `want` bytes of a member (an npy header), inflating only what they need.
+    pub fn member_prefix(&self, e: &Entry, want: usize) -> ZResult<Vec<u8>> {
+        let take = e.compressed.min(want as u64 * 2 + 1024);
+        let raw = self.read_at(e.local_offset, LOCAL_GUESS.min(self.len - e.local_offset))?;
+        if raw.len() < LOCAL_FIXED || u32_at(&raw, 0) != LOCAL_SIG {
+            return Err(format!("{}: bad local header", e.name));
+        }
+        let hdr = LOCAL_FIXED + u16_at(&raw, 26) as usize + u16_at(&raw, 28) as usize;
+        let data = self.read_at(e.local_offset + hdr as u64, take)?;
+        let want = want.min(e.size as usize);
+        match e.method {
+            0 => Ok(data[..want.min(data.len())].to_vec()),
+            8 => {
+                let mut out = Vec::with_capacity(want);
+                let mut d = Decompress::new(false);
+                d.decompress_vec(&data, &mut out, FlushDecompress::Sync)
+                    .map_err(|m| format!("{}: corrupt data: {m}", e.name))?;
+                Ok(out)
+            }
+            m => Err(format!(
+                "{}: compression method {m} (npz uses DEFLATE)",
+                e.name
+            )),
+        }
+    }
+}
+
+/// Zip64 extended information: the 64-bit values of fields stored as 0xFFFFFFFF, in this order.
+fn zip64_extra(mut x: &[u8], e: &mut Entry) -> ZResult<()> {
+    while x.len() >= 4 {
+        let (id, n) = (u16_at(x, 0), u16_at(x, 2) as usize);
+        if 4 + n > x.len() {
+            return Err(format!("{}: corrupt extra field", e.name));
+        }
+        if id == 1 {
+            let mut f = &x[4..4 + n];
+            for v in [&mut e.size, &mut e.compressed, &mut e.local_offset] {
+                if *v == 0xFFFF_FFFF {
+                    if f.len() < 8 {
+                        return Err(format!("{}: short zip64 field", e.name));
+                    }
+                    *v = u64_at(f, 0);
+                    f = &f[8..];
+                }
+            }
+        }
+        x = &x[4 + n..];
+    }
+    Ok(())
+}
+
+thread_local! {
+    // libdeflate's state (~32 KiB of tables), made once per thread.
+    static INFLATER: std::cell::RefCell<libdeflater::Decompressor> =
+        std::cell::RefCell::new(libdeflater::Decompressor::new());
+}
+
+/// Raw DEFLATE of a whole member into exactly `size` bytes (the central directory's claim,
+/// already bounded): libdeflate decodes a buffer whole, ~30% less CPU than a streaming zlib
+/// (docs/BENCHMARKS.md), and refuses output beyond the buffer.
+fn inflate(data: &[u8], size: u64) -> std::result::Result<Vec<u8>, String> {
+    let mut out = vec![0u8; size as usize];
+    let n = INFLATER
+        .with(|d| d.borrow_mut().deflate_decompress(data, &mut out))
+        .map_err(|e| match e {
+            libdeflater::DecompressionError::InsufficientSpace => {
+                format!("inflates to more than the {size} bytes claimed")
+            }
+            libdeflater::DecompressionError::BadData => "invalid DEFLATE stream".to_string(),
+        })?;
+    if n as u64 != size {
+        return Err(format!("inflated {n} of {size} bytes"));
+    }
+    Ok(out)
+}
