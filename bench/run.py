@@ -211,6 +211,9 @@ def measure(b, data, n):
         ("lower bound: open + inflate all 10 members", b.time("npz_floor all", [b.floor, tr, "all"], runs=3)),
         ("lower bound via the `zip` crate", b.time("npz_floor all --zip-crate", [b.floor, tr, "all", "--zip-crate"], runs=3)),
     ]
+    if not b.a.smoke:  # the smoke check reads them; here they only take disk (2 x 3 GB at 20k)
+        shutil.rmtree(f"{w}/mcap_all", ignore_errors=True)
+        shutil.rmtree(f"{w}/base_mcap_all", ignore_errors=True)
     print("cameras: default MCAP (state + 2 RGB + 2 depth)")
     r["cameras"] = [
         ("calvin-tool `convert --to mcap`", b.time("calvin-tool convert --to mcap",

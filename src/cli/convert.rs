@@ -25,7 +25,7 @@ use crate::model::{BlockOrder, Episode, Frame};
 use crate::progress;
 use crate::schema::{DiffDirection, ObsSchema};
 use crate::sink::{mcap as mcap_sink, parquet as pq, temp_name, Written};
-use crate::source::{Dataset, FrameStore, Split, CHUNK, DEFAULT_LANG};
+use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Target {
@@ -178,13 +178,19 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let mut w =
             pq::FramesWriter::new(&dir, &s.name, layout, a.row_group_rows, a.rows_per_file)?;
         let pb = progress::bar(s.frame_count(), &format!("{} parquet", s.name), a.quiet);
-        pipelined_rows(s, CHUNK, a.block_order, a.scene_diff, |ep, frames, rows| {
-            for (f, row) in frames.iter().zip(rows) {
-                w.push(ep.scene, ep.index, f.frame, pq::row_values(row, a.schema))?;
-            }
-            pb.inc(frames.len() as u64);
-            Ok(())
-        })?;
+        pipelined_rows(
+            s,
+            PIPE_CHUNK,
+            a.block_order,
+            a.scene_diff,
+            |ep, frames, rows| {
+                for (f, row) in frames.iter().zip(rows) {
+                    w.push(ep.scene, ep.index, f.frame, pq::row_values(row, a.schema))?;
+                }
+                pb.inc(frames.len() as u64);
+                Ok(())
+            },
+        )?;
         pb.finish_and_clear();
         written.extend(w.finish()?);
     }
@@ -264,9 +270,13 @@ fn finish(
 
 type RowChunk = (usize, Vec<Frame>, Vec<[f64; WIDTH]>);
 
-/// Every episode's frames and feature rows, in order, a chunk at a time. A producer thread reads
-/// (inflating in parallel on the rayon pool) and computes the rows while `f` runs here, so
-/// reading overlaps with encoding and compressing the output. Scene diffs need a frame's
+/// Frames read per parallel batch in `convert --to parquet`: small, so the writer starts early.
+const PIPE_CHUNK: u64 = 512;
+
+/// Every episode's frames and feature rows, in order, a chunk at a time, through three stages
+/// that overlap: a reader thread (inflating in parallel on the rayon pool), a thread computing
+/// the feature rows, and `f` on this thread (encoding and compressing the output). The reader
+/// never waits for rows or the writer unless their queues are full. Scene diffs need a frame's
 /// neighbours: the last frame of each chunk is held back until the next one arrives.
 fn pipelined_rows(
     s: &Split,
@@ -275,40 +285,58 @@ fn pipelined_rows(
     diff: DiffDirection,
     mut f: impl FnMut(&Episode, &[Frame], &[[f64; WIDTH]]) -> Result<()>,
 ) -> Result<()> {
+    let stopped = || Error::msg("the writer stopped");
     std::thread::scope(|scope| {
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<RowChunk>>(2);
+        // (episode, frames, episode complete)
+        // 32 chunks (~7 MB) of slack: the reader runs ahead while the writer flushes a row group.
+        let (ftx, frx) = std::sync::mpsc::sync_channel::<Result<(usize, Vec<Frame>, bool)>>(32);
+        let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<RowChunk>>(2);
         scope.spawn(move || {
             for (k, ep) in s.episodes.iter().enumerate() {
-                let mut prev: Option<Frame> = None;
-                let mut pending: Vec<Frame> = Vec::new();
-                // Rows of all pending frames but the last `hold`, with `prev` as context.
-                let emit = |pending: &mut Vec<Frame>, prev: &mut Option<Frame>, hold: usize| {
-                    let n = pending.len().saturating_sub(hold);
-                    if n == 0 {
-                        return Ok(());
-                    }
-                    let ctx: Vec<Frame> = prev.iter().chain(pending.iter()).cloned().collect();
-                    let off = usize::from(prev.is_some());
-                    let rows =
-                        features::episode_rows(&ctx, ep.scene, order, diff)[off..off + n].to_vec();
-                    let frames: Vec<Frame> = pending.drain(..n).collect();
-                    *prev = frames.last().cloned();
-                    tx.send(Ok((k, frames, rows)))
-                        .map_err(|_| Error::msg("the writer stopped"))
-                };
                 let r = s
                     .for_each_chunk_of(ep, chunk, |c| {
-                        pending.extend_from_slice(c);
-                        emit(&mut pending, &mut prev, 1)
+                        ftx.send(Ok((k, c.to_vec(), false))).map_err(|_| stopped())
                     })
-                    .and_then(|_| emit(&mut pending, &mut prev, 0));
+                    .and_then(|_| ftx.send(Ok((k, Vec::new(), true))).map_err(|_| stopped()));
                 if let Err(e) = r {
-                    let _ = tx.send(Err(e));
+                    let _ = ftx.send(Err(e));
                     return;
                 }
             }
         });
-        for m in rx {
+        scope.spawn(move || {
+            let mut prev: Option<Frame> = None;
+            let mut pending: Vec<Frame> = Vec::new();
+            for m in frx {
+                let (k, c, complete) = match m {
+                    Ok(x) => x,
+                    Err(e) => {
+                        let _ = rtx.send(Err(e));
+                        return;
+                    }
+                };
+                pending.extend(c);
+                // Rows of all pending frames but the last (unless the episode is complete),
+                // with `prev` as the context of the first.
+                let n = pending.len().saturating_sub(usize::from(!complete));
+                if n > 0 {
+                    let ctx: Vec<Frame> = prev.iter().chain(pending.iter()).cloned().collect();
+                    let off = usize::from(prev.is_some());
+                    let ep = &s.episodes[k];
+                    let rows =
+                        features::episode_rows(&ctx, ep.scene, order, diff)[off..off + n].to_vec();
+                    let frames: Vec<Frame> = pending.drain(..n).collect();
+                    prev = frames.last().cloned();
+                    if rtx.send(Ok((k, frames, rows))).is_err() {
+                        return;
+                    }
+                }
+                if complete {
+                    prev = None;
+                }
+            }
+        });
+        for m in rrx {
             let (k, frames, rows) = m?;
             f(&s.episodes[k], &frames, &rows)?;
         }
@@ -357,13 +385,13 @@ fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
             first = last + 1;
         }
     }
-    // Files are written PARALLEL_FILES at a time: each file's zstd runs serially in its writer
+    // Files are written one per core at a time: each file's zstd runs serially in its writer
     // thread, and with one writer the inflating cores wait on it (docs/BENCHMARKS.md). Every
     // writer shares the rayon pool for reading and encoding.
     let pb = progress::bar(s.frame_count(), &format!("{} mcap", s.name), a.quiet);
     let next = std::sync::atomic::AtomicUsize::new(0);
     let failed = std::sync::atomic::AtomicBool::new(false);
-    let workers = PARALLEL_FILES.min(slices.len()).max(1);
+    let workers = rayon::current_num_threads().min(slices.len()).max(1);
     let results: Vec<Vec<(usize, Result<Written>)>> = std::thread::scope(|scope| {
         let handles: Vec<_> = (0..workers)
             .map(|_| {
@@ -392,10 +420,6 @@ fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
     all.sort_by_key(|(i, _)| *i);
     all.into_iter().map(|(_, r)| r).collect()
 }
-
-/// MCAP files written at once (see `write_mcap`); two keep both cores busy on this 2-core design
-/// target, and more only add memory (each holds a few batches of frames in flight).
-const PARALLEL_FILES: usize = 2;
 
 pub fn conventions() -> serde_json::Value {
     json!({
@@ -428,7 +452,7 @@ mod tests {
                 want.extend(frames.iter().map(|f| f.frame).zip(rows));
             }
             assert!(want.iter().any(|(_, r)| r[53..].iter().any(|&d| d != 0.0)));
-            for chunk in [1, 2, 7, 64, CHUNK] {
+            for chunk in [1, 2, 7, 64, crate::source::CHUNK] {
                 let mut got = Vec::new();
                 pipelined_rows(s, chunk, BlockOrder::Colour, diff, |_, frames, rows| {
                     got.extend(frames.iter().map(|f| f.frame).zip(rows.iter().copied()));

@@ -17,6 +17,7 @@
 use std::path::PathBuf;
 use std::process::ExitCode;
 
+use rayon::prelude::*;
 use serde_json::{json, Map, Value};
 
 use crate::cli::convert::write_json;
@@ -151,26 +152,23 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let pb = progress::bar(n_frames, &a.split, a.quiet);
     for ep in episodes {
         let frames = s.episode_frames(ep, |n| pb.inc(n))?;
-        for (f, row) in frames.iter().zip(features::episode_rows(
-            &frames,
-            ep.scene,
-            a.block_order,
-            a.scene_diff,
-        )) {
-            for (c, x) in cols.iter_mut().zip(row) {
-                c.add(x);
-            }
-            for (p, &x) in raw_scene.iter_mut().zip(&f.scene_obs) {
-                p.add(x);
-            }
-        }
+        let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
+        // Columns are independent (and exact sums do not depend on order): one task each.
+        cols.par_iter_mut().enumerate().for_each(|(j, c)| {
+            c.values.reserve(rows.len());
+            rows.iter().for_each(|r| c.add(r[j]));
+        });
+        raw_scene.par_iter_mut().enumerate().for_each(|(j, p)| {
+            frames.iter().for_each(|f| p.add(f.scene_obs[j]));
+        });
     }
     pb.finish_and_clear();
+    let summaries: Vec<Value> = cols.par_iter_mut().map(|c| c.summary()).collect();
     let mut columns = Map::new();
     let mut partials = Map::new();
-    for (f, c) in fields.iter().zip(cols.iter_mut()) {
+    for ((f, c), summary) in fields.iter().zip(&cols).zip(summaries) {
         partials.insert(f.name.clone(), c.partial.to_json());
-        columns.insert(f.name.clone(), c.summary());
+        columns.insert(f.name.clone(), summary);
     }
     let ro: Vec<&Partial> = cols[..15].iter().map(|c| &c.partial).collect();
     let act: Vec<&Partial> = cols[39..46].iter().map(|c| &c.partial).collect();

@@ -193,8 +193,14 @@ fn register<W: std::io::Write + std::io::Seek>(
     Ok(Channels { ids })
 }
 
-/// A RawImage message, encoded with the pixels copied once: the other fields by the foxglove
-/// schema's encoder, then `data` (field 6) appended (protobuf fields may come in any order).
+/// An encoded message: bytes `buf[start..]` (images are encoded in place, see [`image_message`]).
+type Msg = (Ch, Vec<u8>, usize);
+
+/// A RawImage message built around its pixels without copying them: `buf[data]` holds the pixels
+/// (after an npy header, or a reserved prefix); the other fields are encoded by the foxglove schema's
+/// encoder and written just before them, followed by the `data` field's tag and length (protobuf
+/// fields may come in any order). Returns the buffer and where the message starts in it.
+#[allow(clippy::too_many_arguments)]
 fn image_message(
     ns: u64,
     frame_id: &str,
@@ -202,8 +208,9 @@ fn image_message(
     w: u32,
     encoding: &str,
     bytes_per_px: u32,
-    data: &[u8],
-) -> Vec<u8> {
+    mut buf: Vec<u8>,
+    data: std::ops::Range<usize>,
+) -> (Vec<u8>, usize) {
     let head = RawImage {
         timestamp: ts(ns),
         frame_id: frame_id.into(),
@@ -213,27 +220,43 @@ fn image_message(
         step: w * bytes_per_px,
         data: Default::default(),
     };
-    let mut v = Vec::with_capacity(head.encoded_len().unwrap_or(64) + 11 + data.len());
-    head.encode(&mut v).expect("a Vec grows");
-    v.push(6 << 3 | 2); // field 6, length-delimited
+    let mut hb = Vec::with_capacity(head.encoded_len().unwrap_or(64) + 11);
+    head.encode(&mut hb).expect("a Vec grows");
+    hb.push(6 << 3 | 2); // field 6, length-delimited
     let mut n = data.len() as u64;
     while n >= 0x80 {
-        v.push(n as u8 | 0x80);
+        hb.push(n as u8 | 0x80);
         n >>= 7;
     }
-    v.push(n as u8);
-    v.extend_from_slice(data);
-    v
+    hb.push(n as u8);
+    buf.truncate(data.end);
+    if hb.len() <= data.start {
+        let start = data.start - hb.len();
+        buf[start..data.start].copy_from_slice(&hb);
+        (buf, start)
+    } else {
+        // Not reached for CALVIN's members (npy headers are 128 bytes, ours ~50): copy.
+        hb.extend_from_slice(&buf[data]);
+        (hb, 0)
+    }
 }
 
-/// Split a (H, W, 2C) tactile array into its two sensors' (H, W, C) planes.
+/// Room left before split tactile planes for their message header.
+const PREFIX: usize = 96;
+
+/// Split a (H, W, 2C) tactile array into its two sensors' (H, W, C) planes, each after PREFIX
+/// bytes of room for [`image_message`].
 fn split_channels(data: &[u8], h: usize, w: usize, item: usize, c: usize) -> [Vec<u8>; 2] {
     let px = c * item;
-    let mut a = Vec::with_capacity(h * w * px);
-    let mut b = Vec::with_capacity(h * w * px);
-    for p in data.chunks_exact(2 * px).take(h * w) {
-        a.extend_from_slice(&p[..px]);
-        b.extend_from_slice(&p[px..]);
+    let mut a = vec![0u8; PREFIX + h * w * px];
+    let mut b = vec![0u8; PREFIX + h * w * px];
+    for ((p, x), y) in data
+        .chunks_exact(2 * px)
+        .zip(a[PREFIX..].chunks_exact_mut(px))
+        .zip(b[PREFIX..].chunks_exact_mut(px))
+    {
+        x.copy_from_slice(&p[..px]);
+        y.copy_from_slice(&p[px..]);
     }
     [a, b]
 }
@@ -285,39 +308,44 @@ const TACTILE: [([Ch; 2], Key, &str, usize, usize); 2] = [
 
 /// Everything one npz frame contributes, from a single open and one read of the file: the state
 /// vectors and the camera (and tactile) members, encoded.
-fn npz_frame_messages(
-    dir: &Path,
-    frame: u64,
-    scene: Scene,
-    opts: &Options,
-) -> Result<Vec<(Ch, Vec<u8>)>> {
+fn npz_frame_messages(dir: &Path, frame: u64, scene: Scene, opts: &Options) -> Result<Vec<Msg>> {
     let z = Npz::open(&npz::frame_file(dir, frame))?;
     let mut keys: Vec<Key> = npz::STATE.to_vec();
     keys.extend(CAMERAS.iter().map(|c| c.1));
     if opts.tactile {
         keys.extend(TACTILE.iter().map(|t| t.1));
     }
-    let bufs = z.members(&keys)?;
+    let mut bufs = z.members(&keys)?;
     let f = z.frame_from(frame, &bufs[..4])?;
     let ns = frame_ns(frame);
     let mut planes = Vec::with_capacity(8);
-    for ((ch, key, frame_id, encoding, bpp), buf) in CAMERAS.into_iter().zip(&bufs[4..]) {
+    for (i, (ch, key, frame_id, encoding, bpp)) in CAMERAS.into_iter().enumerate() {
         let (h, w) = (key.shape[0] as u32, key.shape[1] as u32);
-        let r = z.data_in(key, buf)?;
-        planes.push((
-            ch,
-            image_message(ns, frame_id, h, w, encoding, bpp, &buf[r]),
-        ));
+        let buf = std::mem::take(&mut bufs[4 + i]);
+        let r = z.data_in(key, &buf)?;
+        let (m, start) = image_message(ns, frame_id, h, w, encoding, bpp, buf, r);
+        planes.push((ch, m, start));
     }
     if opts.tactile {
-        for ((chs, key, encoding, item, c), buf) in TACTILE.into_iter().zip(&bufs[8..]) {
+        for (i, (chs, key, encoding, item, c)) in TACTILE.into_iter().enumerate() {
             let (h, w) = (key.shape[0] as usize, key.shape[1] as usize);
+            let buf = &bufs[8 + i];
             let r = z.data_in(key, buf)?;
             let sensors = split_channels(&buf[r], h, w, item, c);
             for (k, (ch, data)) in chs.into_iter().zip(sensors).enumerate() {
                 let (fid, px) = (format!("tactile_{k}"), (item * c) as u32);
-                let m = image_message(ns, &fid, h as u32, w as u32, encoding, px, &data);
-                planes.push((ch, m));
+                let end = data.len();
+                let (m, start) = image_message(
+                    ns,
+                    &fid,
+                    h as u32,
+                    w as u32,
+                    encoding,
+                    px,
+                    data,
+                    PREFIX..end,
+                );
+                planes.push((ch, m, start));
             }
         }
     }
@@ -325,12 +353,7 @@ fn npz_frame_messages(
 }
 
 /// The encoded messages of one frame, in write order.
-fn frame_messages(
-    f: &Frame,
-    scene: Scene,
-    opts: &Options,
-    images: Vec<(Ch, Vec<u8>)>,
-) -> Vec<(Ch, Vec<u8>)> {
+fn frame_messages(f: &Frame, scene: Scene, opts: &Options, images: Vec<Msg>) -> Vec<Msg> {
     let ns = frame_ns(f.frame);
     let names = |v: Vec<schema::Field>| v.into_iter().map(|x| x.name).collect::<Vec<_>>();
     let so = f.so(scene, opts.block_order);
@@ -338,18 +361,22 @@ fn frame_messages(
         (
             Ch::RobotObs,
             cdr::joint_state(ns, &names(schema::ro()), &f.robot_obs),
+            0,
         ),
         (
             Ch::SceneObs,
             cdr::joint_state(ns, &names(schema::so(opts.block_order)), &so),
+            0,
         ),
         (
             Ch::Actions,
             cdr::joint_state(ns, &names(schema::action()), &f.actions),
+            0,
         ),
         (
             Ch::RelActions,
             cdr::joint_state(ns, &names(schema::rel_action()), &f.rel_actions),
+            0,
         ),
     ];
     // TF: world -> tcp, and world -> each block by colour (whatever the SO order of the file).
@@ -362,7 +389,7 @@ fn frame_messages(
             &colour[6 + 6 * c..12 + 6 * c],
         ));
     }
-    out.push((Ch::Tf, pb(&FrameTransforms { transforms: tfs })));
+    out.push((Ch::Tf, pb(&FrameTransforms { transforms: tfs }), 0));
     out.extend(images);
     out
 }
@@ -641,14 +668,14 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
     anns.sort_by_key(|a| (a.start, a.index));
     let mut next_ann = 0;
     let slots = Slots::new(IN_FLIGHT);
-    let encode = |i: usize| -> Result<Vec<(Ch, Vec<u8>)>> {
+    let encode = |i: usize| -> Result<Vec<Msg>> {
         Ok(match &npz_dir {
             Some(d) => npz_frame_messages(d, ids[i], ep.scene, opts)?,
             None => frame_messages(&frames[i], ep.scene, opts, Vec::new()),
         })
     };
     let r = std::thread::scope(|scope| -> Result<()> {
-        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Vec<(Ch, Vec<u8>)>>)>();
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Vec<Msg>>)>();
         let (slots, encode, n) = (&slots, &encode, ids.len());
         scope.spawn(move || {
             // Spawns from this (non-pool) thread; the pool runs them.
@@ -664,7 +691,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
                 }
             });
         });
-        let mut ready: BTreeMap<usize, Result<Vec<(Ch, Vec<u8>)>>> = BTreeMap::new();
+        let mut ready: BTreeMap<usize, Result<Vec<Msg>>> = BTreeMap::new();
         let mut next = 0;
         let mut unreported = 0u64;
         for (i, r) in rx {
@@ -676,8 +703,8 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
                 if frame == s.first {
                     send(&mut w, Ch::Scene, frame, &scene_update(ns, ep.scene))?;
                 }
-                for (c, data) in msgs {
-                    send(&mut w, c, frame, &data)?;
+                for (c, data, start) in msgs {
+                    send(&mut w, c, frame, &data[start..])?;
                 }
                 while next_ann < anns.len() && anns[next_ann].start <= frame {
                     let a = anns[next_ann];
@@ -709,8 +736,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
     r?;
     w.finish().map_err(mcap_err)?;
     let buf = w.into_inner();
-    let file = buf
-        .into_inner()
+    buf.into_inner()
         .map_err(|e| Error::new(tmp, e.to_string()))?;
-    file.sync_all().at(tmp)
+    Ok(())
 }

@@ -82,13 +82,12 @@ impl NpyWriter {
                 format!("wrote {} rows, declared {}", self.rows, self.want_rows),
             ));
         }
-        let file = self
-            .w
+        // into_inner flushes the buffer and reports a failed write; the file closes on drop.
+        self.w
             .take()
             .expect("open")
             .into_inner()
             .map_err(|e| Error::new(&self.tmp, e.to_string()))?;
-        file.sync_all().at(&self.tmp)?;
         std::fs::rename(&self.tmp, &self.path).at(&self.path)?;
         let bytes = std::fs::metadata(&self.path).at(&self.path)?.len();
         Ok(Written {

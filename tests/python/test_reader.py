@@ -95,3 +95,30 @@ def test_abc_red_block_follows_calvins_slot_per_scene(tool):
 def test_raw_block_order_keeps_calvins_slots(tool):
     rows = dump(tool, cn.FIXTURES / "mini_ABC", "--block-order", "raw")
     assert all(r["so"] == r["scene_obs"] for r in rows)
+
+
+def test_a_calvin_sized_annotation_file_reads(tool, tmp_path):
+    """task_ABCD_D has ~23k annotations; every indx value is an np.int64 pickled against one memoized
+    dtype, and task names and instructions are memo references to shared strings. An output budget of
+    4x the input refused such a file at 624 annotations; this one has 25,000."""
+    import shutil
+    import sys
+    sys.path.insert(0, str(cn.FIXTURES))
+    import make_fixtures as mf
+    folder = tmp_path / "training"
+    shutil.copytree(cn.FIXTURES / "mini_D" / "training", folder)
+    eps, _ = cn.episodes(folder)
+    names = mf.tasks()
+    instructions = {t: t.replace("_", " ") for t in names}
+    anns = []
+    for k in range(25000):
+        a, b = eps[k % len(eps)]
+        s = a + k % (b - a - 8)
+        task = names[k % len(names)]
+        anns.append((s, s + 8, task, instructions[task]))
+    mf.save_lang(str(folder / "lang_annotations"), anns, np.random.default_rng(1), 16)
+    doc = json.loads(tool("info", folder, "--json").stdout)
+    (l,) = [l for l in doc["splits"][0]["lang_folders"] if l["name"] == "lang_annotations"]
+    assert l["annotations"] == 25000
+    assert [t["annotations"] for t in l["tasks"]] == [sum(1 for x in anns if x[2] == n) for n in names]
+    assert doc["splits"][0]["problems"] == []

@@ -170,6 +170,10 @@ impl Archive {
                 local_offset: u32_at(&cd, p + 42) as u64,
             };
             zip64_extra(&cd[p + 46 + n..p + 46 + n + x], &mut ent)?;
+            // Checked here, so that offset arithmetic later cannot overflow or leave the file.
+            if ent.local_offset + LOCAL_FIXED as u64 > self.len || ent.compressed > self.len {
+                return Err(format!("{}: member outside the file", ent.name));
+            }
             if u16_at(&cd, p + 8) & 1 != 0 {
                 return Err(format!("{}: encrypted member", ent.name));
             }
@@ -181,6 +185,13 @@ impl Archive {
 
     pub fn entry(&self, name: &str) -> Option<&Entry> {
         self.entries.iter().find(|e| e.name == name)
+    }
+
+    /// The member `<key>.npy`, found without building its name.
+    pub fn npy_entry(&self, key: &str) -> Option<&Entry> {
+        self.entries.iter().find(|e| {
+            e.name.len() == key.len() + 4 && e.name.starts_with(key) && e.name.ends_with(".npy")
+        })
     }
 
     /// Inflate the named members, each refused above its `limit` (before allocating). Members
@@ -341,4 +352,98 @@ fn inflate(data: &[u8], size: u64) -> std::result::Result<Vec<u8>, String> {
         return Err(format!("inflated {n} of {size} bytes"));
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A numpy-written frame from the fixtures, patched by `f`, opened from a temp file.
+    fn open_patched(f: impl FnOnce(&mut Vec<u8>)) -> Result<Archive> {
+        let src = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("fixtures/mini_D/training/episode_0000070.npz");
+        let mut bytes = std::fs::read(src).unwrap();
+        f(&mut bytes);
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("episode_0000070.npz");
+        std::fs::write(&p, &bytes).unwrap();
+        Archive::open(&p)
+    }
+
+    fn central(bytes: &[u8]) -> usize {
+        let e = bytes.len() - 22;
+        assert_eq!(u32_at(bytes, e), EOCD_SIG, "numpy writes no comment");
+        u32_at(bytes, e + 16) as usize
+    }
+
+    fn all_members(a: &Archive) -> std::result::Result<Vec<Vec<u8>>, String> {
+        let wanted: Vec<_> = a.entries.iter().map(|e| (e, 1 << 20)).collect();
+        a.read_members(&wanted)
+    }
+
+    #[test]
+    fn reads_numpy_members_with_their_crc() {
+        let a = open_patched(|_| ()).unwrap();
+        let names: Vec<_> = a.entries.iter().map(|e| e.name.as_str()).collect();
+        assert_eq!(
+            &names[..4],
+            [
+                "actions.npy",
+                "rel_actions.npy",
+                "robot_obs.npy",
+                "scene_obs.npy"
+            ]
+        );
+        let bufs = all_members(&a).unwrap();
+        for (e, b) in a.entries.iter().zip(&bufs) {
+            assert_eq!(b.len() as u64, e.size);
+            assert_eq!(&b[..6], b"\x93NUMPY", "{}", e.name);
+        }
+    }
+
+    #[test]
+    fn lying_offsets_and_sizes_are_errors_not_panics() {
+        // local header offset of the first entry far beyond the file
+        let e = open_patched(|b| {
+            let c = central(b);
+            b[c + 42..c + 46].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
+        });
+        assert!(e.is_err_and(|e| e.detail.contains("outside the file")));
+        // compressed size larger than the file
+        let e = open_patched(|b| {
+            let c = central(b);
+            b[c + 20..c + 24].copy_from_slice(&0x7FFF_FFF0u32.to_le_bytes());
+        });
+        assert!(e.is_err_and(|e| e.detail.contains("outside the file")));
+        // a claimed uncompressed size of 4 GiB: refused against the limit before allocating
+        let a = open_patched(|b| {
+            let c = central(b);
+            b[c + 24..c + 28].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
+        })
+        .unwrap();
+        let err = all_members(&a).unwrap_err();
+        assert!(err.contains("more than a CALVIN actions can hold"), "{err}");
+        // a size that is smaller than the data: the inflater stops, it does not overrun
+        let a = open_patched(|b| {
+            let c = central(b);
+            b[c + 24..c + 28].copy_from_slice(&10u32.to_le_bytes());
+        })
+        .unwrap();
+        let err = all_members(&a).unwrap_err();
+        assert!(err.contains("actions.npy: corrupt data"), "{err}");
+        // central directory claimed beyond the end, and a count no npz has
+        let e = open_patched(|b| {
+            let n = b.len();
+            b[n - 6..n - 2].copy_from_slice(&0xFFFF_FF00u32.to_le_bytes());
+        });
+        assert!(e.is_err());
+        let e = open_patched(|b| {
+            let n = b.len();
+            b[n - 12..n - 10].copy_from_slice(&0xFFFEu16.to_le_bytes());
+        });
+        assert!(e.is_err());
+        // the last bytes cut off: no end record
+        let e = open_patched(|b| b.truncate(b.len() - 5));
+        assert!(e.is_err_and(|e| e.detail.contains("end-of-central-directory")));
+    }
 }

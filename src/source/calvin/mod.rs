@@ -154,11 +154,17 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
         }
     }
 
+    // One listing of the folder (500k entries in CALVIN): frame files and language folders.
     let mut frame_files = Vec::new();
+    let mut lang_names = Vec::new();
     for entry in std::fs::read_dir(dir).at(dir)? {
         let entry = entry.at(dir)?;
-        if let Some(id) = entry.file_name().to_str().and_then(npz::frame_id) {
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if let Some(id) = npz::frame_id(name) {
             frame_files.push(id);
+        } else if name.starts_with("lang_") && entry.path().join("auto_lang_ann.npy").is_file() {
+            lang_names.push(name.to_string());
         }
     }
     frame_files.sort_unstable();
@@ -177,24 +183,12 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
         notes,
         store: FrameStore::Npz(dir.to_path_buf()),
     };
-    split.lang = lang_folders(&mut split)?;
+    split.lang = lang_folders(&mut split, lang_names)?;
     Ok(split)
 }
 
 /// `lang_annotations/` first, then every `lang_<model>/` in name order.
-fn lang_folders(split: &mut Split) -> Result<Vec<LangFolder>> {
-    let mut names: Vec<String> = std::fs::read_dir(&split.dir)
-        .at(&split.dir)?
-        .filter_map(|e| e.ok())
-        // Name first: the split holds one npz per frame, and each stat costs a syscall.
-        .filter(|e| {
-            e.file_name()
-                .to_str()
-                .is_some_and(|n| n.starts_with("lang_"))
-        })
-        .filter(|e| e.path().join("auto_lang_ann.npy").is_file())
-        .filter_map(|e| e.file_name().to_str().map(String::from))
-        .collect();
+fn lang_folders(split: &mut Split, mut names: Vec<String>) -> Result<Vec<LangFolder>> {
     names.sort_by_key(|n| (n != DEFAULT_LANG, n.clone()));
     let mut out = Vec::new();
     for name in names {

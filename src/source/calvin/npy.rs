@@ -284,6 +284,29 @@ impl<'a> Npy<'a> {
         })
     }
 
+    /// [`Npy::to_f64`] into a slice of exactly the array's length, without allocating.
+    pub fn fill_f64(&self, out: &mut [f64]) -> Result<()> {
+        let bytes = self.plain(&["<f8", "<f4"])?;
+        let item = if self.header.descr == "<f8" { 8 } else { 4 };
+        if bytes.len() != out.len() * item {
+            return Err(Error::msg(format!(
+                "{} values, expected {}",
+                bytes.len() / item,
+                out.len()
+            )));
+        }
+        if item == 8 {
+            for (o, c) in out.iter_mut().zip(bytes.chunks_exact(8)) {
+                *o = f64::from_le_bytes(c.try_into().unwrap());
+            }
+        } else {
+            for (o, c) in out.iter_mut().zip(bytes.chunks_exact(4)) {
+                *o = f32::from_le_bytes(c.try_into().unwrap()) as f64;
+            }
+        }
+        Ok(())
+    }
+
     pub fn to_f32(&self) -> Result<Vec<f32>> {
         let bytes = self.plain(&["<f4"])?;
         Ok(bytes

@@ -175,11 +175,10 @@ impl Npz {
     pub fn members(&self, keys: &[Key]) -> Result<Vec<Vec<u8>>> {
         let mut wanted = Vec::with_capacity(keys.len());
         for k in keys {
-            let member = format!("{}.npy", k.name);
             let e = self
                 .zip
-                .entry(&member)
-                .ok_or_else(|| self.err(format!("missing member {member}")))?;
+                .npy_entry(k.name)
+                .ok_or_else(|| self.err(format!("missing member {}.npy", k.name)))?;
             wanted.push((e, k.byte_limit()));
         }
         self.zip.read_members(&wanted).map_err(|e| self.err(e))
@@ -234,6 +233,13 @@ impl Npz {
             .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
     }
 
+    /// A member checked against its key, into `out` (its length is the key's shape).
+    fn fill_f64(&self, key: Key, buf: &[u8], out: &mut [f64]) -> Result<()> {
+        self.parse(key, buf)?
+            .fill_f64(out)
+            .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
+    }
+
     /// A member checked against its key, as f64.
     pub fn vector(&mut self, key: Key) -> Result<Vec<f64>> {
         let buf = self.member_bytes(key.name, key.byte_limit())?;
@@ -283,13 +289,10 @@ impl Npz {
             actions: [0.0; 7],
             rel_actions: [0.0; 7],
         };
-        f.robot_obs
-            .copy_from_slice(&self.to_f64(ROBOT_OBS, &bufs[0])?);
-        f.scene_obs
-            .copy_from_slice(&self.to_f64(SCENE_OBS, &bufs[1])?);
-        f.actions.copy_from_slice(&self.to_f64(ACTIONS, &bufs[2])?);
-        f.rel_actions
-            .copy_from_slice(&self.to_f64(REL_ACTIONS, &bufs[3])?);
+        self.fill_f64(ROBOT_OBS, &bufs[0], &mut f.robot_obs)?;
+        self.fill_f64(SCENE_OBS, &bufs[1], &mut f.scene_obs)?;
+        self.fill_f64(ACTIONS, &bufs[2], &mut f.actions)?;
+        self.fill_f64(REL_ACTIONS, &bufs[3], &mut f.rel_actions)?;
         Ok(f)
     }
 

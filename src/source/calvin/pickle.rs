@@ -463,6 +463,14 @@ pub fn unpickle(bytes: &[u8]) -> Result<Unpickled> {
     Ok(Unpickled { nodes, root })
 }
 
+/// Output budget relative to the input. Honest CALVIN pickles share a lot: every `np.int64` in
+/// `indx` refers to one memoized dtype (~15 nodes each time it is converted) and repeated task
+/// names and instructions are memo references to one string, so 4x (the first limit) refused a
+/// real-sized `auto_lang_ann.npy` (624 annotations, found by the 80k-frame benchmark). A memo
+/// bomb doubles per level, so it still hits these within a few more levels.
+const NODE_FACTOR: u64 = 64;
+const BYTE_FACTOR: u64 = 16;
+
 /// Interpretation state: depth guard and a budget on output size (nodes and bytes).
 struct Interp<'a> {
     nodes: &'a [Node],
@@ -475,8 +483,8 @@ impl Unpickled {
     pub fn to_py(&self, input_len: usize) -> Result<Py> {
         let mut it = Interp {
             nodes: &self.nodes,
-            budget_nodes: 4 * self.nodes.len() as u64 + 1024,
-            budget_bytes: 4 * input_len as u64 + 1024,
+            budget_nodes: NODE_FACTOR * self.nodes.len() as u64 + (1 << 20),
+            budget_bytes: BYTE_FACTOR * input_len as u64 + (16 << 20),
         };
         it.py(self.root, 0)
     }
