@@ -289,6 +289,18 @@ def report(r, scale, a):
         ratio = f"baseline / calvin-tool = **{t / st:.1f}x**" if label.startswith("Python") else ""
         lines.append(f"| {label} | {t:.3f} s | {fps(t)} | {rss:.0f} MiB | {ratio} |")
     lines.append("")
+    st, fu = r["state"], r["full"]
+    checks = [
+        ("state-only convert vs its Python baseline", st[1][1][0] / st[0][1][0], ">=", 30),
+        ("state-only convert vs its lower bound", st[0][1][0] / st[2][1][0], "<=", 1.5),
+        ("full convert vs its Python baseline", fu[1][1][0] / fu[0][1][0], ">=", 4),
+        ("full convert vs its lower bound", fu[0][1][0] / fu[2][1][0], "<=", 2),
+    ]
+    lines += ["### Against the targets (issue 6)", "", "| target | measured | |", "|:---|---:|:---|"]
+    for label, v, op, t in checks:
+        ok = v >= t if op == ">=" else v <= t
+        lines.append(f"| {label} {op} {t}x | {v:.2f}x | {'met' if ok else '**missed**'} |")
+    lines.append("")
     if scale:
         small = {r["state"][0][0]: r["state"][0][1], r["full"][0][0]: r["full"][0][1]}
         lines += [f"### Peak RSS as the data grows ({n:,} vs {scale[0][1]:,} frames)", "",

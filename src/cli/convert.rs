@@ -184,9 +184,8 @@ pub fn run(a: Args) -> Result<ExitCode> {
             a.block_order,
             a.scene_diff,
             |ep, frames, rows| {
-                for (f, row) in frames.iter().zip(rows) {
-                    w.push(ep.scene, ep.index, f.frame, pq::row_values(row, a.schema))?;
-                }
+                let ids: Vec<u64> = frames.iter().map(|f| f.frame).collect();
+                w.push_rows(ep.scene, ep.index, &ids, rows, a.schema)?;
                 pb.inc(frames.len() as u64);
                 Ok(())
             },
@@ -305,8 +304,9 @@ fn pipelined_rows(
             }
         });
         scope.spawn(move || {
-            let mut prev: Option<Frame> = None;
-            let mut pending: Vec<Frame> = Vec::new();
+            // `window`: the last emitted frame (if `has_prev`) followed by the pending ones.
+            let mut window: Vec<Frame> = Vec::new();
+            let mut has_prev = false;
             for m in frx {
                 let (k, c, complete) = match m {
                     Ok(x) => x,
@@ -315,24 +315,26 @@ fn pipelined_rows(
                         return;
                     }
                 };
-                pending.extend(c);
+                window.extend(c);
                 // Rows of all pending frames but the last (unless the episode is complete),
-                // with `prev` as the context of the first.
-                let n = pending.len().saturating_sub(usize::from(!complete));
+                // with the previous frame as the context of the first.
+                let off = usize::from(has_prev);
+                let n = (window.len() - off).saturating_sub(usize::from(!complete));
                 if n > 0 {
-                    let ctx: Vec<Frame> = prev.iter().chain(pending.iter()).cloned().collect();
-                    let off = usize::from(prev.is_some());
                     let ep = &s.episodes[k];
-                    let rows =
-                        features::episode_rows(&ctx, ep.scene, order, diff)[off..off + n].to_vec();
-                    let frames: Vec<Frame> = pending.drain(..n).collect();
-                    prev = frames.last().cloned();
+                    let mut rows = features::episode_rows(&window, ep.scene, order, diff);
+                    rows.truncate(off + n);
+                    rows.drain(..off);
+                    let frames = window[off..off + n].to_vec();
+                    window.drain(..off + n - 1);
+                    has_prev = true;
                     if rtx.send(Ok((k, frames, rows))).is_err() {
                         return;
                     }
                 }
                 if complete {
-                    prev = None;
+                    window.clear();
+                    has_prev = false;
                 }
             }
         });

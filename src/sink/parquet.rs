@@ -421,25 +421,33 @@ impl FramesWriter {
         })
     }
 
-    /// Append one row; `values` in [`frame_value_fields`] order.
-    pub fn push(
+    /// Append rows of one episode, column by column (one pass per column instead of one push
+    /// per value); `rows` are full feature rows, `obs` selects their columns ([`row_index`]).
+    pub fn push_rows(
         &mut self,
         scene: Scene,
         episode: usize,
-        frame: u64,
-        values: impl Iterator<Item = f64>,
+        frames: &[u64],
+        rows: &[[f64; WIDTH]],
+        obs: ObsSchema,
     ) -> Result<()> {
-        self.scene.push(scene.letter());
-        self.episode.push(episode as i64);
-        self.frame.push(frame as i64);
-        let mut n = 0;
-        for (col, v) in self.values.iter_mut().zip(values) {
-            col.push(v);
-            n += 1;
-        }
-        debug_assert_eq!(n, self.values.len());
-        if self.frame.len() >= self.batch_rows {
-            self.flush()?;
+        let idx = row_index(obs);
+        debug_assert_eq!(idx.len(), self.values.len());
+        let mut done = 0;
+        while done < rows.len() {
+            let take = (self.batch_rows - self.frame.len()).min(rows.len() - done);
+            let (fr, rw) = (&frames[done..done + take], &rows[done..done + take]);
+            self.scene.extend(std::iter::repeat_n(scene.letter(), take));
+            self.episode
+                .extend(std::iter::repeat_n(episode as i64, take));
+            self.frame.extend(fr.iter().map(|&f| f as i64));
+            for (col, &j) in self.values.iter_mut().zip(&idx) {
+                col.extend(rw.iter().map(|r| r[j]));
+            }
+            done += take;
+            if self.frame.len() >= self.batch_rows {
+                self.flush()?;
+            }
         }
         Ok(())
     }
@@ -497,19 +505,20 @@ impl FramesWriter {
     }
 }
 
-/// The f64 values of one frame row (in [`frame_value_fields`] order) from its full feature row.
-pub fn row_values(row: &[f64; WIDTH], obs: ObsSchema) -> impl Iterator<Item = f64> + '_ {
-    let ro: &[f64] = if obs.has_ro() { &row[..15] } else { &[] };
-    let (so, diffs): (&[f64], &[f64]) = if obs.has_so() {
-        (&row[15..39], &row[53..])
-    } else {
-        (&[], &[])
-    };
-    ro.iter()
-        .chain(so)
-        .chain(&row[39..53])
-        .chain(diffs)
-        .copied()
+/// Positions in a full feature row of the value columns of `obs`, in column order.
+pub fn row_index(obs: ObsSchema) -> Vec<usize> {
+    let mut v: Vec<usize> = Vec::with_capacity(WIDTH);
+    if obs.has_ro() {
+        v.extend(0..15);
+    }
+    if obs.has_so() {
+        v.extend(15..39);
+    }
+    v.extend(39..53);
+    if obs.has_so() {
+        v.extend(53..WIDTH);
+    }
+    v
 }
 
 pub fn episodes_batch(eps: &[&Episode]) -> Result<RecordBatch> {
