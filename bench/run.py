@@ -1,10 +1,11 @@
 #!/usr/bin/env python3
 """Benchmark runner: calvin-tool against its Python baselines and the npz lower bound, on the same data in
 the same run. Each command is timed as a whole process (fork to exit), median of --runs runs after one
-warm-up run (which also warms the page cache), with its peak RSS from wait4(2).
+warm-up run (which also warms the page cache), with its peak RSS from GNU time.
 
-    python3 bench/run.py [--frames 20000] [--scale-frames 80000] [--runs 5] [--write docs/BENCHMARKS.md]
-    python3 bench/run.py --smoke      # tiny: checks every command runs and agrees, times nothing
+    .venv/bin/python bench/run.py [--frames 20000] [--scale-frames 80000] [--runs 5]
+                                  [--write docs/BENCHMARKS.md]
+    .venv/bin/python bench/run.py --smoke      # tiny: checks every command runs and agrees, times nothing
 
 Data is made by bench/make_data.py under --data-root (default /tmp/calvin-bench-<frames>) if absent.
 Binaries: target/release (built here) or, with --smoke, target/debug (built by `cargo test`).
@@ -260,7 +261,7 @@ def measure_scale(b, big, n):
 def report(r, scale, a):
     n = r["frames"]
     fps = lambda t: f"{n / t:,.0f}"  # noqa: E731
-    lines = [f"Measured {datetime.date.today().isoformat()} by `python3 bench/run.py --frames {a.frames}"
+    lines = [f"Measured {datetime.date.today().isoformat()} by `.venv/bin/python bench/run.py --frames {a.frames}"
              f"{f' --scale-frames {a.scale_frames}' if a.scale_frames else ''} --runs {a.runs}"
              f" --write docs/BENCHMARKS.md` on: {machine()}.", "",
              f"{n:,} frames; times are the median of {a.runs} runs (Python baselines: {a.baseline_runs}; MCAP and "
