@@ -51,7 +51,7 @@ fn main() {
         .filter(|p| p.extension().is_some_and(|x| x == "npz"))
         .collect();
     files.sort();
-    let names: Vec<String> = members.iter().map(|m| format!("{m}.npy")).collect();
+    let names: Vec<String> = members.iter().map(|m| m.to_string()).collect();
     let bytes: u64 = if zip_crate {
         files
             .par_iter()
@@ -68,7 +68,7 @@ fn with_archive(p: &Path, names: &[String]) -> u64 {
     let limit = u64::MAX;
     let wanted: Vec<_> = names
         .iter()
-        .map(|n| (a.entry(n).expect("member"), limit))
+        .map(|n| (a.npy_entry(n).expect("member"), limit))
         .collect();
     let bufs = a.read_members(&wanted).expect("inflate");
     bufs.iter().map(|b| b.len() as u64).sum()
@@ -80,7 +80,7 @@ fn with_zip_crate(p: &Path, names: &[String], buf: &mut Vec<u8>) -> u64 {
     let mut n = 0;
     for m in names {
         buf.clear();
-        z.by_name(m)
+        z.by_name(&format!("{m}.npy"))
             .expect("member")
             .read_to_end(buf)
             .expect("inflate");

@@ -183,10 +183,6 @@ impl Archive {
         Ok(entries)
     }
 
-    pub fn entry(&self, name: &str) -> Option<&Entry> {
-        self.entries.iter().find(|e| e.name == name)
-    }
-
     /// The member `<key>.npy`, found without building its name.
     pub fn npy_entry(&self, key: &str) -> Option<&Entry> {
         self.entries.iter().find(|e| {
@@ -376,6 +372,14 @@ mod tests {
         u32_at(bytes, e + 16) as usize
     }
 
+    /// Overwrite the little-endian u32 at `at` of the first central-directory entry.
+    fn patch_central(at: usize, v: u32) -> Result<Archive> {
+        open_patched(|b| {
+            let c = central(b) + at;
+            b[c..c + 4].copy_from_slice(&v.to_le_bytes());
+        })
+    }
+
     fn all_members(a: &Archive) -> std::result::Result<Vec<Vec<u8>>, String> {
         let wanted: Vec<_> = a.entries.iter().map(|e| (e, 1 << 20)).collect();
         a.read_members(&wanted)
@@ -404,31 +408,17 @@ mod tests {
     #[test]
     fn lying_offsets_and_sizes_are_errors_not_panics() {
         // local header offset of the first entry far beyond the file
-        let e = open_patched(|b| {
-            let c = central(b);
-            b[c + 42..c + 46].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
-        });
+        let e = patch_central(42, 0xFFFF_FFF0);
         assert!(e.is_err_and(|e| e.detail.contains("outside the file")));
         // compressed size larger than the file
-        let e = open_patched(|b| {
-            let c = central(b);
-            b[c + 20..c + 24].copy_from_slice(&0x7FFF_FFF0u32.to_le_bytes());
-        });
+        let e = patch_central(20, 0x7FFF_FFF0);
         assert!(e.is_err_and(|e| e.detail.contains("outside the file")));
         // a claimed uncompressed size of 4 GiB: refused against the limit before allocating
-        let a = open_patched(|b| {
-            let c = central(b);
-            b[c + 24..c + 28].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
-        })
-        .unwrap();
+        let a = patch_central(24, 0xFFFF_FFF0).unwrap();
         let err = all_members(&a).unwrap_err();
         assert!(err.contains("more than a CALVIN actions can hold"), "{err}");
         // a size that is smaller than the data: the inflater stops, it does not overrun
-        let a = open_patched(|b| {
-            let c = central(b);
-            b[c + 24..c + 28].copy_from_slice(&10u32.to_le_bytes());
-        })
-        .unwrap();
+        let a = patch_central(24, 10).unwrap();
         let err = all_members(&a).unwrap_err();
         assert!(err.contains("actions.npy: corrupt data"), "{err}");
         // central directory claimed beyond the end, and a count no npz has

@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use super::archive::Archive;
+use super::archive::{Archive, Entry};
 use super::npy::{self, Header, Npy};
 use crate::error::{Error, Result};
 use crate::model::Frame;
@@ -173,24 +173,23 @@ impl Npz {
     /// Inflate members whole (fetched together where they lie together), each refused above
     /// its key's limit before anything is allocated.
     pub fn members(&self, keys: &[Key]) -> Result<Vec<Vec<u8>>> {
-        let mut wanted = Vec::with_capacity(keys.len());
-        for k in keys {
-            let e = self
-                .zip
-                .npy_entry(k.name)
-                .ok_or_else(|| self.err(format!("missing member {}.npy", k.name)))?;
-            wanted.push((e, k.byte_limit()));
-        }
+        let wanted = keys
+            .iter()
+            .map(|k| Ok((self.find(k.name)?, k.byte_limit())))
+            .collect::<Result<Vec<_>>>()?;
         self.zip.read_members(&wanted).map_err(|e| self.err(e))
+    }
+
+    /// The member `<name>.npy`, or the error naming it.
+    fn find(&self, name: &str) -> Result<&Entry> {
+        self.zip
+            .npy_entry(name)
+            .ok_or_else(|| self.err(format!("missing member {name}.npy")))
     }
 
     /// Inflate one member whole, refusing more than `limit` bytes.
     pub fn member_bytes(&mut self, name: &str, limit: u64) -> Result<Vec<u8>> {
-        let member = format!("{name}.npy");
-        let e = self
-            .zip
-            .entry(&member)
-            .ok_or_else(|| self.err(format!("missing member {member}")))?;
+        let e = self.find(name)?;
         let mut v = self
             .zip
             .read_members(&[(e, limit)])
@@ -200,11 +199,8 @@ impl Npz {
 
     /// Only the npy header of a member: inflates the first few hundred bytes, not the image.
     pub fn member_header(&mut self, name: &str) -> Result<Header> {
-        let member = format!("{name}.npy");
-        let e = self
-            .zip
-            .entry(&member)
-            .ok_or_else(|| self.err(format!("missing member {member}")))?;
+        let e = self.find(name)?;
+        let member = &e.name;
         let pre = self
             .zip
             .member_prefix(e, npy::PREAMBLE)
