@@ -8,7 +8,7 @@ warm-up run (which also warms the page cache), with its peak RSS from GNU time.
     .venv/bin/python bench/run.py --smoke      # tiny: checks every command runs and agrees, times nothing
 
 Data is made by bench/make_data.py under --data-root (default /tmp/calvin-bench-<frames>) if absent.
-Binaries: target/release (built here) or, with --smoke, target/debug (built by `cargo test`).
+Binaries: target/release (built here, or by `cargo test --release` for --smoke).
 """
 import argparse
 import datetime
@@ -53,7 +53,7 @@ class Bench:
     def __init__(self, a, data, work):
         self.a, self.data, self.work = a, data, work
         self.rows = []  # (section, label, frames, seconds, rss, ratio_to, note)
-        prof = "debug" if a.smoke else "release"
+        prof = "release"  # `cargo test --release` (tests/run.sh) builds both
         self.tool = os.path.join(ROOT, "target", prof, "calvin-tool")
         self.floor = os.path.join(ROOT, "target", prof, "examples", "npz_floor")
         self.py = sys.executable
@@ -229,7 +229,7 @@ def measure(b, data, n):
     print("derived: on the Parquet output")
     pq = f"{w}/pq"
     r["derived"] = [
-        ("calvin-tool `stats`", b.time("calvin-tool stats", [b.tool, "stats", pq, "--out", f"{w}/stats", "--quiet"])),
+        ("calvin-tool `stats`", b.time("calvin-tool stats", [b.tool, "stats", pq, "--out", f"{w}/stats", "--quiet", "--force"])),
         ("Python: pyarrow + numpy stats", b.time("python baseline_stats.py",
          [b.py, f"{HERE}/baseline_stats.py", f"{pq}/parquet/frames/split=training", f"{w}/base_stats.json"],
          runs=b.a.baseline_runs)),

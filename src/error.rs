@@ -55,3 +55,40 @@ impl<T, E: fmt::Display> IoContext<T> for std::result::Result<T, E> {
         self.map_err(|e| Error::new(path, e.to_string()))
     }
 }
+
+/// An error with its causes: `mcap` and `parquet` wrap the `io::Error` that says what really
+/// happened ("No space left on device") behind a generic message.
+pub fn chain(e: &dyn std::error::Error) -> String {
+    let mut s = e.to_string();
+    let mut cur = e.source();
+    while let Some(c) = cur {
+        let t = c.to_string();
+        if !s.contains(&t) {
+            s = format!("{s}: {t}");
+        }
+        cur = c.source();
+    }
+    s
+}
+
+/// Run `f`, turning a panic into an error about `path` (a worker thread's panic must end the
+/// run with a message, not abort it or leave the others waiting).
+pub fn catch<T>(path: &Path, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => Err(Error::new(
+            path,
+            format!(
+                "internal error: {} (a bug; please report it)",
+                panic_text(&p)
+            ),
+        )),
+    }
+}
+
+pub fn panic_text(p: &(dyn std::any::Any + Send)) -> String {
+    p.downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| p.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "panic".into())
+}

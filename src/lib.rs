@@ -3,6 +3,7 @@
 //! Data flows one way: `source` (CALVIN npz, our MCAP) -> `model` (frames, episodes, annotations) ->
 //! `sink` (MCAP, Parquet) and `derive` (scene diffs, poses). MCAP is also a source. `cli` only parses flags and wires them up.
 
+pub mod cancel;
 pub mod cli;
 pub mod derive;
 pub mod error;

@@ -30,7 +30,38 @@ enum Cmd {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let r = match cli.cmd {
+    calvin_tool::cancel::install();
+    // A panic anywhere is a bug: say so in one line, let the run unwind (its staging folder is
+    // removed on the way) and exit 2 like any other error.
+    std::panic::set_hook(Box::new(|info| {
+        let at = info
+            .location()
+            .map(|l| format!(" at {}:{}", l.file(), l.line()))
+            .unwrap_or_default();
+        eprintln!(
+            "error: internal error: {}{at} (a bug; please report it)",
+            calvin_tool::error::panic_text(info.payload())
+        );
+    }));
+    let r = std::panic::catch_unwind(|| run(cli.cmd)).unwrap_or_else(|_| Ok(ExitCode::from(2)));
+    if let Some(sig) = calvin_tool::cancel::signal() {
+        eprintln!(
+            "error: interrupted by {}; staging removed, OUT left as it was",
+            calvin_tool::cancel::name(sig)
+        );
+        return ExitCode::from(128 + sig as u8);
+    }
+    match r {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cmd: Cmd) -> calvin_tool::error::Result<ExitCode> {
+    match cmd {
         Cmd::Info(a) => cli::info::run(a),
         Cmd::Validate(a) => cli::validate::run(a),
         Cmd::Convert(a) => cli::convert::run(a),
@@ -39,12 +70,5 @@ fn main() -> ExitCode {
         Cmd::Stats(a) => cli::stats::run(a),
         Cmd::Split(a) => cli::split::run(a),
         Cmd::Schema(a) => cli::schema::run(a),
-    };
-    match r {
-        Ok(code) => code,
-        Err(e) => {
-            eprintln!("error: {e}");
-            ExitCode::from(2)
-        }
     }
 }

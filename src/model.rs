@@ -173,3 +173,17 @@ pub struct Annotation {
     #[serde(skip)]
     pub embedding: Option<Vec<f32>>,
 }
+
+/// The conventions every output follows, as manifests and MCAP metadata state them
+/// (docs/conventions.md explains each).
+pub fn conventions() -> serde_json::Value {
+    serde_json::json!({
+        "episode_ranges": "ep_start_end_ids.npy rows are inclusive [first, last]; episodes sorted by first frame",
+        "annotation_ranges": "auto_lang_ann indx (start, end) means frames [start, end); last_frame = end - 1",
+        "timestamp": "nominal 30 Hz: frame / 30 s (CALVIN stores no clock)",
+        "scene_diff": "backward (default): diff_t = so_t - so_{t-1} within an episode, 0 at its first frame; forward (--scene-diff forward, fdiff_*/fsdiff_*): so_{t+1} - so_t, 0 at its last frame; angles wrapped to (-pi, pi]; sdiff scales positions/joints clip +-0.02 /0.02, angles clip +-0.05 /0.05, lights unscaled",
+        "block_order": "SO names blocks by colour; CALVIN's slots (A: pink, blue, red; B, D: red, blue, pink; C: blue, red, pink) are reordered by the frame's scene",
+        "actions": "action_* = absolute target TCP pose = next frame's TCP state; rel_action_* = CALVIN's clipped, scaled relative action",
+        "dtype": "state vectors float64 (float32 sources widen exactly); embeddings float32",
+    })
+}

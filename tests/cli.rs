@@ -245,8 +245,24 @@ fn existing_output_is_refused_unless_forced() {
         ],
         tmp.path(),
     );
+    // A folder with a user's own file is fine; a second convert into it needs --force.
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let r = run(
+        &[
+            "convert",
+            ds.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ],
+        tmp.path(),
+    );
     assert_eq!(r.code, 2);
-    assert!(r.stderr.contains("exists and is not empty"), "{}", r.stderr);
+    assert!(
+        r.stderr
+            .contains("manifest.json: exists: OUT holds output of an earlier run"),
+        "{}",
+        r.stderr
+    );
     let r = run(
         &[
             "convert",

@@ -18,13 +18,16 @@ use std::process::ExitCode;
 
 use serde_json::json;
 
+use crate::cli;
 use crate::derive::features;
 use crate::derive::features::WIDTH;
 use crate::error::{Error, IoContext, Result};
-use crate::model::{BlockOrder, Episode, Frame};
+use crate::model::{conventions, BlockOrder, Episode, Frame};
 use crate::progress;
 use crate::schema::{DiffDirection, ObsSchema};
-use crate::sink::{mcap as mcap_sink, parquet as pq, temp_name, Written};
+use crate::sink::output::{Output, Spec};
+use crate::sink::{mcap as mcap_sink, parquet as pq, write_json, Written};
+use crate::source::calvin::npz;
 use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -38,7 +41,7 @@ pub enum Target {
 pub struct Args {
     /// CALVIN root or one training/ or validation/ folder
     pub dataset: PathBuf,
-    /// Output folder (refused if it exists and is not empty, unless --force)
+    /// Output folder (refused if it holds an earlier convert's output, unless --force)
     #[arg(long)]
     pub out: PathBuf,
     /// Output formats
@@ -74,63 +77,39 @@ pub struct Args {
     /// MCAP: at most this many frames per file (viewers hold a whole file in memory)
     #[arg(long)]
     pub mcap_max_frames: Option<u64>,
-    /// Replace calvin-tool outputs already in OUT
+    /// Replace the files an earlier convert wrote into OUT (per its manifest; other files are
+    /// never touched), once the new output is complete
     #[arg(long)]
     pub force: bool,
+    /// Leave out missing or corrupt frames, cutting each recording around them, and list them in
+    /// OUT/problems.json (without it the first bad frame is an error)
+    #[arg(long)]
+    pub skip_bad: bool,
     /// No progress bar
     #[arg(long, short)]
     pub quiet: bool,
 }
 
-pub fn prepare_out(out: &Path, force: bool, ours: &[&str]) -> Result<()> {
-    if out.exists() {
-        let non_empty = std::fs::read_dir(out).at(out)?.next().is_some();
-        if non_empty && !force {
-            return Err(Error::new(
-                out,
-                "exists and is not empty (use --force to replace calvin-tool's outputs in it)",
-            ));
-        }
-        for name in ours {
-            let p = out.join(name);
-            if p.is_dir() {
-                std::fs::remove_dir_all(&p).at(&p)?;
-            } else if p.exists() {
-                std::fs::remove_file(&p).at(&p)?;
-            }
-        }
-    }
-    std::fs::create_dir_all(out).at(out)
-}
-
-/// Write JSON under a temporary name, then rename.
-pub fn write_json(path: &Path, v: &serde_json::Value) -> Result<()> {
-    let tmp = temp_name(path);
-    std::fs::write(&tmp, serde_json::to_string_pretty(v).expect("json") + "\n").at(&tmp)?;
-    std::fs::rename(&tmp, path).at(path)
-}
-
-pub fn selected_splits<'a>(ds: &'a Dataset, names: &[String]) -> Result<Vec<&'a Split>> {
-    if names.is_empty() {
-        return Ok(ds.splits.iter().collect());
-    }
-    names
-        .iter()
-        .map(|n| {
-            ds.split(n)
-                .ok_or_else(|| Error::new(&ds.root, format!("no split {n:?} here")))
-        })
-        .collect()
-}
-
 pub fn run(a: Args) -> Result<ExitCode> {
-    let ds = Dataset::open(&a.dataset)?;
-    let splits = selected_splits(&ds, &a.splits)?;
     if a.row_group_rows == 0 || a.rows_per_file == 0 {
         return Err(Error::msg(
             "--row-group-rows and --rows-per-file must be positive",
         ));
     }
+    if a.mcap_max_frames == Some(0) {
+        return Err(Error::msg("--mcap-max-frames must be positive"));
+    }
+    let (to_parquet, to_mcap) = (
+        a.to.contains(&Target::Parquet),
+        a.to.contains(&Target::Mcap),
+    );
+    let keys = if to_mcap {
+        mcap_sink::npz_keys(a.images, a.tactile)
+    } else {
+        npz::STATE.to_vec()
+    };
+    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &keys, a.quiet)?;
+    let splits = ds.select(&a.splits)?;
     if a.lang_folder != DEFAULT_LANG
         && !splits
             .iter()
@@ -141,15 +120,10 @@ pub fn run(a: Args) -> Result<ExitCode> {
             format!("no split has a {} folder", a.lang_folder),
         ));
     }
-    if a.mcap_max_frames == Some(0) {
-        return Err(Error::msg("--mcap-max-frames must be positive"));
-    }
-    let (to_parquet, to_mcap) = (
-        a.to.contains(&Target::Parquet),
-        a.to.contains(&Target::Mcap),
-    );
-    prepare_out(&a.out, a.force, &["parquet", "mcap", "manifest.json"])?;
-    let pq_dir = a.out.join("parquet");
+    cli::warn_notes(&splits, a.quiet);
+    let out = Output::begin(&a.out, SPEC, a.force)?;
+    let dir = out.dir();
+    let pq_dir = dir.join("parquet");
     let mut written: Vec<Written> = Vec::new();
     let mut counts = serde_json::Map::new();
     let source = std::fs::canonicalize(&ds.root)
@@ -164,19 +138,19 @@ pub fn run(a: Args) -> Result<ExitCode> {
                    "annotations": s.lang_folder(&a.lang_folder).map_or(0, |l| l.annotations.len())}),
         );
         if to_mcap {
-            written.extend(write_mcap(&a, s, &source)?);
+            written.extend(write_mcap(&a, s, &source, dir)?);
         }
         if !to_parquet {
             continue;
         }
-        let dir = pq_dir.join("frames").join(format!("split={}", s.name));
+        let fdir = pq_dir.join("frames").join(format!("split={}", s.name));
         let layout = pq::FrameLayout {
             obs: a.schema,
             order: a.block_order,
             diff: a.scene_diff,
         };
         let mut w =
-            pq::FramesWriter::new(&dir, &s.name, layout, a.row_group_rows, a.rows_per_file)?;
+            pq::FramesWriter::new(&fdir, &s.name, layout, a.row_group_rows, a.rows_per_file)?;
         let pb = progress::bar(s.frame_count(), &format!("{} parquet", s.name), a.quiet);
         pipelined_rows(
             s,
@@ -193,49 +167,36 @@ pub fn run(a: Args) -> Result<ExitCode> {
         pb.finish_and_clear();
         written.extend(w.finish()?);
     }
-    if !to_parquet {
-        return finish(&a, &ds, &splits, &source, counts, written);
+    if to_parquet {
+        std::fs::create_dir_all(&pq_dir).at(&pq_dir)?;
+        let eps: Vec<_> = splits.iter().flat_map(|s| s.episodes.iter()).collect();
+        written.push(pq::write_table(
+            &pq_dir.join("episodes.parquet"),
+            pq::episodes_batch(&eps)?,
+        )?);
+        let anns: Vec<_> = splits
+            .iter()
+            .filter_map(|s| s.lang_folder(&a.lang_folder))
+            .flat_map(|l| l.annotations.iter())
+            .collect();
+        written.push(pq::write_table(
+            &pq_dir.join("annotations.parquet"),
+            pq::annotations_batch(&anns)?,
+        )?);
+        if let Some((dim, rows)) = splits
+            .iter()
+            .filter_map(|s| s.lang_folder(&a.lang_folder))
+            .find_map(|l| l.task_embeddings.as_ref())
+        {
+            let b = pq::task_embeddings_batch(&a.lang_folder, *dim, rows)?;
+            written.push(pq::write_table(&pq_dir.join("task_embeddings.parquet"), b)?);
+        }
+    }
+    if a.skip_bad {
+        written.push(cli::write_problems(&dir.join("problems.json"), &problems)?);
     }
 
-    let eps: Vec<_> = splits.iter().flat_map(|s| s.episodes.iter()).collect();
-    written.push(pq::write_table(
-        &pq_dir.join("episodes.parquet"),
-        pq::episodes_batch(&eps)?,
-    )?);
-    let anns: Vec<_> = splits
-        .iter()
-        .filter_map(|s| s.lang_folder(&a.lang_folder))
-        .flat_map(|l| l.annotations.iter())
-        .collect();
-    written.push(pq::write_table(
-        &pq_dir.join("annotations.parquet"),
-        pq::annotations_batch(&anns)?,
-    )?);
-    if let Some((dim, rows)) = splits
-        .iter()
-        .filter_map(|s| s.lang_folder(&a.lang_folder))
-        .find_map(|l| l.task_embeddings.as_ref())
-    {
-        let b = pq::task_embeddings_batch(&a.lang_folder, *dim, rows)?;
-        written.push(pq::write_table(&pq_dir.join("task_embeddings.parquet"), b)?);
-    }
-
-    finish(&a, &ds, &splits, &source, counts, written)
-}
-
-fn finish(
-    a: &Args,
-    ds: &Dataset,
-    splits: &[&Split],
-    source: &str,
-    counts: serde_json::Map<String, serde_json::Value>,
-    written: Vec<Written>,
-) -> Result<ExitCode> {
-    let rel = |w: &Written| {
-        let p = Path::new(&w.path);
-        let r = p.strip_prefix(&a.out).unwrap_or(p).display().to_string();
-        json!({"path": r, "rows": w.rows, "bytes": w.bytes})
-    };
+    let rel = |w: &Written| json!({"path": out.rel(Path::new(&w.path)), "rows": w.rows, "bytes": w.bytes});
     let source_format = match splits.first().map(|s| &s.store) {
         Some(FrameStore::Mcap(_)) => "calvin-tool-mcap",
         Some(FrameStore::Parquet(_)) => "calvin-tool-parquet",
@@ -253,10 +214,13 @@ fn finish(
         "block_order": a.block_order,
         "lang_folder": a.lang_folder,
         "scene_diff": a.scene_diff,
+        "skip_bad": a.skip_bad,
+        "problems": problems,
         "conventions": conventions(),
         "files": written.iter().map(rel).collect::<Vec<_>>(),
     });
-    write_json(&a.out.join("manifest.json"), &manifest)?;
+    write_json(&dir.join(SPEC.manifest), &manifest)?;
+    out.commit()?;
     let frames: u64 = splits.iter().map(|s| s.frame_count()).sum();
     eprintln!(
         "wrote {} files for {frames} frames from {} to {}",
@@ -264,8 +228,15 @@ fn finish(
         ds.root.display(),
         a.out.display()
     );
+    cli::report_skipped(&problems, &a.out.join("problems.json"));
     Ok(ExitCode::SUCCESS)
 }
+
+/// convert's outputs in OUT; the manifest is moved into place last.
+const SPEC: Spec = Spec {
+    manifest: "manifest.json",
+    owns: &["parquet", "mcap", "problems.json"],
+};
 
 type RowChunk = (usize, Vec<Frame>, Vec<[f64; WIDTH]>);
 
@@ -347,8 +318,8 @@ fn pipelined_rows(
 }
 
 /// One MCAP file per recording of the split (sliced at `--mcap-max-frames`).
-fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
-    let dir = a.out.join("mcap").join(&s.name);
+fn write_mcap(a: &Args, s: &Split, source: &str, out: &Path) -> Result<Vec<Written>> {
+    let dir = out.join("mcap").join(&s.name);
     std::fs::create_dir_all(&dir).at(&dir)?;
     let opts = mcap_sink::Options {
         images: a.images,
@@ -404,7 +375,9 @@ fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
                         let i = next.fetch_add(1, SeqCst);
                         let Some(sl) = slices.get(i) else { break };
                         let path = dir.join(format!("episode_{:07}_{:07}.mcap", sl.first, sl.last));
-                        let r = mcap_sink::write_slice(&path, sl, &opts, &|n| pb.inc(n));
+                        let r = crate::error::catch(&path, || {
+                            mcap_sink::write_slice(&path, sl, &opts, &|n| pb.inc(n))
+                        });
                         failed.fetch_or(r.is_err(), SeqCst);
                         done.push((i, r));
                     }
@@ -414,25 +387,21 @@ fn write_mcap(a: &Args, s: &Split, source: &str) -> Result<Vec<Written>> {
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().expect("an MCAP writer thread panicked"))
+            .map(|h| {
+                h.join().unwrap_or_else(|p| {
+                    let e = Error::new(
+                        &dir,
+                        format!("internal error: {}", crate::error::panic_text(&*p)),
+                    );
+                    vec![(usize::MAX, Err(e))]
+                })
+            })
             .collect()
     });
     pb.finish_and_clear();
     let mut all: Vec<(usize, Result<Written>)> = results.into_iter().flatten().collect();
     all.sort_by_key(|(i, _)| *i);
     all.into_iter().map(|(_, r)| r).collect()
-}
-
-pub fn conventions() -> serde_json::Value {
-    json!({
-        "episode_ranges": "ep_start_end_ids.npy rows are inclusive [first, last]; episodes sorted by first frame",
-        "annotation_ranges": "auto_lang_ann indx (start, end) means frames [start, end); last_frame = end - 1",
-        "timestamp": "nominal 30 Hz: frame / 30 s (CALVIN stores no clock)",
-        "scene_diff": "backward (default): diff_t = so_t - so_{t-1} within an episode, 0 at its first frame; forward (--scene-diff forward, fdiff_*/fsdiff_*): so_{t+1} - so_t, 0 at its last frame; angles wrapped to (-pi, pi]; sdiff scales positions/joints clip +-0.02 /0.02, angles clip +-0.05 /0.05, lights unscaled",
-        "block_order": "SO names blocks by colour; CALVIN's slots (A: pink, blue, red; B, D: red, blue, pink; C: blue, red, pink) are reordered by the frame's scene",
-        "actions": "action_* = absolute target TCP pose = next frame's TCP state; rel_action_* = CALVIN's clipped, scaled relative action",
-        "dtype": "state vectors float64 (float32 sources widen exactly); embeddings float32",
-    })
 }
 
 #[cfg(test)]

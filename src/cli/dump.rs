@@ -14,7 +14,6 @@ use std::process::ExitCode;
 
 use serde_json::json;
 
-use crate::cli::convert::selected_splits;
 use crate::error::{Error, Result};
 use crate::model::BlockOrder;
 use crate::source::Dataset;
@@ -39,7 +38,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let ds = Dataset::open(&a.dataset)?;
     let out = std::io::stdout();
     let mut out = std::io::BufWriter::new(out.lock());
-    for s in selected_splits(&ds, &a.splits)? {
+    for s in ds.select(&a.splits)? {
         for ep in s
             .episodes
             .iter()

@@ -7,3 +7,56 @@ pub mod split;
 pub mod stats;
 pub mod validate;
 pub mod windows;
+
+use std::path::Path;
+
+use crate::error::Result;
+use crate::sink::{write_json, Written};
+use crate::source::skip::Problem;
+use crate::source::Split;
+
+/// `problems.json` of a `--skip-bad` run: what was left out and why (empty when nothing was).
+pub(crate) fn write_problems(path: &Path, problems: &[Problem]) -> Result<Written> {
+    let frames: u64 = problems
+        .iter()
+        .filter(|p| p.kind != "annotation")
+        .map(|p| p.last_frame - p.first_frame + 1)
+        .sum();
+    write_json(
+        path,
+        &serde_json::json!({"frames_left_out": frames, "problems": problems}),
+    )?;
+    let bytes = std::fs::metadata(path).map_or(0, |m| m.len());
+    Ok(Written {
+        path: path.display().to_string(),
+        rows: problems.len() as u64,
+        bytes,
+    })
+}
+
+/// One line on stderr when `--skip-bad` left something out.
+pub(crate) fn report_skipped(problems: &[Problem], path: &Path) {
+    if problems.is_empty() {
+        return;
+    }
+    let first = &problems[0];
+    eprintln!(
+        "warning: --skip-bad left out {} bad frame ranges, episodes or annotations (first: {}: {}); see {}",
+        problems.len(),
+        first.file,
+        first.reason,
+        path.display()
+    );
+}
+
+/// Warnings about side files that do not stop a run (an unparseable statistics.yaml).
+pub(crate) fn warn_notes(splits: &[&Split], quiet: bool) {
+    if quiet {
+        return;
+    }
+    for s in splits {
+        for w in &s.warnings {
+            eprintln!("warning: {w}");
+        }
+    }
+}

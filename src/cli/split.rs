@@ -16,12 +16,13 @@ use arrow::array::{ArrayRef, Int32Array, Int64Array, RecordBatch, StringArray};
 use arrow::datatypes::{DataType, Field, Schema};
 use serde_json::json;
 
-use crate::cli::convert::write_json;
 use crate::derive::split::permutation;
 use crate::derive::windows::labeled_order;
 use crate::error::{Error, Result};
 use crate::model::{Annotation, TASKS};
+use crate::sink::output::{Output, Spec};
 use crate::sink::parquet::write_table;
+use crate::sink::write_json;
 use crate::source::{Dataset, Split, DEFAULT_LANG};
 
 /// Few-shot splits of the labeled windows.
@@ -43,7 +44,19 @@ pub struct Args {
     pub allow_short: bool,
     #[arg(long, default_value = DEFAULT_LANG)]
     pub lang_folder: String,
+    /// Replace the splits an earlier run wrote into OUT (per splits/manifest.json)
+    #[arg(long)]
+    pub force: bool,
+    /// No summary lines
+    #[arg(long, short)]
+    pub quiet: bool,
 }
+
+/// split's outputs in OUT; splits/manifest.json lists them and is moved into place last.
+const SPEC: Spec = Spec {
+    manifest: "splits/manifest.json",
+    owns: &["splits"],
+};
 
 fn windows<'a>(s: &'a Split, folder: &str) -> Vec<(usize, &'a Annotation)> {
     let anns = s
@@ -68,7 +81,8 @@ pub fn run(a: Args) -> Result<ExitCode> {
         .split("training")
         .ok_or_else(|| Error::new(&ds.root, "no training split"))?;
     let wins = windows(train, &a.lang_folder);
-    let dir = a.out.join("splits");
+    let out = Output::begin(&a.out, SPEC, a.force)?;
+    let dir = out.dir().join("splits");
     std::fs::create_dir_all(&dir).map_err(|e| Error::new(&dir, e.to_string()))?;
     let by_task: Vec<Vec<usize>> = (0..TASKS.len())
         .map(|t| {
@@ -168,16 +182,18 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 &dir.join(format!("{stem}.parquet")),
                 RecordBatch::try_new(schema, cols).map_err(|e| Error::msg(e.to_string()))?,
             )?;
-            eprintln!(
-                "{stem}: {} windows over {} tasks{}",
-                ids.len(),
-                perms.iter().filter(|p| !p.is_empty()).count(),
-                if shorts.is_empty() {
-                    String::new()
-                } else {
-                    format!("; short: {}", shorts.join(", "))
-                }
-            );
+            if !a.quiet {
+                eprintln!(
+                    "{stem}: {} windows over {} tasks{}",
+                    ids.len(),
+                    perms.iter().filter(|p| !p.is_empty()).count(),
+                    if shorts.is_empty() {
+                        String::new()
+                    } else {
+                        format!("; short: {}", shorts.join(", "))
+                    }
+                );
+            }
         }
     }
     let val = ds
@@ -192,5 +208,16 @@ pub fn run(a: Args) -> Result<ExitCode> {
             "windows": val.iter().map(|(id, w)| record(*id, w, None)).collect::<Vec<_>>(),
         }),
     )?;
+    let mut files = crate::sink::output::files_below(out.dir(), &dir)?;
+    files.push(SPEC.manifest.to_string());
+    write_json(
+        &out.dir().join(SPEC.manifest),
+        &json!({
+            "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
+            "source": ds.root.display().to_string(), "n": a.n, "seed": a.seed,
+            "allow_short": a.allow_short, "lang_folder": a.lang_folder, "files": files,
+        }),
+    )?;
+    out.commit()?;
     Ok(ExitCode::SUCCESS)
 }

@@ -20,15 +20,23 @@ use std::process::ExitCode;
 use rayon::prelude::*;
 use serde_json::{json, Map, Value};
 
-use crate::cli::convert::write_json;
 use crate::derive::features;
 use crate::derive::stats::{Column, Partial};
 use crate::error::{Error, IoContext, Result};
 use crate::model::BlockOrder;
 use crate::progress;
 use crate::schema::DiffDirection;
+use crate::sink::output::{Output, Spec};
 use crate::sink::temp_name;
+use crate::sink::write_json;
+use crate::source::calvin::npz;
 use crate::source::Dataset;
+
+/// stats' outputs in OUT; stats.json is its manifest, moved into place last.
+const SPEC: Spec = Spec {
+    manifest: "stats.json",
+    owns: &["statistics.yaml", "stats_problems.json"],
+};
 
 /// Column statistics (and CALVIN's statistics.yaml) over a split.
 #[derive(clap::Args)]
@@ -55,6 +63,12 @@ pub struct Args {
     pub calvin_yaml: bool,
     #[arg(long, short)]
     pub quiet: bool,
+    /// Replace the stats.json (and statistics.yaml) an earlier run wrote into OUT
+    #[arg(long)]
+    pub force: bool,
+    /// Leave out missing or corrupt frames and list them in OUT/stats_problems.json
+    #[arg(long)]
+    pub skip_bad: bool,
 }
 
 fn yaml_list(v: &[f64], indent: &str) -> String {
@@ -113,15 +127,17 @@ fn merge(a: &Args) -> Result<ExitCode> {
         columns.insert(name.clone(), c);
         partials.insert(name.clone(), p.to_json());
     }
-    std::fs::create_dir_all(&a.out).at(&a.out)?;
+    let out = Output::begin(&a.out, SPEC, a.force)?;
     write_json(
-        &a.out.join("stats.json"),
+        &out.dir().join(SPEC.manifest),
         &json!({
+            "files": [SPEC.manifest],
             "split": a.split, "frames": frames, "merged_from": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
             "quantiles": "null: exact quantiles cannot be merged from shards; run stats over the whole split for them",
             "std": "population (ddof = 0)", "columns": Value::Object(columns), "partials": Value::Object(partials),
         }),
     )?;
+    out.commit()?;
     Ok(ExitCode::SUCCESS)
 }
 
@@ -129,7 +145,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     if !a.merge.is_empty() {
         return merge(&a);
     }
-    let ds = Dataset::open(&a.dataset)?;
+    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let s = ds
         .split(&a.split)
         .ok_or_else(|| Error::new(&ds.root, format!("no split {:?}", a.split)))?;
@@ -179,8 +195,17 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "act_min_bound": act.iter().map(|p| p.min).collect::<Vec<_>>(),
         "act_max_bound": act.iter().map(|p| p.max).collect::<Vec<_>>(),
     });
-    std::fs::create_dir_all(&a.out).at(&a.out)?;
-    let doc = json!({
+    crate::cli::warn_notes(&[s], a.quiet);
+    let out = Output::begin(&a.out, SPEC, a.force)?;
+    let mut files = vec![SPEC.manifest.to_string()];
+    if a.calvin_yaml {
+        files.push("statistics.yaml".into());
+    }
+    if a.skip_bad {
+        files.push("stats_problems.json".into());
+        crate::cli::write_problems(&out.dir().join("stats_problems.json"), &problems)?;
+    }
+    let mut doc = json!({
         "split": a.split,
         "frames": n_frames,
         "episodes": episodes.len(),
@@ -194,8 +219,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "columns": Value::Object(columns),
         "calvin": calvin,
         "partials": Value::Object(partials),
+        "skip_bad": a.skip_bad,
+        "problems": problems,
     });
-    write_json(&a.out.join("stats.json"), &doc)?;
     if a.calvin_yaml {
         let target = "calvin_models.calvin_agent.utils.transforms.NormalizeVector";
         let c = &doc["calvin"];
@@ -219,11 +245,15 @@ pub fn run(a: Args) -> Result<ExitCode> {
             yaml_list(&v(&c["act_min_bound"]), ""),
             yaml_list(&v(&c["act_max_bound"]), "")
         );
-        let path = a.out.join("statistics.yaml");
+        let path = out.dir().join("statistics.yaml");
         let tmp = temp_name(&path);
         std::fs::write(&tmp, y).at(&tmp)?;
         std::fs::rename(&tmp, &path).at(&path)?;
     }
+    doc["files"] = json!(files);
+    write_json(&out.dir().join(SPEC.manifest), &doc)?;
+    out.commit()?;
+    crate::cli::report_skipped(&problems, &a.out.join("stats_problems.json"));
     if !a.quiet {
         eprintln!(
             "wrote {} ({} columns over {n_frames} {} frames)",

@@ -61,6 +61,8 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let mut frames = 0u64;
     for s in &ds.splits {
         problems.extend(s.problems.iter().map(|p| p.to_string()));
+        problems.extend(s.warnings.iter().map(|p| p.to_string()));
+        problems.extend(s.missing_errors().iter().map(|p| p.to_string()));
         if !matches!(s.store, FrameStore::Npz(_)) {
             // Our MCAP (chunk and data-section CRCs checked) or Parquet: stream every episode
             // through the reader, which checks names, counts and frame order.
@@ -72,18 +74,21 @@ pub fn run(a: Args) -> Result<ExitCode> {
             }
             continue;
         }
-        let ids: Vec<u64> = s.episodes.iter().flat_map(|e| e.start..=e.end).collect();
-        frames += ids.len() as u64;
+        // The files present inside episodes (missing ones are reported above as ranges): a
+        // range claiming 2^63 frames costs nothing here.
+        let ids: Vec<u64> = s
+            .frame_files
+            .iter()
+            .copied()
+            .filter(|&f| s.episode_of(f).is_some())
+            .collect();
+        frames = frames.saturating_add(s.frame_count());
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
         let mut found: Vec<(u64, Vec<Error>)> = ids
             .par_iter()
             .map(|&f| {
                 let path = frame_file(&s.dir, f);
-                let errs = if s.frame_files.binary_search(&f).is_ok() {
-                    check_frame(&path, a.headers_only)
-                } else {
-                    vec![Error::new(&path, "missing frame file")]
-                };
+                let errs = check_frame(&path, a.headers_only);
                 pb.inc(1);
                 (f, errs)
             })

@@ -17,14 +17,16 @@ use arrow::array::{ArrayRef, BooleanArray, Int32Array, Int64Array, RecordBatch, 
 use arrow::datatypes::{DataType, Field, Schema};
 use serde_json::json;
 
-use crate::cli::convert::{selected_splits, write_json};
 use crate::derive::features::{self, WIDTH};
 use crate::derive::windows::{self, Window};
 use crate::error::{Error, Result};
 use crate::model::BlockOrder;
 use crate::schema::DiffDirection;
 use crate::sink::npy::NpyWriter;
+use crate::sink::output::{Output, Spec};
 use crate::sink::parquet::write_table;
+use crate::sink::write_json;
+use crate::source::calvin::npz;
 use crate::source::{Dataset, DEFAULT_LANG};
 
 /// Cut labeled and unlabeled windows into .npy tensors.
@@ -32,7 +34,8 @@ use crate::source::{Dataset, DEFAULT_LANG};
 pub struct Args {
     /// CALVIN root or split folder, our Parquet output (OUT of convert), or our MCAP
     pub dataset: PathBuf,
-    /// Output folder (refused if it holds windows/ already, unless --force)
+    /// Output folder; the windows go to OUT/windows/ (refused if it holds windows already,
+    /// unless --force)
     #[arg(long)]
     pub out: PathBuf,
     /// Feature groups, in tensor order: ro, so, rso, tcp, joints, gripper, action, rel_action,
@@ -69,8 +72,15 @@ pub struct Args {
     /// Language folder of the labels
     #[arg(long, default_value = DEFAULT_LANG)]
     pub lang_folder: String,
+    /// Replace the windows an earlier run wrote into OUT (per its features.json), once the new
+    /// ones are complete
     #[arg(long)]
     pub force: bool,
+    /// Leave out missing or corrupt frames (episodes are cut around them, so no window spans a
+    /// gap) and list them in OUT/windows/problems.json
+    #[arg(long)]
+    pub skip_bad: bool,
+    /// No progress bar, no summary line
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -162,9 +172,15 @@ fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
     Ok((mean, scale))
 }
 
+/// windows' outputs in OUT; features.json is its manifest, moved into place last.
+const SPEC: Spec = Spec {
+    manifest: "windows/features.json",
+    owns: &["windows"],
+};
+
 pub fn run(a: Args) -> Result<ExitCode> {
-    let ds = Dataset::open(&a.dataset)?;
-    let splits = selected_splits(&ds, &a.splits)?;
+    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
+    let splits = ds.select(&a.splits)?;
     if a.labeled_len == 0 || a.unlabeled_len == 0 || a.stride == 0 {
         return Err(Error::msg(
             "--labeled-len, --unlabeled-len and --stride must be positive",
@@ -185,14 +201,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
         None => (vec![0.0; cols.len()], vec![1.0; cols.len()]),
     };
     let sel = Selection { cols, mean, scale };
-    std::fs::create_dir_all(&a.out).map_err(|e| Error::new(&a.out, e.to_string()))?;
-    let root = a.out.join("windows");
-    if root.exists() {
-        if !a.force {
-            return Err(Error::new(&root, "exists (use --force to replace it)"));
-        }
-        std::fs::remove_dir_all(&root).map_err(|e| Error::new(&root, e.to_string()))?;
-    }
+    crate::cli::warn_notes(&splits, a.quiet);
+    let out = Output::begin(&a.out, SPEC, a.force)?;
+    let root = out.dir().join("windows");
     let f = sel.cols.len() as u64;
     let mut written = Vec::new();
     let mut counts = serde_json::Map::new();
@@ -298,6 +309,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
             ui.batch(&s.name)?,
         )?);
     }
+    if a.skip_bad {
+        written.push(crate::cli::write_problems(
+            &root.join("problems.json"),
+            &problems,
+        )?);
+    }
     let feats: Vec<_> = sel
         .cols
         .iter()
@@ -317,9 +334,14 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "unlabeled": {"length": a.unlabeled_len, "stride": a.stride, "keep_tail": a.keep_tail, "anchor": "starts at each episode's first frame; never across episodes; the tail is dropped unless keep_tail (padded by repeating the last frame)"},
         "normalized": a.normalize.as_ref().map(|p| json!({"stats": p.display().to_string(), "mean": sel.mean, "std": sel.scale, "rule": "(x - mean) / std, std 0 -> 1"})),
         "counts": counts,
-        "files": written.iter().map(|w| json!({"path": Path::new(&w.path).strip_prefix(&a.out).unwrap_or(Path::new(&w.path)).display().to_string(), "rows": w.rows, "bytes": w.bytes})).collect::<Vec<_>>(),
+        "skip_bad": a.skip_bad,
+        "problems": problems,
+        "files": written.iter().map(|w| json!({"path": out.rel(Path::new(&w.path)), "rows": w.rows, "bytes": w.bytes})).collect::<Vec<_>>(),
     });
-    write_json(&root.join("features.json"), &doc)?;
+    write_json(&out.dir().join(SPEC.manifest), &doc)?;
+    out.commit()?;
+    let root = a.out.join("windows");
+    crate::cli::report_skipped(&problems, &root.join("problems.json"));
     if !a.quiet {
         eprintln!(
             "wrote {} windows files and features.json ({} features) to {}",

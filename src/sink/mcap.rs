@@ -306,15 +306,23 @@ const TACTILE: [([Ch; 2], Key, &str, usize, usize); 2] = [
     ),
 ];
 
+/// The npz members an MCAP conversion reads (what `--skip-bad` checks).
+pub fn npz_keys(images: Images, tactile: bool) -> Vec<Key> {
+    let mut keys: Vec<Key> = npz::STATE.to_vec();
+    if images == Images::Raw {
+        keys.extend(CAMERAS.iter().map(|c| c.1));
+        if tactile {
+            keys.extend(TACTILE.iter().map(|t| t.1));
+        }
+    }
+    keys
+}
+
 /// Everything one npz frame contributes, from a single open and one read of the file: the state
 /// vectors and the camera (and tactile) members, encoded.
 fn npz_frame_messages(dir: &Path, frame: u64, scene: Scene, opts: &Options) -> Result<Vec<Msg>> {
     let z = Npz::open(&npz::frame_file(dir, frame))?;
-    let mut keys: Vec<Key> = npz::STATE.to_vec();
-    keys.extend(CAMERAS.iter().map(|c| c.1));
-    if opts.tactile {
-        keys.extend(TACTILE.iter().map(|t| t.1));
-    }
+    let keys = npz_keys(Images::Raw, opts.tactile);
     let mut bufs = z.members(&keys)?;
     let f = z.frame_from(frame, &bufs[..4])?;
     let ns = frame_ns(frame);
@@ -536,7 +544,8 @@ pub fn write_slice(
 }
 
 fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Sync)) -> Result<()> {
-    let mcap_err = |e: mcap::McapError| Error::new(tmp, format!("MCAP: {e}"));
+    let mcap_err =
+        |e: mcap::McapError| Error::new(tmp, format!("MCAP: {}", crate::error::chain(&e)));
     let file = File::create(tmp).at(tmp)?;
     let mut w = mcap::WriteOptions::new()
         .compression(Some(mcap::Compression::Zstd))
@@ -578,7 +587,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
         ),
         (
             "conventions".into(),
-            crate::cli::convert::conventions().to_string(),
+            crate::model::conventions().to_string(),
         ),
     ]);
     w.write_metadata(&mcap::records::Metadata {
@@ -668,6 +677,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
     anns.sort_by_key(|a| (a.start, a.index));
     let mut next_ann = 0;
     let slots = Slots::new(IN_FLIGHT);
+    let mut written_frames = 0usize;
     let encode = |i: usize| -> Result<Vec<Msg>> {
         Ok(match &npz_dir {
             Some(d) => npz_frame_messages(d, ids[i], ep.scene, opts)?,
@@ -675,6 +685,15 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
         })
     };
     let r = std::thread::scope(|scope| -> Result<()> {
+        // However this closure ends (an error from any frame, a write error), the feeder must
+        // stop waiting for slots that will never be released, or the scope never joins.
+        struct StopOnDrop<'s>(&'s Slots);
+        impl Drop for StopOnDrop<'_> {
+            fn drop(&mut self) {
+                self.0.stop();
+            }
+        }
+        let _stop = StopOnDrop(&slots);
         let (tx, rx) = std::sync::mpsc::channel::<(usize, Result<Vec<Msg>>)>();
         let (slots, encode, n) = (&slots, &encode, ids.len());
         scope.spawn(move || {
@@ -693,6 +712,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
         });
         let mut ready: BTreeMap<usize, Result<Vec<Msg>>> = BTreeMap::new();
         let mut next = 0;
+        let next_ref = &mut written_frames;
         let mut unreported = 0u64;
         for (i, r) in rx {
             ready.insert(i, r);
@@ -729,11 +749,17 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
                 }
             }
         }
+        *next_ref = next;
         Ok(())
     });
-    // On an error the feeder must not wait for slots that will never be released.
-    slots.stop();
     r?;
+    // Every frame must have come back: a task that vanished (a panic) is never a short file.
+    if written_frames != ids.len() {
+        return Err(Error::new(
+            tmp,
+            format!("wrote {written_frames} of {} frames", ids.len()),
+        ));
+    }
     w.finish().map_err(mcap_err)?;
     let buf = w.into_inner();
     buf.into_inner()

@@ -1,6 +1,7 @@
 //! Where frames go. Every sink writes under a temporary name and renames when complete.
 pub mod mcap;
 pub mod npy;
+pub mod output;
 pub mod parquet;
 
 use std::path::{Path, PathBuf};
@@ -16,10 +17,17 @@ pub struct Written {
 }
 
 /// `dir/.name.tmp`: hidden (pyarrow, polars and duckdb skip dot-files), renamed when done.
-/// Files are not fsynced, as numpy, pyarrow and polars do not: the rename guards against an
-/// interrupted run, not against power loss (`sync` does), and an fsync per file made the writer
-/// wait for the disk (8 ms of a 190 ms state-only convert, docs/BENCHMARKS.md).
+/// Sinks write inside the run's staging folder ([`output::Output`]); durability (fsync of every
+/// file and folder) is the commit's job, done once for all files when the run has succeeded.
 pub fn temp_name(final_path: &Path) -> PathBuf {
     let name = final_path.file_name().expect("file name").to_string_lossy();
     final_path.with_file_name(format!(".{name}.tmp"))
+}
+
+/// Write JSON under a temporary name, then rename.
+pub fn write_json(path: &Path, v: &serde_json::Value) -> crate::error::Result<()> {
+    use crate::error::IoContext;
+    let tmp = temp_name(path);
+    std::fs::write(&tmp, serde_json::to_string_pretty(v).expect("json") + "\n").at(&tmp)?;
+    std::fs::rename(&tmp, path).at(path)
 }

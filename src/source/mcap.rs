@@ -340,6 +340,8 @@ pub fn open(path: &Path) -> Result<Dataset> {
             has_statistics: stats.get(name).copied().unwrap_or(false),
             frame_files,
             problems: split_problems,
+            missing: Vec::new(),
+            warnings: Vec::new(),
             notes: vec![],
             store: FrameStore::Mcap(store),
         });

@@ -6,6 +6,7 @@
 pub mod calvin;
 pub mod mcap;
 pub mod parquet;
+pub mod skip;
 
 use std::path::{Path, PathBuf};
 
@@ -56,7 +57,14 @@ pub struct Split {
     pub has_statistics: bool,
     /// Frame ids of the `episode_*.npz` files present, sorted.
     pub frame_files: Vec<u64>,
+    /// Side-file problems: any one makes the dataset unusable for a strict run.
     pub problems: Vec<Error>,
+    /// Frames inside episodes with no npz file, as inclusive id ranges (bounded by the files
+    /// present, whatever an episode range claims): an error, or cut out with `--skip-bad`.
+    pub missing: Vec<(u64, u64)>,
+    /// Side-file defects a run survives but `validate` reports (an unparseable
+    /// statistics.yaml: copied into the MCAP as it is, used by nothing else).
+    pub warnings: Vec<Error>,
     /// Harmless oddities worth telling (an `ep_lens.npy` that disagrees, ...).
     pub notes: Vec<String>,
     pub store: FrameStore,
@@ -90,6 +98,9 @@ impl Split {
 
     /// Frames of an episode with no npz file.
     pub fn missing_frames(&self, ep: &Episode) -> u64 {
+        if !matches!(self.store, FrameStore::Npz(_)) {
+            return 0;
+        }
         let lo = self.frame_files.partition_point(|&f| f < ep.start);
         let hi = self.frame_files.partition_point(|&f| f <= ep.end);
         ep.len() - (hi - lo) as u64
@@ -104,16 +115,75 @@ impl Split {
             .collect()
     }
 
+    /// Frames of all episodes (saturating: a lying range must not overflow a report).
     pub fn frame_count(&self) -> u64 {
-        self.episodes.iter().map(|e| e.len()).sum()
+        self.episodes
+            .iter()
+            .fold(0u64, |n, e| n.saturating_add(e.len()))
+    }
+
+    /// One error per missing range, naming its first file.
+    pub fn missing_errors(&self) -> Vec<Error> {
+        self.missing
+            .iter()
+            .map(|&(a, b)| {
+                let more = if b > a {
+                    format!(
+                        " (and the {} frames after it, through episode_{b:07}.npz)",
+                        b - a
+                    )
+                } else {
+                    String::new()
+                };
+                Error::new(
+                    calvin::npz::frame_file(&self.dir, a),
+                    format!("missing frame file{more}"),
+                )
+            })
+            .collect()
     }
 }
 
 impl Dataset {
-    /// Open and require a consistent dataset.
+    /// Open and require a consistent dataset: no side-file problem, no missing frame.
     pub fn open(path: &Path) -> Result<Dataset> {
         let ds = Dataset::open_lenient(path)?;
-        let mut problems = ds.splits.iter().flat_map(|s| s.problems.iter());
+        ds.require_clean(true)?;
+        Ok(ds)
+    }
+
+    /// Open for a command that reads frames. With `skip_bad`, frames that are missing or whose
+    /// `keys` members do not decode are left out and every episode is cut around them
+    /// ([`skip::cut_bad`]); side-file problems are errors either way.
+    pub fn open_frames(
+        path: &Path,
+        skip_bad: bool,
+        keys: &[calvin::npz::Key],
+        quiet: bool,
+    ) -> Result<(Dataset, Vec<skip::Problem>)> {
+        if !skip_bad {
+            return Ok((Dataset::open(path)?, Vec::new()));
+        }
+        let mut ds = Dataset::open_lenient(path)?;
+        ds.require_clean(false)?;
+        let problems = skip::cut_bad(&mut ds, keys, quiet)?;
+        Ok((ds, problems))
+    }
+
+    fn require_clean(&self, frames_too: bool) -> Result<()> {
+        let missing: Vec<Error> = if frames_too {
+            self.splits
+                .iter()
+                .flat_map(|s| s.missing_errors())
+                .collect()
+        } else {
+            Vec::new()
+        };
+        let mut problems = self
+            .splits
+            .iter()
+            .flat_map(|s| s.problems.iter())
+            .chain(missing.iter());
         if let Some(first) = problems.next() {
             let more = problems.count();
             let tail = if more > 0 {
@@ -129,7 +199,7 @@ impl Dataset {
                 ),
             });
         }
-        Ok(ds)
+        Ok(())
     }
 
     /// Open, collecting side-file problems instead of failing on them: a CALVIN root or split
@@ -152,6 +222,20 @@ impl Dataset {
 
     pub fn split(&self, name: &str) -> Option<&Split> {
         self.splits.iter().find(|s| s.name == name)
+    }
+
+    /// The splits named (all present when none is).
+    pub fn select(&self, names: &[String]) -> Result<Vec<&Split>> {
+        if names.is_empty() {
+            return Ok(self.splits.iter().collect());
+        }
+        names
+            .iter()
+            .map(|n| {
+                self.split(n)
+                    .ok_or_else(|| Error::new(&self.root, format!("no split {n:?} here")))
+            })
+            .collect()
     }
 }
 
@@ -188,6 +272,7 @@ impl Split {
         mut f: impl FnMut(&[Frame]) -> Result<()>,
     ) -> Result<()> {
         let chunk = chunk.max(1);
+        crate::cancel::check()?;
         match &self.store {
             FrameStore::Npz(dir) => {
                 let mut start = ep.start;
@@ -198,6 +283,7 @@ impl Split {
                         .map(|i| calvin::npz::read_frame(dir, i))
                         .collect::<Result<_>>()?;
                     f(&frames)?;
+                    crate::cancel::check()?;
                     start = end + 1;
                 }
                 Ok(())

@@ -212,6 +212,8 @@ pub fn open(path: &Path) -> Result<Dataset> {
             lang,
             has_statistics: false,
             problems: vec![],
+            missing: Vec::new(),
+            warnings: Vec::new(),
             notes: vec![],
             store: FrameStore::Parquet(parts),
         });

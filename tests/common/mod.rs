@@ -52,7 +52,8 @@ pub fn run_capped(args: &[&str], cwd: &Path, limit_kib: u64) -> Run {
     done(cmd.output().expect("run calvin-tool"))
 }
 
-/// Every regular file below `dir`, relative, sorted.
+/// Every regular file below `dir`, relative, sorted; OUT's lock file (`.calvin-tool.lock`, left
+/// in place on purpose: see src/sink/output.rs) is not an output and is left out.
 pub fn files(dir: &Path) -> Vec<String> {
     let mut out = Vec::new();
     fn walk(d: &Path, base: &Path, out: &mut Vec<String>) {
@@ -61,7 +62,7 @@ pub fn files(dir: &Path) -> Vec<String> {
                 let p = e.path();
                 if p.is_dir() {
                     walk(&p, base, out);
-                } else {
+                } else if e.file_name() != ".calvin-tool.lock" {
                     out.push(p.strip_prefix(base).unwrap().display().to_string());
                 }
             }

@@ -17,9 +17,9 @@ def tool_path():
     exe = os.environ.get("CALVIN_TOOL")
     if exe:
         return Path(exe)
-    exe = REPO / "target" / "debug" / "calvin-tool"
+    exe = REPO / "target" / "release" / "calvin-tool"
     if not exe.exists():
-        subprocess.run(["cargo", "build", "--quiet"], cwd=REPO, check=True)
+        subprocess.run(["cargo", "build", "--release", "--quiet"], cwd=REPO, check=True)
     return exe
 
 

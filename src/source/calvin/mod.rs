@@ -168,6 +168,25 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
         }
     }
     frame_files.sort_unstable();
+    let missing = missing_ranges(&episodes, &frame_files);
+
+    // statistics.yaml: checked (validate reports a bad one), never needed to convert.
+    let stats_path = dir.join("statistics.yaml");
+    let mut warnings = Vec::new();
+    if stats_path.is_file() {
+        let r = match std::fs::metadata(&stats_path) {
+            Ok(m) if m.len() > 64 << 20 => Err(format!("{} bytes: not a statistics file", m.len())),
+            _ => std::fs::read(&stats_path)
+                .map_err(|e| e.to_string())
+                .and_then(|b| side::statistics_yaml(&b)),
+        };
+        if let Err(e) = r {
+            warnings.push(Error::new(
+                &stats_path,
+                format!("not CALVIN's statistics structure: {e}; copied into the MCAP as it is"),
+            ));
+        }
+    }
 
     let mut split = Split {
         name: name.to_string(),
@@ -180,11 +199,34 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
         has_statistics: dir.join("statistics.yaml").is_file(),
         frame_files,
         problems,
+        missing,
+        warnings,
         notes,
         store: FrameStore::Npz(dir.to_path_buf()),
     };
     split.lang = lang_folders(&mut split, lang_names)?;
     Ok(split)
+}
+
+/// Frame ids inside `episodes` (sorted, disjoint) that have no file, as inclusive ranges. Walks
+/// the files present, never the ids a range claims: an episode ending at 2^63 costs nothing.
+fn missing_ranges(episodes: &[Episode], files: &[u64]) -> Vec<(u64, u64)> {
+    let mut out = Vec::new();
+    for ep in episodes {
+        let lo = files.partition_point(|&f| f < ep.start);
+        let hi = files.partition_point(|&f| f <= ep.end);
+        let mut next = ep.start; // first id not yet accounted for
+        for &f in &files[lo..hi] {
+            if f > next {
+                out.push((next, f - 1));
+            }
+            next = f + 1;
+        }
+        if next <= ep.end {
+            out.push((next, ep.end));
+        }
+    }
+    out
 }
 
 /// `lang_annotations/` first, then every `lang_<model>/` in name order.

@@ -151,6 +151,8 @@ pub const STATE: [Key; 4] = [ROBOT_OBS, SCENE_OBS, ACTIONS, REL_ACTIONS];
 
 impl Npz {
     pub fn open(path: &Path) -> Result<Npz> {
+        // Every frame read starts here: the one place a signal is noticed between frames.
+        crate::cancel::check()?;
         Ok(Npz {
             path: path.to_path_buf(),
             zip: Archive::open(path)?,

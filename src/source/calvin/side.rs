@@ -304,3 +304,87 @@ pub fn task_embeddings(path: &Path) -> Result<(usize, Vec<TaskEmbedding>)> {
     }
     Ok((dim, out))
 }
+
+/// Check `statistics.yaml` against the structure CALVIN's loaders read (calvin-format.md 1.7):
+/// `robot_obs` and `scene_obs`, each with `mean` and `std` lists of 15 / 24 numbers, and
+/// `act_min_bound` / `act_max_bound` of 7 where present. Only that subset of YAML is
+/// understood (block or flow lists of plain numbers); the file itself is never rewritten.
+pub fn statistics_yaml(bytes: &[u8]) -> std::result::Result<(), String> {
+    let text = std::str::from_utf8(bytes).map_err(|e| format!("not UTF-8 text ({e})"))?;
+    if text.contains('\t') {
+        return Err("holds a tab (YAML indents with spaces)".into());
+    }
+    let lines: Vec<&str> = text.lines().collect();
+    let top = |key: &str| -> Option<usize> {
+        lines.iter().position(|l| {
+            l.strip_prefix(key)
+                .is_some_and(|r| r.starts_with(':') && !l.starts_with(' '))
+        })
+    };
+    for (key, n) in [("robot_obs", 15), ("scene_obs", 24)] {
+        let at = top(key).ok_or_else(|| format!("no top-level {key}:"))?;
+        let end = (at + 1..lines.len())
+            .find(|&i| {
+                !lines[i].is_empty() && !lines[i].starts_with(' ') && !lines[i].starts_with('-')
+            })
+            .unwrap_or(lines.len());
+        for sub in ["mean", "std"] {
+            let i = (at + 1..end)
+                .find(|&i| {
+                    let t = lines[i].trim_start().trim_start_matches("- ").trim_start();
+                    t.strip_prefix(sub).is_some_and(|r| r.starts_with(':'))
+                })
+                .ok_or_else(|| format!("{key}: no {sub}:"))?;
+            let v = numbers(&lines, i, end).map_err(|e| format!("{key}.{sub}: {e}"))?;
+            if v != n {
+                return Err(format!("{key}.{sub}: {v} numbers, expected {n}"));
+            }
+        }
+    }
+    for key in ["act_min_bound", "act_max_bound"] {
+        if let Some(at) = top(key) {
+            let v = numbers(&lines, at, lines.len()).map_err(|e| format!("{key}: {e}"))?;
+            if v != 7 {
+                return Err(format!("{key}: {v} numbers, expected 7"));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// How many numbers the list after `lines[at]`'s colon holds: `[a, b, ...]` on that line, or
+/// `- a` items on the lines after it (not past `end`).
+fn numbers(lines: &[&str], at: usize, end: usize) -> std::result::Result<usize, String> {
+    let num = |t: &str| -> std::result::Result<(), String> {
+        let t = t.trim();
+        match t.parse::<f64>() {
+            Ok(_) => Ok(()),
+            Err(_) if matches!(t, ".nan" | ".inf" | "-.inf" | ".NaN" | ".Inf" | "-.Inf") => Ok(()),
+            Err(_) => Err(format!("{t:?} is not a number")),
+        }
+    };
+    let line = lines[at];
+    let rest = line[line.find(':').map_or(line.len(), |c| c + 1)..].trim();
+    if let Some(flow) = rest.strip_prefix('[') {
+        let body = flow
+            .strip_suffix(']')
+            .ok_or("a [ list that does not close on its line")?;
+        let items: Vec<&str> = body.split(',').filter(|x| !x.trim().is_empty()).collect();
+        items.iter().try_for_each(|x| num(x))?;
+        return Ok(items.len());
+    }
+    if !rest.is_empty() {
+        return Err(format!("{rest:?} where a list was expected"));
+    }
+    let mut n = 0;
+    for l in &lines[at + 1..end] {
+        match l.trim_start().strip_prefix('-') {
+            Some(item) if item.starts_with(' ') || item.is_empty() => {
+                num(item)?;
+                n += 1;
+            }
+            _ => break,
+        }
+    }
+    Ok(n)
+}

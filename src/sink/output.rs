@@ -1,0 +1,344 @@
+//! An output transaction: what one command writes into OUT appears whole or not at all.
+//!
+//! - [`Output::begin`] takes an exclusive lock on OUT (`OUT/.calvin-tool.lock`, `flock`), so a
+//!   second calvin-tool writing the same OUT stops at once with the first one's pid, and makes a
+//!   private staging folder beside OUT (`.<OUT>.calvin-tool-staging-<pid>-<nanos>`) that every
+//!   sink of the run writes into.
+//! - [`Output::commit`] runs only after everything succeeded: it fsyncs the new files, records
+//!   its intent (`OUT/.calvin-tool-commit.json`), moves each file into OUT, removes the files of
+//!   the previous run that the new one does not replace (only files that the old manifest lists:
+//!   a user's own files are never touched), renames the command's manifest into place last and
+//!   fsyncs the folders. Outputs without their manifest are incomplete by definition.
+//! - Dropping an uncommitted `Output` (an error, a panic, a signal) removes the staging folder;
+//!   OUT is then as it was. A SIGKILLed run leaves only its staging folder, which the next run on
+//!   the same OUT removes (it holds the lock, so no live run owns it).
+//!
+//! docs/reliability.md states the promises and how they are tested.
+
+use std::collections::BTreeSet;
+use std::fs::File;
+use std::io::{Read, Seek, Write};
+use std::os::unix::fs::MetadataExt;
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+use serde_json::json;
+
+use crate::cancel;
+use crate::error::{Error, IoContext, Result};
+
+pub const LOCK: &str = ".calvin-tool.lock";
+pub const INTENT: &str = ".calvin-tool-commit.json";
+
+/// What a command writes: its manifest (relative to OUT, moved last) and the top-level names it
+/// owns (used to tell a fresh OUT from one holding an earlier run's output).
+pub struct Spec {
+    pub manifest: &'static str,
+    pub owns: &'static [&'static str],
+}
+
+pub struct Output {
+    out: PathBuf,
+    staging: PathBuf,
+    spec: Spec,
+    force: bool,
+    created_out: bool,
+    _lock: File,
+    committed: bool,
+}
+
+fn staging_prefix(out: &Path) -> String {
+    let name = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "out".into());
+    format!(".{name}.calvin-tool-staging-")
+}
+
+/// Take the lock file's flock; `Err` names the holder. The file may have been unlinked by a run
+/// that created OUT and failed: then the lock is on a dead inode and is taken again.
+fn lock(out: &Path) -> Result<File> {
+    let path = out.join(LOCK);
+    for _ in 0..10 {
+        let mut f = std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .create(true)
+            .truncate(false)
+            .open(&path)
+            .at(&path)?;
+        match f.try_lock() {
+            Ok(()) => {}
+            Err(std::fs::TryLockError::WouldBlock) => {
+                let mut pid = String::new();
+                let _ = f.read_to_string(&mut pid);
+                let pid = pid.trim();
+                let who = if pid.is_empty() { "?" } else { pid };
+                return Err(Error::new(
+                    out,
+                    format!(
+                        "another calvin-tool is writing OUT (pid {who}); wait for it or choose another --out"
+                    ),
+                ));
+            }
+            Err(std::fs::TryLockError::Error(e)) => {
+                return Err(Error::new(&path, format!("cannot lock: {e}")))
+            }
+        }
+        let same = match (f.metadata(), std::fs::metadata(&path)) {
+            (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
+            _ => false,
+        };
+        if !same {
+            continue;
+        }
+        f.set_len(0).at(&path)?;
+        f.rewind().at(&path)?;
+        write!(f, "{}", std::process::id()).at(&path)?;
+        return Ok(f);
+    }
+    Err(Error::new(&path, "the lock file keeps being replaced"))
+}
+
+/// Files listed by an earlier run's manifest (and an unfinished commit's intent): the only
+/// files `--force` may replace or remove.
+fn owned_files(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
+    let mut owned = BTreeSet::new();
+    for (doc, key) in [(spec.manifest, "files"), (INTENT, "files")] {
+        let p = out.join(doc);
+        if !p.is_file() {
+            continue;
+        }
+        owned.insert(doc.to_string());
+        let text = std::fs::read_to_string(&p).at(&p)?;
+        let v: serde_json::Value = serde_json::from_str(&text)
+            .map_err(|e| Error::new(&p, format!("not a calvin-tool manifest: {e}")))?;
+        match v.get(key).and_then(|f| f.as_array()) {
+            Some(files) => owned.extend(files.iter().filter_map(|f| {
+                f.get("path")
+                    .and_then(|x| x.as_str())
+                    .or(f.as_str())
+                    .map(String::from)
+            })),
+            // A manifest from before manifests listed their files: everything under the
+            // command's own names is its output.
+            None => {
+                for name in spec.owns {
+                    owned.extend(walk(out, &out.join(name))?);
+                }
+            }
+        }
+    }
+    Ok(owned)
+}
+
+/// Regular files below `dir` (or `dir` itself), relative to `base`, sorted.
+fn walk(base: &Path, dir: &Path) -> Result<Vec<String>> {
+    let mut out = Vec::new();
+    fn go(base: &Path, p: &Path, out: &mut Vec<String>) -> Result<()> {
+        let md = match std::fs::symlink_metadata(p) {
+            Ok(m) => m,
+            Err(_) => return Ok(()),
+        };
+        if md.is_dir() {
+            for e in std::fs::read_dir(p).at(p)? {
+                go(base, &e.at(p)?.path(), out)?;
+            }
+        } else {
+            let rel = p.strip_prefix(base).unwrap_or(p);
+            out.push(rel.to_string_lossy().into_owned());
+        }
+        Ok(())
+    }
+    go(base, dir, &mut out)?;
+    out.sort();
+    Ok(out)
+}
+
+/// Files below `dir`, relative to `base` (a manifest's list).
+pub fn files_below(base: &Path, dir: &Path) -> Result<Vec<String>> {
+    walk(base, dir)
+}
+
+fn sync_dir(d: &Path) -> Result<()> {
+    File::open(d).and_then(|f| f.sync_all()).at(d)
+}
+
+impl Output {
+    /// Lock OUT and open a staging folder for the run. Without `force`, OUT must not hold this
+    /// command's output from an earlier run.
+    pub fn begin(out: &Path, spec: Spec, force: bool) -> Result<Output> {
+        if out.exists() && !out.is_dir() {
+            return Err(Error::new(out, "exists and is not a folder"));
+        }
+        let created_out = !out.exists();
+        std::fs::create_dir_all(out).at(out)?;
+        let lock = lock(out)?;
+        let mut o = Output {
+            out: out.to_path_buf(),
+            staging: PathBuf::new(),
+            spec,
+            force,
+            created_out,
+            _lock: lock,
+            committed: false,
+        };
+        if !force {
+            let existing: Vec<&str> = std::iter::once(o.spec.manifest)
+                .chain(o.spec.owns.iter().copied())
+                .filter(|n| out.join(n).exists())
+                .collect();
+            if let Some(first) = existing.first() {
+                return Err(Error::new(
+                    out.join(first),
+                    "exists: OUT holds output of an earlier run (use --force to replace calvin-tool's files in it)",
+                ));
+            }
+        }
+        // Staging folders of runs that died (this run holds the lock, so none is alive).
+        // Beside the canonical OUT, so that `--out .` stages in the parent too.
+        let abs = out.canonicalize().at(out)?;
+        let parent = abs.parent().unwrap_or(&abs).to_path_buf();
+        let prefix = staging_prefix(&abs);
+        if let Ok(rd) = std::fs::read_dir(&parent) {
+            for e in rd.flatten() {
+                if e.file_name().to_string_lossy().starts_with(&prefix) {
+                    let _ = std::fs::remove_dir_all(e.path());
+                }
+            }
+        }
+        let nanos = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos());
+        let staging = parent.join(format!("{prefix}{}-{nanos}", std::process::id()));
+        std::fs::create_dir(&staging).at(&staging)?;
+        cancel::register(staging.clone());
+        o.staging = staging;
+        Ok(o)
+    }
+
+    /// Where the run writes: the staging folder, laid out as OUT will be.
+    pub fn dir(&self) -> &Path {
+        &self.staging
+    }
+
+    /// The final OUT.
+    pub fn out(&self) -> &Path {
+        &self.out
+    }
+
+    /// A path under [`Output::dir`], relative (as manifests list files).
+    pub fn rel(&self, p: &Path) -> String {
+        p.strip_prefix(&self.staging)
+            .unwrap_or(p)
+            .display()
+            .to_string()
+    }
+
+    /// Move the staged output into OUT (see the module docs for the order).
+    pub fn commit(mut self) -> Result<()> {
+        cancel::check()?;
+        let new = walk(&self.staging, &self.staging)?;
+        if !new.iter().any(|f| f == self.spec.manifest) {
+            return Err(Error::new(
+                self.staging.join(self.spec.manifest),
+                "the run wrote no manifest (a bug)",
+            ));
+        }
+        let owned = owned_files(&self.out, &self.spec)?;
+        for f in &new {
+            let dst = self.out.join(f);
+            if std::fs::symlink_metadata(&dst).is_ok() && !(self.force && owned.contains(f)) {
+                let why = if self.force {
+                    "exists and was not written by calvin-tool (no manifest in OUT lists it): move it away or choose another --out"
+                } else {
+                    "exists (use --force to replace calvin-tool's files in OUT)"
+                };
+                return Err(Error::new(dst, why));
+            }
+        }
+        // Data first, durably: a run that reports success survives a power loss.
+        new.par_iter().try_for_each(|f| {
+            let p = self.staging.join(f);
+            File::open(&p).and_then(|h| h.sync_all()).at(&p)
+        })?;
+        cancel::set_committing(true);
+        let r = self.swap(&new, &owned);
+        cancel::set_committing(false);
+        r?;
+        self.committed = true;
+        cancel::unregister(&self.staging);
+        let _ = std::fs::remove_dir_all(&self.staging);
+        Ok(())
+    }
+
+    fn swap(&self, new: &[String], owned: &BTreeSet<String>) -> Result<()> {
+        let out = &self.out;
+        let intent = out.join(INTENT);
+        let doc = json!({"files": new, "replacing": owned});
+        let mut f = File::create(&intent).at(&intent)?;
+        f.write_all(doc.to_string().as_bytes()).at(&intent)?;
+        f.sync_all().at(&intent)?;
+        sync_dir(out)?;
+        let manifest = out.join(self.spec.manifest);
+        if manifest.exists() {
+            std::fs::remove_file(&manifest).at(&manifest)?;
+        }
+        let mut dirs = BTreeSet::new();
+        let keep: BTreeSet<&String> = new.iter().collect();
+        for f in new.iter().filter(|f| *f != self.spec.manifest) {
+            let (src, dst) = (self.staging.join(f), out.join(f));
+            let parent = dst.parent().unwrap_or(out).to_path_buf();
+            std::fs::create_dir_all(&parent).at(&parent)?;
+            std::fs::rename(&src, &dst).at(&dst)?;
+            dirs.insert(parent);
+        }
+        // The previous run's files that the new output does not replace.
+        for f in owned.iter().filter(|f| !keep.contains(f) && *f != INTENT) {
+            let p = out.join(f);
+            if std::fs::symlink_metadata(&p).is_ok() {
+                std::fs::remove_file(&p).at(&p)?;
+            }
+            let mut d = p.parent();
+            while let Some(dir) = d {
+                if dir == out.as_path() || std::fs::remove_dir(dir).is_err() {
+                    break;
+                }
+                dirs.insert(dir.parent().unwrap_or(out).to_path_buf());
+                d = dir.parent();
+            }
+        }
+        let src = self.staging.join(self.spec.manifest);
+        std::fs::create_dir_all(manifest.parent().unwrap_or(out)).at(out)?;
+        std::fs::rename(&src, &manifest).at(&manifest)?;
+        dirs.insert(manifest.parent().unwrap_or(out).to_path_buf());
+        for d in dirs.iter().filter(|d| d.exists()) {
+            sync_dir(d)?;
+        }
+        std::fs::remove_file(&intent).at(&intent)?;
+        sync_dir(out)
+    }
+}
+
+impl Drop for Output {
+    fn drop(&mut self) {
+        if self.committed {
+            return;
+        }
+        cancel::unregister(&self.staging);
+        if !self.staging.as_os_str().is_empty() {
+            let _ = std::fs::remove_dir_all(&self.staging);
+        }
+        // A run that created OUT and failed leaves nothing: not even the folder. (Unlink the
+        // lock while holding it; a waiting run sees the inode change and locks anew.)
+        if self.created_out {
+            let only_lock = std::fs::read_dir(&self.out)
+                .map(|rd| rd.flatten().all(|e| e.file_name() == LOCK))
+                .unwrap_or(false);
+            if only_lock {
+                let _ = std::fs::remove_file(self.out.join(LOCK));
+                let _ = std::fs::remove_dir(&self.out);
+            }
+        }
+    }
+}
