@@ -39,7 +39,7 @@ pub enum Target {
 /// Convert CALVIN npz episodes (or our MCAP) to MCAP and Parquet.
 #[derive(clap::Args)]
 pub struct Args {
-    /// CALVIN root or one training/ or validation/ folder
+    #[arg(help = crate::cli::DATASET_HELP)]
     pub dataset: PathBuf,
     /// Output folder (refused if it holds an earlier convert's output, unless --force)
     #[arg(long)]

@@ -21,12 +21,13 @@ use crate::source::Dataset;
 /// Print frames as JSON lines (exact values).
 #[derive(clap::Args)]
 pub struct Args {
-    /// CALVIN root or one training/ or validation/ folder
+    #[arg(help = crate::cli::DATASET_HELP)]
     pub dataset: PathBuf,
     /// Splits to print (default: all present)
-    #[arg(long, value_delimiter = ',')]
+    #[arg(long, visible_alias = "split", value_delimiter = ',')]
     pub splits: Vec<String>,
-    /// Only this episode index (0-based, by start frame)
+    /// Only this episode index (0-based, by start frame, per split: needs one split, e.g.
+    /// --split training, when DATASET has two)
     #[arg(long)]
     pub episode: Option<usize>,
     /// Block order of the `so` field
@@ -36,9 +37,34 @@ pub struct Args {
 
 pub fn run(a: Args) -> Result<ExitCode> {
     let ds = Dataset::open(&a.dataset)?;
+    let splits = ds.select(&a.splits)?;
+    if let Some(i) = a.episode {
+        if splits.len() > 1 {
+            return Err(Error::msg(format!(
+                "--episode {i}: episode indices are per split and DATASET has {}: add --split {}",
+                splits
+                    .iter()
+                    .map(|s| s.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(" and "),
+                splits[0].name
+            )));
+        }
+        if let Some(s) = splits.first().filter(|s| i >= s.episodes.len()) {
+            return Err(Error::new(
+                &ds.root,
+                format!(
+                    "no episode {i} in {} (it has {} episodes: 0 to {})",
+                    s.name,
+                    s.episodes.len(),
+                    s.episodes.len().saturating_sub(1)
+                ),
+            ));
+        }
+    }
     let out = std::io::stdout();
     let mut out = std::io::BufWriter::new(out.lock());
-    for s in ds.select(&a.splits)? {
+    for s in splits {
         for ep in s
             .episodes
             .iter()

@@ -20,7 +20,7 @@ use crate::source::{Dataset, FrameStore, Split};
 /// Inspect a CALVIN dataset (side files and one frame).
 #[derive(clap::Args)]
 pub struct Args {
-    /// CALVIN root (task_D_D, ..., calvin_debug_dataset) or one training/ or validation/ folder
+    #[arg(help = crate::cli::DATASET_HELP)]
     pub dataset: PathBuf,
     /// Print a machine-readable JSON document (see docs/info-json.md)
     #[arg(long)]

@@ -10,6 +10,9 @@ pub mod windows;
 
 use std::path::Path;
 
+/// What every command takes as DATASET (one text for every `--help`).
+pub const DATASET_HELP: &str = "CALVIN root (task_D_D, task_ABC_D, task_ABCD_D, calvin_debug_dataset) or one training/ or validation/ folder, our Parquet output (OUT of convert), or our MCAP (a .mcap file or a folder of them)";
+
 use crate::error::Result;
 use crate::sink::{write_json, Written};
 use crate::source::skip::Problem;
@@ -58,5 +61,14 @@ pub(crate) fn warn_notes(splits: &[&Split], quiet: bool) {
         for w in &s.warnings {
             eprintln!("warning: {w}");
         }
+    }
+}
+
+/// clap parser for counts that must be 1 or more (`--n`), with a plain message for 0 and -1.
+pub fn positive(s: &str) -> std::result::Result<usize, String> {
+    match s.parse::<i64>() {
+        Ok(n) if n >= 1 => Ok(n as usize),
+        Ok(n) => Err(format!("must be 1 or more, got {n}")),
+        Err(_) => Err(format!("must be a whole number of 1 or more, got {s:?}")),
     }
 }

@@ -28,15 +28,15 @@ use crate::source::{Dataset, Split, DEFAULT_LANG};
 /// Few-shot splits of the labeled windows.
 #[derive(clap::Args)]
 pub struct Args {
-    /// CALVIN root, our Parquet output (OUT of convert), or our MCAP
+    #[arg(help = crate::cli::DATASET_HELP)]
     pub dataset: PathBuf,
     /// Output folder (the splits go to OUT/splits/)
     #[arg(long)]
     pub out: PathBuf,
-    /// Windows per task; repeat for learning curves (--n 1 --n 2 --n 4)
-    #[arg(long = "n", required = true)]
+    /// Windows per task (1 or more); repeat for learning curves (--n 1 --n 2 --n 4)
+    #[arg(long = "n", required = true, value_parser = crate::cli::positive, allow_hyphen_values = true)]
     pub n: Vec<usize>,
-    /// Seeds; repeat for several draws
+    /// Seeds (0 or more); repeat for several draws
     #[arg(long = "seed", default_values_t = [0u64])]
     pub seed: Vec<u64>,
     /// Give a task with fewer than N windows all it has instead of failing
@@ -70,9 +70,18 @@ fn windows<'a>(s: &'a Split, folder: &str) -> Vec<(usize, &'a Annotation)> {
         .collect()
 }
 
+/// The first three of a list and how many more: error lines stay one line.
+fn first_few(v: &[String]) -> String {
+    let head = v.iter().take(3).cloned().collect::<Vec<_>>().join(", ");
+    match v.len() {
+        0..=3 => head,
+        n => format!("{head} and {} more", n - 3),
+    }
+}
+
 fn record(id: usize, a: &Annotation, rank: Option<usize>) -> serde_json::Value {
     json!({"window_id": id, "annotation": a.index, "task": a.task, "task_id": a.task_id, "episode": a.episode,
-           "first_frame": a.start, "end": a.end, "rank": rank})
+           "indx_start": a.start, "indx_end": a.end, "rank": rank})
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
@@ -81,6 +90,37 @@ pub fn run(a: Args) -> Result<ExitCode> {
         .split("training")
         .ok_or_else(|| Error::new(&ds.root, "no training split"))?;
     let wins = windows(train, &a.lang_folder);
+    if wins.is_empty() {
+        return Err(Error::new(
+            &train.dir,
+            format!(
+                "no labeled windows: {} has no annotations inside the training episodes",
+                a.lang_folder
+            ),
+        ));
+    }
+    // Window ids are rows of `windows`' labeled.npy: say whether OUT holds that file.
+    let feats = a.out.join("windows").join("features.json");
+    let windows_note = match std::fs::read_to_string(&feats)
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+    {
+        Some(doc) => {
+            let n = doc["counts"]["training"]["labeled"].as_u64();
+            if n != Some(wins.len() as u64) {
+                return Err(Error::new(
+                    &feats,
+                    format!("holds {n:?} labeled training windows, this split draws from {}: run windows and split on the same DATASET and --lang-folder", wins.len()),
+                ));
+            }
+            format!("window ids are rows of {}", a.out.join("windows/training/labeled.npy").display())
+        }
+        None => format!(
+            "window ids are rows of the labeled.npy that `calvin-tool windows {} --out {}` writes (not there yet)",
+            a.dataset.display(),
+            a.out.display()
+        ),
+    };
     let out = Output::begin(&a.out, SPEC, a.force)?;
     let dir = out.dir().join("splits");
     std::fs::create_dir_all(&dir).map_err(|e| Error::new(&dir, e.to_string()))?;
@@ -107,7 +147,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     if !short.is_empty() && !a.allow_short {
         let msg: Vec<String> = short
             .iter()
-            .map(|(n, s)| format!("N={n}: {} tasks short: {}", s.len(), s.join(", ")))
+            .map(|(n, s)| format!("N={n}: {} of 34 tasks short ({})", s.len(), first_few(s)))
             .collect();
         return Err(Error::new(
             &ds.root,
@@ -153,6 +193,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 Field::new("annotation", DataType::Int64, false),
                 Field::new("task", DataType::Utf8, false),
                 Field::new("task_id", DataType::Int32, false),
+                Field::new("episode", DataType::Int64, true),
                 Field::new("rank", DataType::Int64, false),
             ]));
             let cols: Vec<ArrayRef> = vec![
@@ -175,6 +216,11 @@ pub fn run(a: Args) -> Result<ExitCode> {
                         .collect::<Vec<_>>(),
                 )),
                 Arc::new(Int64Array::from(
+                    recs.iter()
+                        .map(|r| wins[r.0].1.episode.map(|e| e as i64))
+                        .collect::<Vec<_>>(),
+                )),
+                Arc::new(Int64Array::from(
                     recs.iter().map(|r| r.1 as i64).collect::<Vec<_>>(),
                 )),
             ];
@@ -190,7 +236,11 @@ pub fn run(a: Args) -> Result<ExitCode> {
                     if shorts.is_empty() {
                         String::new()
                     } else {
-                        format!("; short: {}", shorts.join(", "))
+                        format!(
+                            "; {} tasks short ({}; all in {stem}.json)",
+                            shorts.len(),
+                            first_few(&shorts)
+                        )
                     }
                 );
             }
@@ -215,9 +265,13 @@ pub fn run(a: Args) -> Result<ExitCode> {
         &json!({
             "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
             "source": ds.root.display().to_string(), "n": a.n, "seed": a.seed,
-            "allow_short": a.allow_short, "lang_folder": a.lang_folder, "files": files,
+            "allow_short": a.allow_short, "lang_folder": a.lang_folder, "labeled_windows": wins.len(),
+            "windows": windows_note, "files": files,
         }),
     )?;
     out.commit()?;
+    if !a.quiet {
+        eprintln!("{windows_note}");
+    }
     Ok(ExitCode::SUCCESS)
 }

@@ -41,26 +41,30 @@ const SPEC: Spec = Spec {
 /// Column statistics (and CALVIN's statistics.yaml) over a split.
 #[derive(clap::Args)]
 pub struct Args {
-    /// CALVIN root or split folder, our Parquet output, or our MCAP
+    #[arg(help = crate::cli::DATASET_HELP)]
     pub dataset: PathBuf,
+    /// Output folder: OUT/stats.json (and OUT/statistics.yaml with --calvin-yaml)
     #[arg(long)]
     pub out: PathBuf,
-    /// The split to describe
-    #[arg(long, default_value = "training")]
-    pub split: String,
+    /// The split to describe (default: training, or the one split DATASET has)
+    #[arg(long)]
+    pub split: Option<String>,
     /// Only these episodes (a shard): START..END, indices sorted by start frame, END exclusive
     #[arg(long, value_parser = parse_range)]
     pub episodes: Option<(usize, usize)>,
     /// Combine the stats.json files of shards (DATASET is then the first of them)
     #[arg(long, num_args = 1.., value_name = "STATS_JSON")]
     pub merge: Vec<PathBuf>,
+    /// Scene-diff convention of the diff columns: backward (diff_*, sdiff_*) or forward (fdiff_*, fsdiff_*)
     #[arg(long, value_enum, default_value = "backward")]
     pub scene_diff: DiffDirection,
+    /// Block columns by colour (default) or in CALVIN's raw per-scene slot order
     #[arg(long, value_enum, default_value = "colour")]
     pub block_order: BlockOrder,
     /// Also write OUT/statistics.yaml in CALVIN's own structure
     #[arg(long)]
     pub calvin_yaml: bool,
+    /// No progress bar, no summary line
     #[arg(long, short)]
     pub quiet: bool,
     /// Replace the stats.json (and statistics.yaml) an earlier run wrote into OUT
@@ -132,7 +136,7 @@ fn merge(a: &Args) -> Result<ExitCode> {
         &out.dir().join(SPEC.manifest),
         &json!({
             "files": [SPEC.manifest],
-            "split": a.split, "frames": frames, "merged_from": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
+            "split": a.split.as_deref().unwrap_or("training"), "frames": frames, "merged_from": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
             "quantiles": "null: exact quantiles cannot be merged from shards; run stats over the whole split for them",
             "std": "population (ddof = 0)", "columns": Value::Object(columns), "partials": Value::Object(partials),
         }),
@@ -146,9 +150,23 @@ pub fn run(a: Args) -> Result<ExitCode> {
         return merge(&a);
     }
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
-    let s = ds
-        .split(&a.split)
-        .ok_or_else(|| Error::new(&ds.root, format!("no split {:?}", a.split)))?;
+    let s = match &a.split {
+        Some(name) => ds.split(name).ok_or_else(|| {
+            let have: Vec<&str> = ds.splits.iter().map(|s| s.name.as_str()).collect();
+            Error::new(
+                &ds.root,
+                format!(
+                    "no split {name:?} here (it has {}; choose one with --split)",
+                    have.join(", ")
+                ),
+            )
+        })?,
+        None if ds.splits.len() == 1 => &ds.splits[0],
+        None => ds.split("training").ok_or_else(|| {
+            Error::new(&ds.root, "no training split here: choose one with --split")
+        })?,
+    };
+    let split_name = s.name.clone();
     let fields = features::all_fields(a.block_order, a.scene_diff);
     let mut cols: Vec<Column> = (0..fields.len()).map(|_| Column::default()).collect();
     let mut raw_scene: Vec<Partial> = vec![Partial::default(); 24];
@@ -159,13 +177,13 @@ pub fn run(a: Args) -> Result<ExitCode> {
             &ds.root,
             format!(
                 "no episodes in {lo}..{hi} of {} ({} episodes)",
-                a.split,
+                split_name,
                 s.episodes.len()
             ),
         ));
     }
     let n_frames: u64 = episodes.iter().map(|e| e.len()).sum();
-    let pb = progress::bar(n_frames, &a.split, a.quiet);
+    let pb = progress::bar(n_frames, &split_name, a.quiet);
     for ep in episodes {
         let frames = s.episode_frames(ep, |n| pb.inc(n))?;
         let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
@@ -206,7 +224,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         crate::cli::write_problems(&out.dir().join("stats_problems.json"), &problems)?;
     }
     let mut doc = json!({
-        "split": a.split,
+        "split": split_name,
         "frames": n_frames,
         "episodes": episodes.len(),
         "episode_range": [lo, lo + episodes.len()],
@@ -259,7 +277,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             "wrote {} ({} columns over {n_frames} {} frames)",
             a.out.join("stats.json").display(),
             fields.len(),
-            a.split
+            split_name
         );
     }
     Ok(ExitCode::SUCCESS)

@@ -20,7 +20,7 @@ use crate::source::{Dataset, FrameStore};
 /// Check every frame and side file of a CALVIN dataset.
 #[derive(clap::Args)]
 pub struct Args {
-    /// CALVIN root or one training/ or validation/ folder
+    #[arg(help = crate::cli::DATASET_HELP)]
     pub dataset: PathBuf,
     /// Only parse each member's npy header (fast); the default decodes every member
     #[arg(long)]

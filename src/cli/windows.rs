@@ -32,7 +32,7 @@ use crate::source::{Dataset, DEFAULT_LANG};
 /// Cut labeled and unlabeled windows into .npy tensors.
 #[derive(clap::Args)]
 pub struct Args {
-    /// CALVIN root or split folder, our Parquet output (OUT of convert), or our MCAP
+    #[arg(help = crate::cli::DATASET_HELP)]
     pub dataset: PathBuf,
     /// Output folder; the windows go to OUT/windows/ (refused if it holds windows already,
     /// unless --force)
@@ -76,6 +76,10 @@ pub struct Args {
     /// ones are complete
     #[arg(long)]
     pub force: bool,
+    /// Write a tensor with no windows instead of failing (when no episode is as long as
+    /// --unlabeled-len, or a split has no annotations)
+    #[arg(long)]
+    pub allow_empty: bool,
     /// Leave out missing or corrupt frames (episodes are cut around them, so no window spans a
     /// gap) and list them in OUT/windows/problems.json
     #[arg(long)]
@@ -202,6 +206,36 @@ pub fn run(a: Args) -> Result<ExitCode> {
     };
     let sel = Selection { cols, mean, scale };
     crate::cli::warn_notes(&splits, a.quiet);
+    // An empty tensor is almost always a wrong flag: say which, unless asked for.
+    if !a.allow_empty {
+        for s in &splits {
+            let anns = s
+                .lang_folder(&a.lang_folder)
+                .map_or(&[][..], |l| &l.annotations[..]);
+            let n_unl: usize = s
+                .episodes
+                .iter()
+                .map(|e| {
+                    let (st, tail) =
+                        windows::unlabeled_starts(e, a.unlabeled_len, a.stride, a.keep_tail);
+                    st.len() + tail.is_some() as usize
+                })
+                .sum();
+            if n_unl == 0 {
+                let longest = s.episodes.iter().map(|e| e.len()).max().unwrap_or(0);
+                return Err(Error::new(
+                    &s.dir,
+                    format!("no {} episode is as long as --unlabeled-len {} (the longest has {longest} frames): pass a smaller --unlabeled-len, --keep-tail, or --allow-empty to write an empty tensor", s.name, a.unlabeled_len),
+                ));
+            }
+            if windows::labeled_order(s, anns).is_empty() {
+                return Err(Error::new(
+                    &s.dir,
+                    format!("no labeled windows in {}: no annotation of {} lies inside an episode (choose --lang-folder, --splits, or --allow-empty)", s.name, a.lang_folder),
+                ));
+            }
+        }
+    }
     let out = Output::begin(&a.out, SPEC, a.force)?;
     let root = out.dir().join("windows");
     let f = sel.cols.len() as u64;

@@ -160,6 +160,10 @@ pub fn files_below(base: &Path, dir: &Path) -> Result<Vec<String>> {
     walk(base, dir)
 }
 
+fn fsync_on() -> bool {
+    std::env::var("CALVIN_TOOL_FSYNC").map_or(true, |v| v != "0")
+}
+
 fn sync_dir(d: &Path) -> Result<()> {
     File::open(d).and_then(|f| f.sync_all()).at(d)
 }
@@ -276,10 +280,13 @@ impl Output {
         let out = &self.out;
         let intent = out.join(INTENT);
         let doc = json!({"files": new, "replacing": owned});
+        let fsync = fsync_on();
         let mut f = File::create(&intent).at(&intent)?;
         f.write_all(doc.to_string().as_bytes()).at(&intent)?;
-        f.sync_all().at(&intent)?;
-        sync_dir(out)?;
+        if fsync {
+            f.sync_all().at(&intent)?;
+            sync_dir(out)?;
+        }
         let manifest = out.join(self.spec.manifest);
         if manifest.exists() {
             std::fs::remove_file(&manifest).at(&manifest)?;
@@ -312,11 +319,16 @@ impl Output {
         std::fs::create_dir_all(manifest.parent().unwrap_or(out)).at(out)?;
         std::fs::rename(&src, &manifest).at(&manifest)?;
         dirs.insert(manifest.parent().unwrap_or(out).to_path_buf());
-        for d in dirs.iter().filter(|d| d.exists()) {
-            sync_dir(d)?;
+        if fsync {
+            for d in dirs.iter().filter(|d| d.exists()) {
+                sync_dir(d)?;
+            }
         }
         std::fs::remove_file(&intent).at(&intent)?;
-        sync_dir(out)
+        if fsync {
+            sync_dir(out)?;
+        }
+        Ok(())
     }
 }
 

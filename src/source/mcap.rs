@@ -246,7 +246,9 @@ pub fn open(path: &Path) -> Result<Dataset> {
         let mut split_problems = problems.remove(name).unwrap_or_default();
         let mut episodes = Vec::new();
         let mut store = Vec::new();
-        let mut frame_files = Vec::new();
+        // No npz files behind an MCAP source: nothing is missing, nothing stray. (Never built
+        // from the ranges: a lying `episode_last_frame` must not become an allocation.)
+        let frame_files = Vec::new();
         for (i, (idx, (scene, e0, e1, slices))) in eps.iter().enumerate() {
             let mut slices = slices.clone();
             slices.sort();
@@ -259,14 +261,14 @@ pub fn open(path: &Path) -> Result<Dataset> {
                         format!("slice [{a}, {b}] does not continue episode {idx} at frame {next}"),
                     ));
                 }
-                next = b + 1;
+                next = b.saturating_add(1);
             }
-            if next != e1 + 1 {
+            if e1 < e0 || next != e1.saturating_add(1) {
                 split_problems.push(Error::new(
                     path,
                     format!(
                         "episode {idx} [{e0}, {e1}] ends at {} in the files",
-                        next - 1
+                        next.saturating_sub(1)
                     ),
                 ));
             }
@@ -283,7 +285,6 @@ pub fn open(path: &Path) -> Result<Dataset> {
                 start: *e0,
                 end: *e1,
             });
-            frame_files.extend(*e0..=*e1);
             store.push(slices);
         }
         let mut lang: BTreeMap<String, Vec<Annotation>> = BTreeMap::new();
@@ -292,7 +293,7 @@ pub fn open(path: &Path) -> Result<Dataset> {
                 let mut a = a.clone();
                 a.episode = episodes
                     .iter()
-                    .find(|e| e.start <= a.start && a.end - 1 <= e.end)
+                    .find(|e| e.start <= a.start && a.end >= 1 && a.end - 1 <= e.end)
                     .map(|e| e.index);
                 lang.entry(folder.clone()).or_default().push(a);
             }
@@ -381,15 +382,15 @@ fn task_embeddings(path: &Path, v: &serde_json::Value) -> Result<TaskEmb> {
 
 /// The frames `[first, last]` of one file, in order, with `scene_obs` back in CALVIN's slots.
 pub fn read_frames(path: &Path, scene: Scene, first: u64, last: u64) -> Result<Vec<Frame>> {
-    let n = (last - first + 1) as usize;
     // Every frame costs bytes in the file: a lying range in the metadata cannot allocate more.
     let len = std::fs::metadata(path).at(path)?.len();
-    if last < first || n as u64 > len {
+    if last < first || last - first >= len {
         return Err(Error::new(
             path,
             format!("frame range [{first}, {last}] does not fit a file of {len} bytes"),
         ));
     }
+    let n = (last - first + 1) as usize;
     let mut frames: Vec<Option<Frame>> = vec![None; n];
     let mut parts = vec![0u8; n];
     let mut channels: HashMap<u16, u8> = HashMap::new();
@@ -439,7 +440,7 @@ pub fn read_frames(path: &Path, scene: Scene, first: u64, last: u64) -> Result<V
                     rel_actions: [0.0; 7],
                 });
                 let check = |want: &[String]| -> Result<()> {
-                    if names != want {
+                    if names != want || values.len() != want.len() {
                         return Err(Error::new(
                             path,
                             format!("frame {frame}: fields {names:?}, expected {want:?}"),

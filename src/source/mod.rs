@@ -205,6 +205,27 @@ impl Dataset {
     /// Open, collecting side-file problems instead of failing on them: a CALVIN root or split
     /// folder, our Parquet output (`OUT` of `convert`), or our MCAP (a `.mcap` or a folder of them).
     pub fn open_lenient(path: &Path) -> Result<Dataset> {
+        if std::fs::symlink_metadata(path).is_err() {
+            return Err(Error::new(path, "does not exist"));
+        }
+        if path.is_file() && path.extension().is_none_or(|e| e != "mcap") {
+            let name = path
+                .file_name()
+                .map_or(String::new(), |n| n.to_string_lossy().into_owned());
+            let parent = path
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .unwrap_or(Path::new("."));
+            let hint = if calvin::npz::frame_id(&name).is_some() {
+                format!(
+                    "one frame of a split: give its folder ({}) or the dataset root",
+                    parent.display()
+                )
+            } else {
+                "a file: give a CALVIN dataset root or split folder, our Parquet output, or our MCAP (a .mcap file or a folder of them)".to_string()
+            };
+            return Err(Error::new(path, format!("is {hint}")));
+        }
         // A CALVIN split marker first: looking for MCAP files would list a folder of 500k npz.
         let calvin_marker = std::iter::once(path.to_path_buf())
             .chain(SPLITS.iter().map(|s| path.join(s)))

@@ -97,12 +97,25 @@ pub fn open(path: &Path) -> Result<Dataset> {
         for i in 0..b.num_rows() {
             let sc = Scene::from_calvin(&scene[i])
                 .ok_or_else(|| Error::new(&ep_path, format!("unknown scene {:?}", scene[i])))?;
+            let (ix, a, z) = (idx[i], first[i], last[i]);
+            let (Some(ix), Some(a), Some(z)) = (ix, a, z) else {
+                return Err(Error::new(
+                    &ep_path,
+                    format!("row {i}: null episode or range"),
+                ));
+            };
+            if ix < 0 || a < 0 || z < a {
+                return Err(Error::new(
+                    &ep_path,
+                    format!("row {i}: episode {ix} [{a}, {z}] is not a valid range"),
+                ));
+            }
             let e = Episode {
                 split: split[i].clone(),
-                index: idx[i].unwrap_or(0) as usize,
+                index: ix as usize,
                 scene: sc,
-                start: first[i].unwrap_or(0) as u64,
-                end: last[i].unwrap_or(0) as u64,
+                start: a as u64,
+                end: z as u64,
             };
             eps.entry(e.split.clone()).or_default().push(e);
         }
@@ -134,8 +147,8 @@ pub fn open(path: &Path) -> Result<Dataset> {
                         task_id: task_id(&task[i]),
                         task: task[i].clone(),
                         instruction: text[i].clone(),
-                        start: start[i].unwrap_or(0) as u64,
-                        end: end[i].unwrap_or(0) as u64,
+                        start: start[i].unwrap_or(0).max(0) as u64,
+                        end: end[i].unwrap_or(0).max(0) as u64,
                         episode: episode[i].map(|e| e as usize),
                         embedding: emb.as_ref().map(|e| e[i].clone()),
                     });
@@ -176,6 +189,15 @@ pub fn open(path: &Path) -> Result<Dataset> {
     for name in names {
         let mut episodes = eps.remove(&name).unwrap_or_default();
         episodes.sort_by_key(|e| e.index);
+        for (i, w) in episodes.iter().enumerate() {
+            let sorted = i == 0 || episodes[i - 1].end < w.start;
+            if w.index != i || !sorted {
+                return Err(Error::new(
+                    &ep_path,
+                    format!("{name}: episode {} [{}, {}] out of order or overlapping (expected index {i}, sorted by first frame)", w.index, w.start, w.end),
+                ));
+            }
+        }
         let dir = pq.join("frames").join(format!("split={name}"));
         let mut parts: Vec<PathBuf> = std::fs::read_dir(&dir)
             .at(&dir)?
@@ -186,6 +208,25 @@ pub fn open(path: &Path) -> Result<Dataset> {
             })
             .collect();
         parts.sort();
+        // The ranges must account for exactly the rows the part files hold (their footers say
+        // how many): every later allocation is then bounded by real data.
+        let mut rows = 0u64;
+        for p in &parts {
+            let f = File::open(p).at(p)?;
+            let b = ParquetRecordBatchReaderBuilder::try_new(f).at(p)?;
+            rows = rows.saturating_add(b.metadata().file_metadata().num_rows().max(0) as u64);
+        }
+        let claimed = episodes.iter().fold(0u64, |n, e| n.saturating_add(e.len()));
+        if claimed != rows {
+            return Err(Error::new(
+                &dir,
+                format!(
+                    "{} episodes in {} claim {claimed} frames; the part files hold {rows} rows",
+                    episodes.len(),
+                    ep_path.display()
+                ),
+            ));
+        }
         let lang: Vec<LangFolder> = anns
             .iter()
             .filter(|((s, _), _)| *s == name)
@@ -205,7 +246,7 @@ pub fn open(path: &Path) -> Result<Dataset> {
             name: name.clone(),
             dir: dir.clone(),
             rows: episodes.iter().map(|e| (e.start, e.end)).collect(),
-            frame_files: episodes.iter().flat_map(|e| e.start..=e.end).collect(),
+            frame_files: Vec::new(),
             episodes,
             ep_lens: None,
             scene_info: None,
@@ -308,8 +349,7 @@ pub fn read_episode(parts: &[PathBuf], ep: &Episode) -> Result<Vec<Frame>> {
             }
         }
     }
-    let want: Vec<u64> = (ep.start..=ep.end).collect();
-    if out.iter().map(|f| f.frame).ne(want.iter().copied()) {
+    if out.len() as u64 != ep.len() || out.iter().zip(ep.start..).any(|(f, w)| f.frame != w) {
         return Err(Error::msg(format!(
             "{}: episode {} rows are not frames {}..={} in order",
             parts

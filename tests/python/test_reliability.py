@@ -482,7 +482,7 @@ def test_mutation_fuzz_of_the_whole_binary(tmp_path):
     """Seeded: each run breaks one file of a fresh copy of mini_D and runs convert (MCAP + Parquet)
     into a fresh OUT or over a good one with --force (and validate on every third). Asserts 0
     hangs, 0 panics, 0 runs above 1 GiB, and that a failed run leaves exactly the previous output."""
-    rng = random.Random(20261215)
+    rng = random.Random(int(os.environ.get("CALVIN_FUZZ_SEED", "20261215")))
     good = good_output(tmp_path, "good")
     good_tree = tree(good)
     stats = {"ok": 0, "failed": 0}

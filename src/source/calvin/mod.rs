@@ -23,7 +23,7 @@ pub fn open(path: &Path) -> Result<Dataset> {
     if !path.is_dir() {
         return Err(Error::new(
             path,
-            "not a directory (expected a CALVIN dataset root or split folder)",
+            "not a folder (expected a CALVIN dataset root or split folder)",
         ));
     }
     let mut splits = Vec::new();

@@ -1,0 +1,55 @@
+"""Seed corpora for the fuzz targets, from the numpy-written fixtures and a real convert of
+mini_D (fuzz/corpus/<target>/, not committed). Usage: python3 fuzz/make_seeds.py CALVIN_TOOL"""
+import shutil
+import struct
+import subprocess
+import sys
+import tempfile
+import zipfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+FIX = HERE.parent / "fixtures"
+tool = sys.argv[1]
+corpus = HERE / "corpus"
+shutil.rmtree(corpus, ignore_errors=True)
+
+
+def put(target, name, data):
+    d = corpus / target
+    d.mkdir(parents=True, exist_ok=True)
+    (d / name).write_bytes(data)
+
+
+n = 0
+for npz in sorted(FIX.rglob("episode_*.npz"))[::7]:
+    n += 1
+    data = npz.read_bytes()
+    put("npz", f"{n}-{npz.name}", data)
+    try:
+        with zipfile.ZipFile(npz) as z:
+            for m in z.namelist():
+                put("npy", f"{n}-{m}", z.read(m)[:4096])
+    except zipfile.BadZipFile:
+        pass
+for side in sorted(FIX.rglob("*.npy")):
+    name = "-".join(side.relative_to(FIX).parts)
+    data = side.read_bytes()
+    if len(data) < 1 << 20:
+        put("side_files", name, data)
+        hl = 10 + int.from_bytes(data[8:10], "little") if data[:6] == b"\x93NUMPY" else 0
+        if b"'|O'" in data[:hl]:
+            put("pickle", name, data[hl:])
+for y in sorted(FIX.rglob("statistics.yaml"))[:4]:
+    put("statistics_yaml", "-".join(y.relative_to(FIX).parts), y.read_bytes())
+
+with tempfile.TemporaryDirectory() as t:
+    out = Path(t) / "out"
+    subprocess.run([tool, "convert", str(FIX / "mini_D"), "--out", str(out), "--images", "none", "--quiet"], check=True)
+    for m in sorted(out.rglob("*.mcap")):
+        put("mcap_source", m.name, m.read_bytes())
+    eps = (out / "parquet" / "episodes.parquet").read_bytes()
+    for part in sorted((out / "parquet" / "frames").rglob("*.parquet")):
+        put("parquet_source", part.parent.name, struct.pack("<I", len(eps)) + eps + part.read_bytes())
+for d in sorted(corpus.iterdir()):
+    print(f"{d.name}: {len(list(d.iterdir()))} seeds", file=sys.stderr)
