@@ -1,7 +1,4 @@
-//! The strict unpickler behind CALVIN's object `.npy` side files.
+//! libFuzzer target: `calvin_tool::fuzzing::pickle` (what it reads is documented there).
 #![no_main]
-use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let _ = calvin_tool::source::calvin::pickle::loads(data);
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| calvin_tool::fuzzing::pickle(data));

@@ -1,7 +1,4 @@
-//! The structural check of `statistics.yaml`.
+//! libFuzzer target: `calvin_tool::fuzzing::statistics_yaml` (what it reads is documented there).
 #![no_main]
-use libfuzzer_sys::fuzz_target;
 
-fuzz_target!(|data: &[u8]| {
-    let _ = calvin_tool::source::calvin::side::statistics_yaml(data);
-});
+libfuzzer_sys::fuzz_target!(|data: &[u8]| calvin_tool::fuzzing::statistics_yaml(data));

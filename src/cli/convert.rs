@@ -85,7 +85,7 @@ pub struct Args {
     /// OUT/problems.json (without it the first bad frame is an error)
     #[arg(long)]
     pub skip_bad: bool,
-    /// No progress bar
+    /// No progress bar, no summary line
     #[arg(long, short)]
     pub quiet: bool,
 }
@@ -222,12 +222,14 @@ pub fn run(a: Args) -> Result<ExitCode> {
     write_json(&dir.join(SPEC.manifest), &manifest)?;
     out.commit()?;
     let frames: u64 = splits.iter().map(|s| s.frame_count()).sum();
-    eprintln!(
-        "wrote {} files for {frames} frames from {} to {}",
-        written.len() + 1,
-        ds.root.display(),
-        a.out.display()
-    );
+    if !a.quiet {
+        eprintln!(
+            "wrote {} files for {frames} frames from {} to {}",
+            written.len() + 1,
+            ds.root.display(),
+            a.out.display()
+        );
+    }
     cli::report_skipped(&problems, &a.out.join("problems.json"));
     Ok(ExitCode::SUCCESS)
 }

@@ -99,10 +99,21 @@ fn merge(a: &Args) -> Result<ExitCode> {
         .collect();
     let mut total: Vec<(String, Partial)> = Vec::new();
     let mut frames = 0;
+    let mut split: Option<String> = a.split.clone();
     for f in &files {
         let text = std::fs::read_to_string(f).at(f)?;
         let doc: Value = serde_json::from_str(&text).map_err(|e| Error::new(f, e.to_string()))?;
         frames += doc["frames"].as_u64().unwrap_or(0);
+        let s = doc["split"].as_str().unwrap_or("training").to_string();
+        match &split {
+            Some(want) if *want != s => {
+                return Err(Error::new(
+                    f,
+                    format!("describes split {s:?}, not {want:?}"),
+                ))
+            }
+            _ => split = Some(s),
+        }
         let parts = doc["partials"]
             .as_object()
             .ok_or_else(|| Error::new(f, "no partials (not a calvin-tool stats.json)"))?;
@@ -136,7 +147,7 @@ fn merge(a: &Args) -> Result<ExitCode> {
         &out.dir().join(SPEC.manifest),
         &json!({
             "files": [SPEC.manifest],
-            "split": a.split.as_deref().unwrap_or("training"), "frames": frames, "merged_from": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
+            "split": split, "frames": frames, "merged_from": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
             "quantiles": "null: exact quantiles cannot be merged from shards; run stats over the whole split for them",
             "std": "population (ddof = 0)", "columns": Value::Object(columns), "partials": Value::Object(partials),
         }),

@@ -113,13 +113,29 @@ fn owned_files(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
         let text = std::fs::read_to_string(&p).at(&p)?;
         let v: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| Error::new(&p, format!("not a calvin-tool manifest: {e}")))?;
+        // An unfinished commit of another command (they share OUT) owns nothing of this one's.
+        if doc == INTENT && v.get("manifest").and_then(|m| m.as_str()) != Some(spec.manifest) {
+            continue;
+        }
         match v.get(key).and_then(|f| f.as_array()) {
-            Some(files) => owned.extend(files.iter().filter_map(|f| {
-                f.get("path")
-                    .and_then(|x| x.as_str())
-                    .or(f.as_str())
-                    .map(String::from)
-            })),
+            Some(files) => {
+                for f in files {
+                    let Some(rel) = f.get("path").and_then(|x| x.as_str()).or(f.as_str()) else {
+                        continue;
+                    };
+                    // Never a path outside OUT, whatever a hand-edited manifest says.
+                    let inside = Path::new(rel)
+                        .components()
+                        .all(|c| matches!(c, std::path::Component::Normal(_)));
+                    if !inside {
+                        return Err(Error::new(
+                            &p,
+                            format!("lists {rel:?}, which is not a path inside OUT"),
+                        ));
+                    }
+                    owned.insert(rel.to_string());
+                }
+            }
             // A manifest from before manifests listed their files: everything under the
             // command's own names is its output.
             None => {
@@ -279,7 +295,7 @@ impl Output {
     fn swap(&self, new: &[String], owned: &BTreeSet<String>) -> Result<()> {
         let out = &self.out;
         let intent = out.join(INTENT);
-        let doc = json!({"files": new, "replacing": owned});
+        let doc = json!({"manifest": self.spec.manifest, "files": new, "replacing": owned});
         let fsync = fsync_on();
         let mut f = File::create(&intent).at(&intent)?;
         f.write_all(doc.to_string().as_bytes()).at(&intent)?;
@@ -352,5 +368,115 @@ impl Drop for Output {
                 let _ = std::fs::remove_dir(&self.out);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SPEC: Spec = Spec {
+        manifest: "manifest.json",
+        owns: &["data"],
+    };
+
+    fn stage(o: &Output, files: &[(&str, &str)]) {
+        for (rel, text) in files {
+            let p = o.dir().join(rel);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, text).unwrap();
+        }
+    }
+
+    fn manifest(files: &[&str]) -> String {
+        json!({"files": files.iter().map(|f| json!({"path": f})).collect::<Vec<_>>()}).to_string()
+    }
+
+    #[test]
+    fn commit_replaces_listed_files_keeps_others_and_removes_stale_ones() {
+        let t = tempfile::tempdir().unwrap();
+        let out = t.path().join("out");
+        let o = Output::begin(&out, SPEC, false).unwrap();
+        let m = manifest(&["data/a", "data/old", "manifest.json"]);
+        stage(
+            &o,
+            &[("data/a", "1"), ("data/old", "x"), ("manifest.json", &m)],
+        );
+        o.commit().unwrap();
+        std::fs::write(out.join("data/mine"), "user").unwrap();
+        // Without --force an earlier output is refused before anything is staged.
+        assert!(Output::begin(&out, SPEC, false).is_err());
+        let o = Output::begin(&out, SPEC, true).unwrap();
+        let m = manifest(&["data/a", "manifest.json"]);
+        stage(&o, &[("data/a", "2"), ("manifest.json", &m)]);
+        o.commit().unwrap();
+        assert_eq!(std::fs::read_to_string(out.join("data/a")).unwrap(), "2");
+        assert!(
+            !out.join("data/old").exists(),
+            "stale file of the old run removed"
+        );
+        assert_eq!(
+            std::fs::read_to_string(out.join("data/mine")).unwrap(),
+            "user"
+        );
+        assert!(!out.join(INTENT).exists());
+        let left: Vec<_> = std::fs::read_dir(t.path()).unwrap().flatten().collect();
+        assert_eq!(left.len(), 1, "no staging folder left");
+    }
+
+    #[test]
+    fn a_file_no_manifest_lists_is_never_overwritten() {
+        let t = tempfile::tempdir().unwrap();
+        let out = t.path().join("out");
+        std::fs::create_dir_all(out.join("data")).unwrap();
+        std::fs::write(out.join("data/a"), "user").unwrap();
+        let o = Output::begin(&out, SPEC, true).unwrap();
+        stage(
+            &o,
+            &[("data/a", "new"), ("manifest.json", &manifest(&["data/a"]))],
+        );
+        let e = o.commit().unwrap_err().to_string();
+        assert!(e.contains("was not written by calvin-tool"), "{e}");
+        assert_eq!(std::fs::read_to_string(out.join("data/a")).unwrap(), "user");
+    }
+
+    #[test]
+    fn a_manifest_listing_a_path_outside_out_is_refused() {
+        let t = tempfile::tempdir().unwrap();
+        let out = t.path().join("out");
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(t.path().join("precious"), "keep").unwrap();
+        std::fs::write(out.join("manifest.json"), manifest(&["../precious"])).unwrap();
+        let o = Output::begin(&out, SPEC, true).unwrap();
+        stage(&o, &[("manifest.json", &manifest(&[]))]);
+        let e = o.commit().unwrap_err().to_string();
+        assert!(e.contains("not a path inside OUT"), "{e}");
+        assert!(t.path().join("precious").exists());
+    }
+
+    #[test]
+    fn a_failed_run_into_a_new_out_leaves_no_folder() {
+        let t = tempfile::tempdir().unwrap();
+        let out = t.path().join("new");
+        let o = Output::begin(&out, SPEC, false).unwrap();
+        stage(&o, &[("data/a", "1")]);
+        drop(o);
+        assert!(!out.exists());
+        assert_eq!(std::fs::read_dir(t.path()).unwrap().count(), 0);
+    }
+
+    #[test]
+    fn a_second_writer_gets_the_lock_error_with_the_first_ones_pid() {
+        let t = tempfile::tempdir().unwrap();
+        let out = t.path().join("out");
+        let _first = Output::begin(&out, SPEC, false).unwrap();
+        let e = lock(&out).unwrap_err().to_string();
+        assert!(
+            e.contains(&format!(
+                "another calvin-tool is writing OUT (pid {})",
+                std::process::id()
+            )),
+            "{e}"
+        );
     }
 }

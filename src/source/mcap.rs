@@ -77,11 +77,102 @@ fn records(path: &Path, heads_only: bool, mut f: impl FnMut(Record) -> Result<bo
                 r.notify_read(got);
             }
             LinearReadEvent::Record { data, opcode } => {
+                check_lengths(opcode, data)
+                    .map_err(|e| Error::new(path, format!("MCAP record 0x{opcode:02x}: {e}")))?;
                 let rec = mcap::parse_record(opcode, data)
                     .map_err(|e| Error::new(path, format!("MCAP record: {e}")))?;
                 if !f(rec)? {
                     return Ok(());
                 }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Field layouts of the MCAP records (spec: mcap.dev/spec) as far as lengths go.
+#[derive(Clone, Copy)]
+enum F {
+    /// fixed-size bytes
+    Fixed(usize),
+    /// u32 length + bytes (strings, schema data)
+    Str,
+    /// u32 byte length + Str key/value pairs
+    StrMap,
+    /// u32 byte length + fixed-size entries (u16->u64 maps, message index arrays)
+    Blob32,
+    /// u64 length + bytes (chunk records, attachment data)
+    Blob64,
+}
+
+/// Every length field of a record fits in the record. `mcap::parse_record` reserves a string's
+/// declared length before reading it (found by fuzzing: a 1.7 GB allocation from 200 bytes), so
+/// this runs first: a lying length is an error, not an allocation.
+fn check_lengths(op: u8, body: &[u8]) -> std::result::Result<(), String> {
+    use F::*;
+    let layout: &[F] = match op {
+        0x01 => &[Str, Str],
+        0x03 => &[Fixed(2), Str, Str, Str],
+        0x04 => &[Fixed(4), Str, Str, StrMap],
+        0x06 => &[Fixed(28), Str, Blob64],
+        0x07 => &[Fixed(2), Blob32],
+        0x08 => &[Fixed(32), Blob32, Fixed(8), Str, Fixed(16)],
+        0x09 => &[Fixed(16), Str, Str, Blob64, Fixed(4)],
+        0x0A => &[Fixed(40), Str, Str],
+        0x0B => &[Fixed(42), Blob32],
+        0x0C => &[Str, StrMap],
+        0x0D => &[Fixed(16), Str],
+        _ => return Ok(()),
+    };
+    let mut at = 0usize;
+    let take = |at: &mut usize, n: u64, what: &str| -> std::result::Result<(), String> {
+        let left = (body.len() - *at) as u64;
+        if n > left {
+            return Err(format!("{what} of {n} bytes in a record with {left} left"));
+        }
+        *at += n as usize;
+        Ok(())
+    };
+    let u32_at = |at: usize| -> std::result::Result<u64, String> {
+        body.get(at..at + 4)
+            .map(|b| u32::from_le_bytes(b.try_into().unwrap()) as u64)
+            .ok_or_else(|| "truncated length field".to_string())
+    };
+    for f in layout {
+        match *f {
+            Fixed(n) => take(&mut at, n as u64, "fixed fields")?,
+            Str | Blob32 => {
+                let n = u32_at(at)?;
+                at += 4;
+                take(&mut at, n, "a field")?;
+            }
+            StrMap => {
+                let n = u32_at(at)?;
+                at += 4;
+                let end = at;
+                take(&mut at, n, "a map")?;
+                let mut k = end;
+                while k < at {
+                    let len = body
+                        .get(k..k + 4)
+                        .filter(|_| k + 4 <= at)
+                        .map(|b| u32::from_le_bytes(b.try_into().unwrap()) as usize)
+                        .ok_or("a map entry cut short")?;
+                    k += 4;
+                    if len > at - k {
+                        return Err(format!(
+                            "a map string of {len} bytes in a map with {} left",
+                            at - k
+                        ));
+                    }
+                    k += len;
+                }
+            }
+            Blob64 => {
+                let b = body.get(at..at + 8).ok_or("truncated length field")?;
+                let n = u64::from_le_bytes(b.try_into().unwrap());
+                at += 8;
+                take(&mut at, n, "a field")?;
             }
         }
     }

@@ -1,0 +1,113 @@
+//! One entry point per fuzz target (fuzz/fuzz_targets/*.rs call these; so do the regression
+//! tests in tests/fuzz_regressions.rs, on every input the fuzzer ever found). Each takes arbitrary
+//! bytes and must return, never panic, hang or allocate what a lying length claims.
+#![doc(hidden)]
+
+use std::path::{Path, PathBuf};
+
+use crate::source::calvin::npy::{header_len_from_preamble, parse_header, Npy};
+use crate::source::calvin::npz::{Npz, KEYS};
+use crate::source::calvin::{pickle, side};
+use crate::source::Dataset;
+
+/// A per-process scratch folder for the targets that read files.
+fn scratch(what: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("calvin-fuzz-{what}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("scratch folder");
+    d
+}
+
+/// An `episode_*.npz`: our zip central-directory reader, every member's npy header, inflate,
+/// and the frame model.
+pub fn npz(data: &[u8]) {
+    let path = scratch("npz").join("episode_0000000.npz");
+    std::fs::write(&path, data).expect("scratch write");
+    if let Ok(mut z) = Npz::open(&path) {
+        let _ = z.keys();
+        let _ = z.members(&KEYS);
+        for k in KEYS {
+            let _ = z.member_header(k.name);
+            let _ = z.check_key(k);
+        }
+        let _ = z.frame(0);
+    }
+}
+
+/// One `.npy` buffer: header, then every typed view of its payload.
+pub fn npy(data: &[u8]) {
+    let _ = header_len_from_preamble(data);
+    let _ = parse_header(data);
+    if let Ok(n) = Npy::parse(data) {
+        let _ = n.header.count();
+        let _ = n.header.shape_str();
+        let _ = n.header.item_size();
+        let _ = n.to_f64();
+        let _ = n.to_f32();
+        let _ = n.to_i64();
+        let _ = n.to_u8();
+        let _ = n.pickle_body();
+    }
+}
+
+/// The strict unpickler.
+pub fn pickle(data: &[u8]) {
+    let _ = pickle::loads(data);
+}
+
+/// Every side-file reader on the same bytes.
+pub fn side_files(data: &[u8]) {
+    let p = scratch("side").join("side.npy");
+    std::fs::write(&p, data).expect("scratch write");
+    let _ = side::ep_start_end_ids(&p);
+    let _ = side::ep_lens(&p);
+    let _ = side::scene_info(&p);
+    let _ = side::auto_lang_ann(&p);
+    let _ = side::task_embeddings(&p);
+}
+
+pub fn statistics_yaml(data: &[u8]) {
+    let _ = side::statistics_yaml(data);
+}
+
+fn read_everything(root: &Path) {
+    if let Ok(ds) = Dataset::open_lenient(root) {
+        for s in &ds.splits {
+            for ep in &s.episodes {
+                let _ = s.for_each_chunk(ep, |_| Ok(()));
+            }
+        }
+    }
+}
+
+/// Our MCAP as a source: open (summary, metadata, attachments) and every episode's frames.
+pub fn mcap_source(data: &[u8]) {
+    let p = scratch("mcap").join("episode_0000000_0000001.mcap");
+    std::fs::write(&p, data).expect("scratch write");
+    read_everything(&p);
+}
+
+/// Our Parquet as a source: a u32-LE-length-prefixed episodes.parquet, then one frames part.
+pub fn parquet_source(data: &[u8]) {
+    if data.len() < 4 {
+        return;
+    }
+    let n = (u32::from_le_bytes(data[..4].try_into().unwrap()) as usize).min(data.len() - 4);
+    let (episodes, part) = data[4..].split_at(n);
+    let d = scratch("parquet");
+    let frames = d.join("parquet/frames/split=training");
+    std::fs::create_dir_all(&frames).expect("scratch folder");
+    std::fs::write(d.join("parquet/episodes.parquet"), episodes).expect("scratch write");
+    std::fs::write(frames.join("part-00000.parquet"), part).expect("scratch write");
+    read_everything(&d);
+}
+
+/// The targets by name (fuzz/Cargo.toml's bins, fuzz/regressions/<name>/).
+pub const TARGETS: [(&str, fn(&[u8])); 7] = [
+    ("npz", npz),
+    ("npy", npy),
+    ("pickle", pickle),
+    ("side_files", side_files),
+    ("statistics_yaml", statistics_yaml),
+    ("mcap_source", mcap_source),
+    ("parquet_source", parquet_source),
+];
