@@ -228,15 +228,18 @@ def measure(b, data, n):
     shutil.rmtree(f"{w}/mcap", ignore_errors=True)
     print("derived: on the Parquet output")
     pq = f"{w}/pq"
+    # The smoke run's 60-frame recordings hold no 1024-frame window and no annotation: empty
+    # tensors are an error unless asked for.
+    win = ["--unlabeled-len", "32", "--stride", "32", "--allow-empty"] if b.a.smoke else []
     r["derived"] = [
         ("calvin-tool `stats`", b.time("calvin-tool stats", [b.tool, "stats", pq, "--out", f"{w}/stats", "--quiet", "--force"])),
         ("Python: pyarrow + numpy stats", b.time("python baseline_stats.py",
          [b.py, f"{HERE}/baseline_stats.py", f"{pq}/parquet/frames/split=training", f"{w}/base_stats.json"],
          runs=b.a.baseline_runs)),
         ("calvin-tool `windows` (labeled 64 + unlabeled 1024)", b.time("calvin-tool windows",
-         [b.tool, "windows", pq, "--out", f"{w}/win", "--quiet"], clean=[f"{w}/win"])),
+         [b.tool, "windows", pq, "--out", f"{w}/win", "--quiet", *win], clean=[f"{w}/win"])),
         ("calvin-tool `windows` from the npz", b.time("calvin-tool windows (npz)",
-         [b.tool, "windows", data, "--out", f"{w}/win2", "--quiet"], clean=[f"{w}/win2"])),
+         [b.tool, "windows", data, "--out", f"{w}/win2", "--quiet", *win], clean=[f"{w}/win2"])),
     ]
     return r
 

@@ -101,8 +101,11 @@ pub fn parquet_source(data: &[u8]) {
     read_everything(&d);
 }
 
+/// A fuzz target's entry point.
+pub type Target = fn(&[u8]);
+
 /// The targets by name (fuzz/Cargo.toml's bins, fuzz/regressions/<name>/).
-pub const TARGETS: [(&str, fn(&[u8])); 7] = [
+pub const TARGETS: [(&str, Target); 7] = [
     ("npz", npz),
     ("npy", npy),
     ("pickle", pickle),

@@ -134,7 +134,7 @@ fn missing_dataset_and_empty_folder_are_clear_errors() {
     let r = run(&["info", "no/such/dir"], tmp.path());
     assert_eq!(r.code, 2);
     assert!(
-        r.stderr.contains("no/such/dir: not a directory"),
+        r.stderr.contains("no/such/dir: does not exist"),
         "{}",
         r.stderr
     );

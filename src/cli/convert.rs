@@ -138,7 +138,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
                    "annotations": s.lang_folder(&a.lang_folder).map_or(0, |l| l.annotations.len())}),
         );
         if to_mcap {
-            written.extend(write_mcap(&a, s, &source, dir)?);
+            written.extend(write_mcap(&a, s, &source, &out)?);
         }
         if !to_parquet {
             continue;
@@ -320,8 +320,8 @@ fn pipelined_rows(
 }
 
 /// One MCAP file per recording of the split (sliced at `--mcap-max-frames`).
-fn write_mcap(a: &Args, s: &Split, source: &str, out: &Path) -> Result<Vec<Written>> {
-    let dir = out.join("mcap").join(&s.name);
+fn write_mcap(a: &Args, s: &Split, source: &str, out: &Output) -> Result<Vec<Written>> {
+    let dir = out.dir().join("mcap").join(&s.name);
     std::fs::create_dir_all(&dir).at(&dir)?;
     let opts = mcap_sink::Options {
         images: a.images,
@@ -380,6 +380,9 @@ fn write_mcap(a: &Args, s: &Split, source: &str, out: &Path) -> Result<Vec<Writt
                         let r = crate::error::catch(&path, || {
                             mcap_sink::write_slice(&path, sl, &opts, &|n| pb.inc(n))
                         });
+                        if r.is_ok() {
+                            out.sync_soon(&path);
+                        }
                         failed.fetch_or(r.is_err(), SeqCst);
                         done.push((i, r));
                     }

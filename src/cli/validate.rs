@@ -95,6 +95,8 @@ pub fn run(a: Args) -> Result<ExitCode> {
             .filter(|(_, e)| !e.is_empty())
             .collect();
         pb.finish_and_clear();
+        // Interrupted: every frame after the signal "failed"; report the signal, not them.
+        crate::cancel::check()?;
         found.sort_by_key(|(f, _)| *f);
         problems.extend(
             found

@@ -37,8 +37,44 @@ pub struct Spec {
     pub owns: &'static [&'static str],
 }
 
+/// fsyncs finished files in the background while the run goes on, so that the commit has little
+/// left to wait for (an MCAP conversion is mostly data the disk has to write anyway).
+struct Syncer {
+    tx: Option<std::sync::mpsc::Sender<PathBuf>>,
+    done: Option<std::thread::JoinHandle<Result<BTreeSet<PathBuf>>>>,
+}
+
+impl Syncer {
+    fn start() -> Syncer {
+        let (tx, rx) = std::sync::mpsc::channel::<PathBuf>();
+        let done = std::thread::spawn(move || {
+            let mut synced = BTreeSet::new();
+            for p in rx {
+                File::open(&p).and_then(|h| h.sync_all()).at(&p)?;
+                synced.insert(p);
+            }
+            Ok(synced)
+        });
+        Syncer {
+            tx: Some(tx),
+            done: Some(done),
+        }
+    }
+
+    /// Stop and return the files already synced.
+    fn finish(&mut self) -> Result<BTreeSet<PathBuf>> {
+        self.tx.take();
+        match self.done.take().map(|h| h.join()) {
+            Some(Ok(r)) => r,
+            Some(Err(_)) => Err(Error::msg("internal error: the fsync thread panicked")),
+            None => Ok(BTreeSet::new()),
+        }
+    }
+}
+
 pub struct Output {
     out: PathBuf,
+    syncer: Syncer,
     staging: PathBuf,
     spec: Spec,
     force: bool,
@@ -196,6 +232,7 @@ impl Output {
         let lock = lock(out)?;
         let mut o = Output {
             out: out.to_path_buf(),
+            syncer: Syncer::start(),
             staging: PathBuf::new(),
             spec,
             force,
@@ -242,6 +279,16 @@ impl Output {
         &self.staging
     }
 
+    /// A file under [`Output::dir`] is complete: fsync it now, in the background (the commit
+    /// fsyncs whatever was not handed over here).
+    pub fn sync_soon(&self, path: &Path) {
+        if fsync_on() {
+            if let Some(tx) = &self.syncer.tx {
+                let _ = tx.send(path.to_path_buf());
+            }
+        }
+    }
+
     /// The final OUT.
     pub fn out(&self) -> &Path {
         &self.out
@@ -278,10 +325,18 @@ impl Output {
             }
         }
         // Data first, durably: a run that reports success survives a power loss.
-        new.par_iter().try_for_each(|f| {
-            let p = self.staging.join(f);
-            File::open(&p).and_then(|h| h.sync_all()).at(&p)
-        })?;
+        // (CALVIN_TOOL_FSYNC=0 skips every fsync, for scratch disks; docs/reliability.md.)
+        let fsync = fsync_on();
+        let synced = self.syncer.finish()?;
+        if fsync {
+            new.par_iter().try_for_each(|f| {
+                let p = self.staging.join(f);
+                if synced.contains(&p) {
+                    return Ok(());
+                }
+                File::open(&p).and_then(|h| h.sync_all()).at(&p)
+            })?;
+        }
         cancel::set_committing(true);
         let r = self.swap(&new, &owned);
         cancel::set_committing(false);
@@ -350,6 +405,7 @@ impl Output {
 
 impl Drop for Output {
     fn drop(&mut self) {
+        let _ = self.syncer.finish();
         if self.committed {
             return;
         }

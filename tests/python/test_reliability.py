@@ -260,6 +260,27 @@ def test_sigint_and_sigterm_clean_up_and_exit_128_plus_signal(tmp_path, sig, cod
     assert p.returncode == code and not fresh.exists() and not staging_left(fresh)
 
 
+def test_outputs_are_byte_identical_across_reruns_and_thread_counts(tmp_path):
+    trees = {}
+    for threads in ("1", "2", "3", "16", "2"):
+        out = tmp_path / f"t{threads}-{len(trees)}"
+        env = dict(os.environ, RAYON_NUM_THREADS=threads)
+        p = subprocess.run([EXE, "convert", MINI, "--out", out, "--tactile", "--quiet"], env=env,
+                           capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr
+        for args, sub in ((["windows", "--unlabeled-len", "32", "--stride", "16"], "w"), (["stats"], "s")):
+            p = subprocess.run([EXE, args[0], MINI, "--out", out / sub, *args[1:], "--quiet"], env=env,
+                               capture_output=True, text=True)
+            assert p.returncode == 0, p.stderr
+        t = tree(out)
+        # the manifest names its source and nothing that varies: compare everything
+        trees[f"{threads}-{len(trees)}"] = t
+    first = next(iter(trees.values()))
+    assert len(first) > 20
+    for k, t in trees.items():
+        assert t == first, f"RAYON_NUM_THREADS={k} differs"
+
+
 # --- a full disk -----------------------------------------------------------------------------
 
 @pytest.fixture
