@@ -74,14 +74,8 @@ pub fn run(a: Args) -> Result<ExitCode> {
             }
             continue;
         }
-        // The files present inside episodes (missing ones are reported above as ranges): a
-        // range claiming 2^63 frames costs nothing here.
-        let ids: Vec<u64> = s
-            .frame_files
-            .iter()
-            .copied()
-            .filter(|&f| s.episode_of(f).is_some())
-            .collect();
+        // Missing frames are reported above, as ranges.
+        let ids = s.present_frames();
         frames = frames.saturating_add(s.frame_count());
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
         let mut found: Vec<(u64, Vec<Error>)> = ids

@@ -96,6 +96,16 @@ impl Split {
             .collect()
     }
 
+    /// Ids of the npz files inside episodes: bounded by the folder listing, whatever the
+    /// ranges claim (an episode "ending" at 2^63 costs nothing here).
+    pub fn present_frames(&self) -> Vec<u64> {
+        self.frame_files
+            .iter()
+            .copied()
+            .filter(|&f| self.episode_of(f).is_some())
+            .collect()
+    }
+
     /// Frames of an episode with no npz file.
     pub fn missing_frames(&self, ep: &Episode) -> u64 {
         if !matches!(self.store, FrameStore::Npz(_)) {

@@ -74,13 +74,7 @@ fn npz_bad_frames(
             reason: e.detail.clone(),
         });
     }
-    // Files present inside episodes: bounded by the listing, whatever the ranges claim.
-    let ids: Vec<u64> = s
-        .frame_files
-        .iter()
-        .copied()
-        .filter(|&f| s.episode_of(f).is_some())
-        .collect();
+    let ids = s.present_frames();
     let pb = progress::bar(ids.len() as u64, &format!("{} check", s.name), quiet);
     let mut failed: Vec<(u64, String)> = ids
         .par_iter()

@@ -468,14 +468,22 @@ pub fn unpickle(bytes: &[u8]) -> Result<Unpickled> {
 /// names and instructions are memo references to one string, so 4x (the first limit) refused a
 /// real-sized `auto_lang_ann.npy` (624 annotations, found by the 80k-frame benchmark). A memo
 /// bomb doubles per level, so it still hits these within a few more levels.
-const NODE_FACTOR: u64 = 64;
+///
+/// A converted dtype is cached by node (it becomes one string), so a shared dtype costs one node
+/// per use, not its ~15: that let the factor drop from 64 (+1M) to 8 (+256k; the 25,000-annotation
+/// test passes at 2). At 64, a 68 KB pickle of nested shared lists (found by cargo-fuzz) expanded
+/// to 5.4M values, 1.5 GB; now it is refused at 240 MB.
+const NODE_FACTOR: u64 = 8;
+const NODE_BASE: u64 = 1 << 18;
 const BYTE_FACTOR: u64 = 16;
 
-/// Interpretation state: depth guard and a budget on output size (nodes and bytes).
+/// Interpretation state: depth guard, a budget on output size (nodes and bytes), and the dtypes
+/// already converted.
 struct Interp<'a> {
     nodes: &'a [Node],
     budget_nodes: u64,
     budget_bytes: u64,
+    dtypes: std::collections::HashMap<Id, Py>,
 }
 
 impl Unpickled {
@@ -483,8 +491,9 @@ impl Unpickled {
     pub fn to_py(&self, input_len: usize) -> Result<Py> {
         let mut it = Interp {
             nodes: &self.nodes,
-            budget_nodes: NODE_FACTOR * self.nodes.len() as u64 + (1 << 20),
+            budget_nodes: NODE_FACTOR * self.nodes.len() as u64 + NODE_BASE,
             budget_bytes: BYTE_FACTOR * input_len as u64 + (16 << 20),
+            dtypes: Default::default(),
         };
         it.py(self.root, 0)
     }
@@ -541,8 +550,17 @@ impl Interp<'_> {
                 pairs,
             } => {
                 let (class, args, state) = (*class, *args, *state);
+                let is_dtype =
+                    matches!(self.global(class), Some((m, "dtype")) if m.starts_with("numpy"));
+                if let Some(py) = self.dtypes.get(&id).filter(|_| is_dtype) {
+                    return Ok(py.clone());
+                }
                 let (items, pairs) = (items.clone(), pairs.clone());
-                self.object(class, args, state, &items, &pairs, d)?
+                let py = self.object(class, args, state, &items, &pairs, d)?;
+                if is_dtype {
+                    self.dtypes.insert(id, py.clone());
+                }
+                py
             }
         })
     }
