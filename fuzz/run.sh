@@ -6,6 +6,8 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 SECONDS_EACH="${1:-60}"
+# A fixed seed by default: the CI smoke replays exactly what was run here (FUZZ_SEED=0: random).
+SEED="${FUZZ_SEED:-1}"
 export RUSTC_BOOTSTRAP=1
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked --quiet
 PY="${PY:-../.venv/bin/python}"
@@ -16,7 +18,7 @@ for t in $(cargo fuzz list); do
   echo "== fuzz $t for ${SECONDS_EACH}s"
   # -malloc_limit_mb: a lying size that becomes a 1 GiB allocation is a finding, not a slow run.
   cargo fuzz run -O --debug-assertions "$t" "corpus/$t" -- \
-    -max_total_time="$SECONDS_EACH" -rss_limit_mb=2048 -malloc_limit_mb=1024 -timeout=10 -print_final_stats=1 2>&1 \
+    -max_total_time="$SECONDS_EACH" -seed="$SEED" -rss_limit_mb=2048 -malloc_limit_mb=1024 -timeout=10 -print_final_stats=1 2>&1 \
     | grep -E "stat::number_of_executed_units|stat::peak_rss|Done|SUMMARY|panicked|ERROR" || true
   if ls "artifacts/$t"/crash-* "artifacts/$t"/oom-* "artifacts/$t"/timeout-* >/dev/null 2>&1; then
     echo "fuzz $t: findings in fuzz/artifacts/$t" >&2

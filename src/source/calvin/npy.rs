@@ -34,7 +34,8 @@ impl Header {
         if d.len() < 3 || d[1] == b'O' {
             return None;
         }
-        self.descr[2..].parse().ok()
+        // Bytes, not str slicing: a non-ASCII descr must be None, not a panic (found by cargo-fuzz).
+        std::str::from_utf8(&d[2..]).ok()?.parse().ok()
     }
 
     pub fn shape_str(&self) -> String {
@@ -394,5 +395,20 @@ mod tests {
         let buf = npy("|u1", &[2], &[1, 2]);
         let e = Npy::parse(&buf).unwrap().to_f64().unwrap_err().to_string();
         assert_eq!(e, "dtype '|u1', expected '<f8' or '<f4'");
+    }
+}
+
+#[cfg(test)]
+mod fuzz_findings {
+    /// cargo-fuzz (npy target): a descr of `|τn8` panicked slicing inside a UTF-8 character.
+    #[test]
+    fn a_non_ascii_descr_is_an_error_not_a_panic() {
+        let h = super::Header {
+            descr: "|τn8".into(),
+            fortran_order: false,
+            shape: vec![1],
+            data_offset: 0,
+        };
+        assert_eq!(h.item_size(), None);
     }
 }

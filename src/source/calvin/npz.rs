@@ -247,7 +247,12 @@ impl Npz {
     /// The member bytes with the npy header checked against its key, and where its data starts.
     pub fn data_in(&self, key: Key, buf: &[u8]) -> Result<std::ops::Range<usize>> {
         let n = self.parse(key, buf)?;
-        let want = (n.header.count()? * n.header.item_size().unwrap_or(1)) as usize;
+        let want = n
+            .header
+            .count()?
+            .checked_mul(n.header.item_size().unwrap_or(1))
+            .ok_or_else(|| self.err(format!("{}.npy: data size overflows", key.name)))?
+            as usize;
         if n.data.len() < want {
             return Err(self.err(format!(
                 "{}.npy: data truncated ({} of {want} bytes)",
