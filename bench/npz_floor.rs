@@ -9,7 +9,9 @@
 //! state: the four vectors (a state-only convert); images: those plus the four camera images
 //! (convert --to mcap); all: every member (convert --to mcap --tactile).
 
+#[cfg(feature = "zip-bound")]
 use std::fs::File;
+#[cfg(feature = "zip-bound")]
 use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
@@ -53,10 +55,7 @@ fn main() {
     files.sort();
     let names: Vec<String> = members.iter().map(|m| m.to_string()).collect();
     let bytes: u64 = if zip_crate {
-        files
-            .par_iter()
-            .map_init(Vec::new, |buf, p| with_zip_crate(p, &names, buf))
-            .sum()
+        zip_bound(&files, &names)
     } else {
         files.par_iter().map(|p| with_archive(p, &names)).sum()
     };
@@ -74,6 +73,21 @@ fn with_archive(p: &Path, names: &[String]) -> u64 {
     bufs.iter().map(|b| b.len() as u64).sum()
 }
 
+#[cfg(not(feature = "zip-bound"))]
+fn zip_bound(_: &[PathBuf], _: &[String]) -> u64 {
+    eprintln!("npz_floor: --zip-crate needs `--features zip-bound`");
+    std::process::exit(2);
+}
+
+#[cfg(feature = "zip-bound")]
+fn zip_bound(files: &[PathBuf], names: &[String]) -> u64 {
+    files
+        .par_iter()
+        .map_init(Vec::new, |buf, p| with_zip_crate(p, names, buf))
+        .sum()
+}
+
+#[cfg(feature = "zip-bound")]
 fn with_zip_crate(p: &Path, names: &[String], buf: &mut Vec<u8>) -> u64 {
     let f = File::open(p).expect("open");
     let mut z = zip::ZipArchive::new(BufReader::new(f)).expect("zip");

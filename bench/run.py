@@ -157,7 +157,7 @@ def main():
             return
     else:
         subprocess.run(["cargo", "build", "--release", "--locked", "--quiet", "--bin", "calvin-tool",
-                        "--example", "npz_floor"], cwd=ROOT, check=True)
+                        "--example", "npz_floor", "--features", "zip-bound"], cwd=ROOT, check=True)
     work = tempfile.mkdtemp(prefix="calvin-bench-out-")
     data = (tempfile.mkdtemp(prefix="calvin-bench-smoke-") if a.smoke
             else os.path.join(a.data_root, f"calvin-bench-{a.frames}"))
@@ -200,8 +200,12 @@ def measure(b, data, n):
         ("Python: `np.load` 4 vectors/frame + pyarrow", b.time("python baseline_parquet.py",
          [b.py, f"{HERE}/baseline_parquet.py", tr, f"{w}/baseline.parquet"], runs=b.a.baseline_runs)),
         ("lower bound: open + inflate 4 vectors", b.time("npz_floor state", [b.floor, tr, "state"])),
-        ("lower bound via the `zip` crate", b.time("npz_floor state --zip-crate", [b.floor, tr, "state", "--zip-crate"])),
     ]
+    # The generic-reader bound needs the floor built with `--features zip-bound` (full runs only:
+    # the smoke run uses what `cargo test --release` built).
+    if not b.a.smoke:
+        r["state"].append(("lower bound via the `zip` crate", b.time("npz_floor state --zip-crate",
+                                                                    [b.floor, tr, "state", "--zip-crate"])))
     print("full: every member to MCAP (--tactile)")
     r["full"] = [
         ("calvin-tool `convert --to mcap --tactile`", b.time("calvin-tool convert --to mcap --tactile",
@@ -210,8 +214,10 @@ def measure(b, data, n):
          [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap_all", "--tactile"], clean=[f"{w}/base_mcap_all"],
          runs=b.a.baseline_runs, warmup=False)),
         ("lower bound: open + inflate all 10 members", b.time("npz_floor all", [b.floor, tr, "all"], runs=3)),
-        ("lower bound via the `zip` crate", b.time("npz_floor all --zip-crate", [b.floor, tr, "all", "--zip-crate"], runs=3)),
     ]
+    if not b.a.smoke:
+        r["full"].append(("lower bound via the `zip` crate", b.time("npz_floor all --zip-crate",
+                                                                   [b.floor, tr, "all", "--zip-crate"], runs=3)))
     if not b.a.smoke:  # the smoke check reads them; here they only take disk (2 x 3 GB at 20k)
         shutil.rmtree(f"{w}/mcap_all", ignore_errors=True)
         shutil.rmtree(f"{w}/base_mcap_all", ignore_errors=True)

@@ -14,3 +14,4 @@ pub mod progress;
 pub mod schema;
 pub mod sink;
 pub mod source;
+pub mod testing;

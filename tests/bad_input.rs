@@ -74,7 +74,7 @@ const MEM_KIB: u64 = 1 << 20; // 1 GiB of address space: far below what any lyin
 
 #[test]
 fn validate_reports_each_problem_with_its_file() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for (case, file, what) in CASES {
         let ds = fixture("bad").join(case);
         let r = run_capped(
@@ -98,7 +98,7 @@ fn validate_reports_each_problem_with_its_file() {
 
 #[test]
 fn convert_fails_cleanly_and_leaves_no_finished_file() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for (case, file, what) in CASES {
         let ds = fixture("bad").join(case);
         let out = tmp.path().join(case);
@@ -130,7 +130,7 @@ fn convert_fails_cleanly_and_leaves_no_finished_file() {
 
 #[test]
 fn missing_dataset_and_empty_folder_are_clear_errors() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(&["info", "no/such/dir"], tmp.path());
     assert_eq!(r.code, 2);
     assert!(

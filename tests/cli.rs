@@ -10,7 +10,7 @@ use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
 #[test]
 fn every_subcommand_has_help() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for sub in [
         "info", "validate", "convert", "dump", "windows", "stats", "split", "schema",
     ] {
@@ -26,7 +26,7 @@ fn every_subcommand_has_help() {
 
 #[test]
 fn validate_is_clean_on_the_fixtures() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for ds in ["mini_D", "mini_ABC"] {
         let r = run(&["validate", fixture(ds).to_str().unwrap()], tmp.path());
         assert_eq!(r.code, 0, "{ds}: {}{}", r.stdout, r.stderr);
@@ -36,7 +36,7 @@ fn validate_is_clean_on_the_fixtures() {
 
 #[test]
 fn info_reports_layout_facts() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(
         &["info", "--json", fixture("mini_D").to_str().unwrap()],
         tmp.path(),
@@ -86,7 +86,7 @@ fn col<'a, T: 'static>(b: &'a arrow::array::RecordBatch, name: &str) -> &'a T {
 
 #[test]
 fn convert_writes_ordered_frames_with_the_schema_of_schemas_dir() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let out = tmp.path().join("out");
     let r = run(
         &[
@@ -201,7 +201,7 @@ fn convert_writes_ordered_frames_with_the_schema_of_schemas_dir() {
 
 #[test]
 fn narrower_schemas_drop_observation_columns() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for (schema, has, lacks) in [
         ("ro", "tcp_pos_x", "drawer"),
         ("so", "diff_drawer", "tcp_pos_x"),
@@ -231,7 +231,7 @@ fn narrower_schemas_drop_observation_columns() {
 
 #[test]
 fn existing_output_is_refused_unless_forced() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let out = tmp.path().join("out");
     std::fs::create_dir_all(&out).unwrap();
     std::fs::write(out.join("notes.txt"), "mine").unwrap();
@@ -283,7 +283,7 @@ fn existing_output_is_refused_unless_forced() {
 
 #[test]
 fn schema_files_match_the_code() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(
         &[
             "schema",
@@ -308,7 +308,7 @@ fn schema_files_match_the_code() {
 
 #[test]
 fn validate_reads_our_outputs_back() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let out = tmp.path().join("out");
     let r = run(
         &[

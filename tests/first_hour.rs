@@ -14,7 +14,7 @@ fn mini() -> std::path::PathBuf {
 
 #[test]
 fn split_rejects_n_below_one_with_a_plain_message() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for n in ["0", "-1", "two"] {
         let r = run(&["split", s(&mini()), "--out", "o", "--n", n], tmp.path());
         assert_eq!(r.code, 2, "{n}: {}", r.stderr);
@@ -26,7 +26,7 @@ fn split_rejects_n_below_one_with_a_plain_message() {
 
 #[test]
 fn split_says_where_its_window_ids_come_from_and_checks_existing_windows() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(
         &[
             "split",
@@ -120,7 +120,7 @@ fn split_says_where_its_window_ids_come_from_and_checks_existing_windows() {
 
 #[test]
 fn split_lists_a_few_short_tasks_not_all() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(&["split", s(&mini()), "--out", "o", "--n", "4"], tmp.path());
     assert_eq!(r.code, 2);
     let line = r.stderr.lines().next().unwrap();
@@ -167,7 +167,7 @@ fn split_lists_a_few_short_tasks_not_all() {
 
 #[test]
 fn fewshot_parquet_has_the_episode_column_of_its_json_twin() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(
         &[
             "split",
@@ -218,7 +218,7 @@ fn fewshot_parquet_has_the_episode_column_of_its_json_twin() {
 
 #[test]
 fn dump_needs_one_split_for_an_episode_and_an_episode_that_exists() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(&["dump", s(&mini()), "--episode", "0"], tmp.path());
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains("add --split training"), "{}", r.stderr);
@@ -254,7 +254,7 @@ fn dump_needs_one_split_for_an_episode_and_an_episode_that_exists() {
 
 #[test]
 fn windows_refuses_an_empty_tensor_unless_allowed() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(&["windows", s(&mini()), "--out", "o"], tmp.path());
     assert_eq!(r.code, 2);
     assert!(
@@ -283,7 +283,7 @@ fn windows_refuses_an_empty_tensor_unless_allowed() {
 
 #[test]
 fn a_misspelled_path_or_a_frame_file_points_the_right_way() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for cmd in ["info", "validate", "convert", "windows", "stats", "dump"] {
         let mut args = vec![cmd, "fixtures/mini_DD"];
         if matches!(cmd, "convert" | "windows" | "stats") {
@@ -311,7 +311,7 @@ fn a_misspelled_path_or_a_frame_file_points_the_right_way() {
 
 #[test]
 fn stats_defaults_to_the_split_a_folder_is() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let val = mini().join("validation");
     let r = run(&["stats", s(&val), "--out", "o", "--quiet"], tmp.path());
     assert_eq!(r.code, 0, "{}", r.stderr);
@@ -335,7 +335,7 @@ fn stats_defaults_to_the_split_a_folder_is() {
 
 #[test]
 fn every_flag_has_help_and_dataset_says_what_it_takes() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     for sub in [
         "info", "validate", "convert", "dump", "windows", "stats", "split",
     ] {
@@ -367,7 +367,7 @@ fn every_flag_has_help_and_dataset_says_what_it_takes() {
 
 #[test]
 fn info_json_starts_with_its_format() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let r = run(&["info", s(&mini()), "--json"], tmp.path());
     assert_eq!(r.code, 0);
     let first_key = r.stdout.lines().nth(1).unwrap().trim();

@@ -1,22 +1,29 @@
 //! Every input the fuzzers found (fuzz/regressions/<target>/), run through the same entry point
-//! as its target (src/fuzzing.rs) in the normal build: it must return promptly, without a panic.
+//! as its target (src/fuzzing.rs) in the normal build: it must return promptly, without a panic,
+//! and within 1 GiB of address space (this test re-runs itself under `ulimit -v`, as the fuzzer's
+//! malloc limit did), so a lying length that becomes an allocation fails here.
 
 use std::time::{Duration, Instant};
 
-/// 1 GiB of address space for this test binary (its only test): a lying length that becomes an
-/// allocation fails here, as it did under the fuzzer's malloc limit.
-fn cap_memory() {
-    let lim = libc::rlimit {
-        rlim_cur: 1 << 30,
-        rlim_max: 1 << 30,
-    };
-    // SAFETY: setrlimit reads the struct we pass; it touches no memory of ours.
-    assert_eq!(unsafe { libc::setrlimit(libc::RLIMIT_AS, &lim) }, 0);
-}
+const CHILD: &str = "CALVIN_FUZZ_REGRESSION_CHILD";
 
 #[test]
 fn every_fuzz_finding_returns_cleanly() {
-    cap_memory();
+    if std::env::var_os(CHILD).is_none() {
+        let me = std::env::current_exe().unwrap();
+        let out = std::process::Command::new("sh")
+            .arg("-c")
+            .arg("ulimit -v 1048576 && exec \"$0\" --exact every_fuzz_finding_returns_cleanly --nocapture")
+            .arg(&me)
+            .env(CHILD, "1")
+            .output()
+            .unwrap();
+        let text = String::from_utf8_lossy(&out.stdout).into_owned()
+            + &String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "under a 1 GiB cap:\n{text}");
+        assert!(text.contains("replayed"), "{text}");
+        return;
+    }
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions");
     let mut n = 0;
     for (name, f) in calvin_tool::fuzzing::TARGETS {
@@ -36,5 +43,6 @@ fn every_fuzz_finding_returns_cleanly() {
             n += 1;
         }
     }
-    assert!(n >= 2, "the regression inputs are missing ({n} found)");
+    assert!(n >= 4, "the regression inputs are missing ({n} found)");
+    println!("replayed {n} fuzz findings");
 }

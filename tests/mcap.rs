@@ -15,8 +15,8 @@ use foxglove::messages::{FrameTransforms, Log, RawImage};
 use foxglove::Decode;
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 
-fn convert(args: &[&str]) -> (tempfile::TempDir, std::path::PathBuf) {
-    let tmp = tempfile::tempdir().unwrap();
+fn convert(args: &[&str]) -> (calvin_tool::testing::TempDir, std::path::PathBuf) {
+    let tmp = calvin_tool::testing::tempdir().unwrap();
     let out = tmp.path().join("out");
     let mut a = vec!["convert"];
     a.extend_from_slice(args);

@@ -121,6 +121,18 @@ pub fn run(a: Args) -> Result<ExitCode> {
         ));
     }
     cli::warn_notes(&splits, a.quiet);
+    // Converting OUT/mcap (or OUT/parquet) into the same OUT with --force would replace the very
+    // files being read, once the run succeeds: refuse before reading a frame.
+    if a.force {
+        if let (Ok(src), Ok(dst)) = (ds.root.canonicalize(), a.out.canonicalize()) {
+            if SPEC.owns.iter().any(|o| src.starts_with(dst.join(o))) {
+                return Err(Error::new(
+                    &a.dataset,
+                    "is part of OUT's own convert output, which --force replaces: choose another --out",
+                ));
+            }
+        }
+    }
     let out = Output::begin(&a.out, SPEC, a.force)?;
     let dir = out.dir();
     let pq_dir = dir.join("parquet");

@@ -450,7 +450,7 @@ mod tests {
 
     #[test]
     fn commit_replaces_listed_files_keeps_others_and_removes_stale_ones() {
-        let t = tempfile::tempdir().unwrap();
+        let t = crate::testing::tempdir().unwrap();
         let out = t.path().join("out");
         let o = Output::begin(&out, SPEC, false).unwrap();
         let m = manifest(&["data/a", "data/old", "manifest.json"]);
@@ -482,7 +482,7 @@ mod tests {
 
     #[test]
     fn a_file_no_manifest_lists_is_never_overwritten() {
-        let t = tempfile::tempdir().unwrap();
+        let t = crate::testing::tempdir().unwrap();
         let out = t.path().join("out");
         std::fs::create_dir_all(out.join("data")).unwrap();
         std::fs::write(out.join("data/a"), "user").unwrap();
@@ -498,7 +498,7 @@ mod tests {
 
     #[test]
     fn a_manifest_listing_a_path_outside_out_is_refused() {
-        let t = tempfile::tempdir().unwrap();
+        let t = crate::testing::tempdir().unwrap();
         let out = t.path().join("out");
         std::fs::create_dir_all(&out).unwrap();
         std::fs::write(t.path().join("precious"), "keep").unwrap();
@@ -512,7 +512,7 @@ mod tests {
 
     #[test]
     fn a_failed_run_into_a_new_out_leaves_no_folder() {
-        let t = tempfile::tempdir().unwrap();
+        let t = crate::testing::tempdir().unwrap();
         let out = t.path().join("new");
         let o = Output::begin(&out, SPEC, false).unwrap();
         stage(&o, &[("data/a", "1")]);
@@ -523,7 +523,7 @@ mod tests {
 
     #[test]
     fn a_second_writer_gets_the_lock_error_with_the_first_ones_pid() {
-        let t = tempfile::tempdir().unwrap();
+        let t = crate::testing::tempdir().unwrap();
         let out = t.path().join("out");
         let _first = Output::begin(&out, SPEC, false).unwrap();
         let e = lock(&out).unwrap_err().to_string();

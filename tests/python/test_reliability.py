@@ -328,6 +328,17 @@ def test_force_with_a_corrupt_frame_keeps_the_good_output(data, tmp_path):
     assert_valid_output(out)
 
 
+def test_force_never_replaces_the_dataset_it_reads(tmp_path):
+    out = good_output(tmp_path)
+    before = tree(out)
+    r = run("convert", out / "mcap", "--out", out, "--to", "parquet", "--images", "none", "--force")
+    assert r.rc == 2 and "is part of OUT's own convert output" in r.err, r.err
+    assert tree(out) == before
+    # into another OUT it is fine
+    r = run("convert", out / "mcap", "--out", tmp_path / "other", "--to", "parquet", "--quiet")
+    assert r.rc == 0, r.err
+
+
 def test_without_force_an_earlier_output_is_refused_by_every_command(tmp_path):
     out = tmp_path / "out"
     for args in (["convert", MINI], ["windows", MINI, "--unlabeled-len", "32"], ["stats", MINI],
@@ -406,9 +417,11 @@ def test_skip_bad_cuts_recordings_around_bad_frames_and_reports_them(data, tmp_p
 
 # --- mutation fuzzing of the whole binary ----------------------------------------------------
 
+# Every side file of mini_D (training and validation).
 SIDE = ["ep_start_end_ids.npy", "ep_lens.npy", "scene_info.npy", "statistics.yaml",
-        "lang_annotations/auto_lang_ann.npy"]
-VAL_SIDE = ["ep_start_end_ids.npy", "lang_annotations/auto_lang_ann.npy", "lang_annotations/embeddings.npy"]
+        "lang_annotations/auto_lang_ann.npy", "lang_clip_ViTB32/auto_lang_ann.npy"]
+VAL_SIDE = ["ep_start_end_ids.npy", "ep_lens.npy", "statistics.yaml", "lang_annotations/auto_lang_ann.npy",
+            "lang_annotations/embeddings.npy", "lang_clip_ViTB32/auto_lang_ann.npy"]
 
 
 def mutate_bytes(rng, data: bytes, lo=0, hi=None):

@@ -360,7 +360,7 @@ mod tests {
             .join("fixtures/mini_D/training/episode_0000070.npz");
         let mut bytes = std::fs::read(src).unwrap();
         f(&mut bytes);
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::testing::tempdir().unwrap();
         let p = dir.path().join("episode_0000070.npz");
         std::fs::write(&p, &bytes).unwrap();
         Archive::open(&p)
