@@ -51,5 +51,8 @@ with tempfile.TemporaryDirectory() as t:
     eps = (out / "parquet" / "episodes.parquet").read_bytes()
     for part in sorted((out / "parquet" / "frames").rglob("*.parquet")):
         put("parquet_source", part.parent.name, struct.pack("<I", len(eps)) + eps + part.read_bytes())
+# Every earlier finding is a seed too: the smoke run replays them under AddressSanitizer.
+for reg in sorted((HERE / "regressions").glob("*/*")):
+    put(reg.parent.name, "regression-" + reg.name, reg.read_bytes())
 for d in sorted(corpus.iterdir()):
     print(f"{d.name}: {len(list(d.iterdir()))} seeds", file=sys.stderr)
