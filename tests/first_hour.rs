@@ -376,3 +376,37 @@ fn info_json_starts_with_its_format() {
         "{first_key}"
     );
 }
+
+#[test]
+fn info_on_our_parquet_says_it_has_no_npz_files_rather_than_zero() {
+    let tmp = calvin_tool::testing::tempdir().unwrap();
+    let r = run(
+        &[
+            "convert",
+            s(&mini()),
+            "--out",
+            "o",
+            "--to",
+            "parquet",
+            "--quiet",
+        ],
+        tmp.path(),
+    );
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let r = run(&["info", "o", "--json"], tmp.path());
+    assert_eq!(r.code, 0, "{}", r.stderr);
+    let doc: serde_json::Value = serde_json::from_str(&r.stdout).unwrap();
+    assert!(
+        doc["splits"][0]["npz_files"].is_null(),
+        "{}",
+        doc["splits"][0]
+    );
+    assert_eq!(doc["splits"][0]["frames"], 200);
+    let r = run(&["info", "o"], tmp.path());
+    let row = r
+        .stdout
+        .lines()
+        .find(|l| l.starts_with("training"))
+        .unwrap();
+    assert_eq!(row.split_whitespace().nth(3), Some("-"), "{row}");
+}

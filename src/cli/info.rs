@@ -110,7 +110,8 @@ pub fn document(ds: &Dataset) -> Result<Value> {
             "path": s.dir.display().to_string(),
             "episodes": s.episodes.len(),
             "frames": s.frame_count(),
-            "npz_files": s.frame_files.len(),
+            // null for our Parquet/MCAP: no npz files behind them (not "0 files").
+            "npz_files": matches!(s.store, FrameStore::Npz(_)).then_some(s.frame_files.len()),
             "episode_rows": s.rows,
             "episode_list": episodes,
             "ep_lens": s.ep_lens,
@@ -152,7 +153,9 @@ fn human(doc: &Value) -> String {
             s["name"].as_str().unwrap(),
             s["episodes"].to_string(),
             s["frames"].to_string(),
-            s["npz_files"].to_string(),
+            s["npz_files"]
+                .as_u64()
+                .map_or("-".into(), |n| n.to_string()),
             s["stray_frames"].as_array().unwrap().len(),
             s["gaps"].as_array().unwrap().len(),
             ann
