@@ -680,7 +680,9 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
     let mut written_frames = 0usize;
     let encode = |i: usize| -> Result<Vec<Msg>> {
         Ok(match &npz_dir {
-            Some(d) => npz_frame_messages(d, ids[i], ep.scene, opts)?,
+            Some(d) => crate::error::catch(&npz::frame_file(d, ids[i]), || {
+                npz_frame_messages(d, ids[i], ep.scene, opts)
+            })?,
             None => frame_messages(&frames[i], ep.scene, opts, Vec::new()),
         })
     };

@@ -311,7 +311,11 @@ impl Split {
                     let end = (start + chunk - 1).min(ep.end);
                     let frames: Vec<Frame> = (start..=end)
                         .into_par_iter()
-                        .map(|i| calvin::npz::read_frame(dir, i))
+                        // A bug tripped by one frame is an error naming that frame's file.
+                        .map(|i| {
+                            let p = calvin::npz::frame_file(dir, i);
+                            crate::error::catch(&p, || calvin::npz::read_frame(dir, i))
+                        })
                         .collect::<Result<_>>()?;
                     f(&frames)?;
                     crate::cancel::check()?;
