@@ -12,11 +12,19 @@ fn mini() -> std::path::PathBuf {
     fixture("mini_D")
 }
 
+/// `calvin-tool CMD fixtures/mini_D REST...` in `cwd`.
+fn on_mini(cmd: &str, rest: &[&str], cwd: &std::path::Path) -> Run {
+    let m = mini();
+    let mut args = vec![cmd, s(&m)];
+    args.extend_from_slice(rest);
+    run(&args, cwd)
+}
+
 #[test]
 fn split_rejects_n_below_one_with_a_plain_message() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
     for n in ["0", "-1", "two"] {
-        let r = run(&["split", s(&mini()), "--out", "o", "--n", n], tmp.path());
+        let r = on_mini("split", &["--out", "o", "--n", n], tmp.path());
         assert_eq!(r.code, 2, "{n}: {}", r.stderr);
         assert!(r.stderr.contains("must be"), "{n}: {}", r.stderr);
         assert!(!r.stderr.contains("'-- -1'"), "{}", r.stderr);
@@ -27,16 +35,9 @@ fn split_rejects_n_below_one_with_a_plain_message() {
 #[test]
 fn split_says_where_its_window_ids_come_from_and_checks_existing_windows() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    let r = run(
-        &[
-            "split",
-            s(&mini()),
-            "--out",
-            "o",
-            "--n",
-            "1",
-            "--allow-short",
-        ],
+    let r = on_mini(
+        "split",
+        &["--out", "o", "--n", "1", "--allow-short"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
@@ -46,30 +47,15 @@ fn split_says_where_its_window_ids_come_from_and_checks_existing_windows() {
         "{}",
         r.stderr
     );
-    let r = run(
-        &[
-            "windows",
-            s(&mini()),
-            "--out",
-            "o",
-            "--unlabeled-len",
-            "32",
-            "--quiet",
-        ],
+    let r = on_mini(
+        "windows",
+        &["--out", "o", "--unlabeled-len", "32", "--quiet"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
-    let r = run(
-        &[
-            "split",
-            s(&mini()),
-            "--out",
-            "o",
-            "--n",
-            "1",
-            "--allow-short",
-            "--force",
-        ],
+    let r = on_mini(
+        "split",
+        &["--out", "o", "--n", "1", "--allow-short", "--force"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
@@ -81,10 +67,9 @@ fn split_says_where_its_window_ids_come_from_and_checks_existing_windows() {
     );
     // windows of another selection in OUT: a mismatch, said before anything is written
     let other = tmp.path().join("other");
-    let r = run(
+    let r = on_mini(
+        "windows",
         &[
-            "windows",
-            s(&mini()),
             "--out",
             s(&other),
             "--unlabeled-len",
@@ -96,16 +81,9 @@ fn split_says_where_its_window_ids_come_from_and_checks_existing_windows() {
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
-    let r = run(
-        &[
-            "split",
-            s(&mini()),
-            "--out",
-            s(&other),
-            "--n",
-            "1",
-            "--allow-short",
-        ],
+    let r = on_mini(
+        "split",
+        &["--out", s(&other), "--n", "1", "--allow-short"],
         tmp.path(),
     );
     assert_eq!(r.code, 2, "{}", r.stderr);
@@ -121,7 +99,7 @@ fn split_says_where_its_window_ids_come_from_and_checks_existing_windows() {
 #[test]
 fn split_lists_a_few_short_tasks_not_all() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    let r = run(&["split", s(&mini()), "--out", "o", "--n", "4"], tmp.path());
+    let r = on_mini("split", &["--out", "o", "--n", "4"], tmp.path());
     assert_eq!(r.code, 2);
     let line = r.stderr.lines().next().unwrap();
     assert!(
@@ -130,16 +108,9 @@ fn split_lists_a_few_short_tasks_not_all() {
     );
     assert!(line.contains(" more)"), "{line}");
     assert!(line.len() < 400, "{line}");
-    let r = run(
-        &[
-            "split",
-            s(&mini()),
-            "--out",
-            "o",
-            "--n",
-            "4",
-            "--allow-short",
-        ],
+    let r = on_mini(
+        "split",
+        &["--out", "o", "--n", "4", "--allow-short"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
@@ -168,16 +139,9 @@ fn split_lists_a_few_short_tasks_not_all() {
 #[test]
 fn fewshot_parquet_has_the_episode_column_of_its_json_twin() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    let r = run(
-        &[
-            "split",
-            s(&mini()),
-            "--out",
-            "o",
-            "--n",
-            "1",
-            "--allow-short",
-        ],
+    let r = on_mini(
+        "split",
+        &["--out", "o", "--n", "1", "--allow-short"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
@@ -219,11 +183,12 @@ fn fewshot_parquet_has_the_episode_column_of_its_json_twin() {
 #[test]
 fn dump_needs_one_split_for_an_episode_and_an_episode_that_exists() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    let r = run(&["dump", s(&mini()), "--episode", "0"], tmp.path());
+    let r = on_mini("dump", &["--episode", "0"], tmp.path());
     assert_eq!(r.code, 2);
     assert!(r.stderr.contains("add --split training"), "{}", r.stderr);
-    let r = run(
-        &["dump", s(&mini()), "--episode", "5", "--split", "training"],
+    let r = on_mini(
+        "dump",
+        &["--episode", "5", "--split", "training"],
         tmp.path(),
     );
     assert_eq!(r.code, 2);
@@ -233,15 +198,9 @@ fn dump_needs_one_split_for_an_episode_and_an_episode_that_exists() {
         "{}",
         r.stderr
     );
-    let r = run(
-        &[
-            "dump",
-            s(&mini()),
-            "--episode",
-            "0",
-            "--split",
-            "validation",
-        ],
+    let r = on_mini(
+        "dump",
+        &["--episode", "0", "--split", "validation"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
@@ -255,7 +214,7 @@ fn dump_needs_one_split_for_an_episode_and_an_episode_that_exists() {
 #[test]
 fn windows_refuses_an_empty_tensor_unless_allowed() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    let r = run(&["windows", s(&mini()), "--out", "o"], tmp.path());
+    let r = on_mini("windows", &["--out", "o"], tmp.path());
     assert_eq!(r.code, 2);
     assert!(
         r.stderr
@@ -265,15 +224,9 @@ fn windows_refuses_an_empty_tensor_unless_allowed() {
         r.stderr
     );
     assert!(!tmp.path().join("o").exists());
-    let r = run(
-        &[
-            "windows",
-            s(&mini()),
-            "--out",
-            "o",
-            "--allow-empty",
-            "--quiet",
-        ],
+    let r = on_mini(
+        "windows",
+        &["--out", "o", "--allow-empty", "--quiet"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);
@@ -368,7 +321,7 @@ fn every_flag_has_help_and_dataset_says_what_it_takes() {
 #[test]
 fn info_json_starts_with_its_format() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    let r = run(&["info", s(&mini()), "--json"], tmp.path());
+    let r = on_mini("info", &["--json"], tmp.path());
     assert_eq!(r.code, 0);
     let first_key = r.stdout.lines().nth(1).unwrap().trim();
     assert!(
@@ -380,16 +333,9 @@ fn info_json_starts_with_its_format() {
 #[test]
 fn info_on_our_parquet_says_it_has_no_npz_files_rather_than_zero() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    let r = run(
-        &[
-            "convert",
-            s(&mini()),
-            "--out",
-            "o",
-            "--to",
-            "parquet",
-            "--quiet",
-        ],
+    let r = on_mini(
+        "convert",
+        &["--out", "o", "--to", "parquet", "--quiet"],
         tmp.path(),
     );
     assert_eq!(r.code, 0, "{}", r.stderr);

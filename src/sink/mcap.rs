@@ -677,7 +677,6 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
     anns.sort_by_key(|a| (a.start, a.index));
     let mut next_ann = 0;
     let slots = Slots::new(IN_FLIGHT);
-    let mut written_frames = 0usize;
     let encode = |i: usize| -> Result<Vec<Msg>> {
         Ok(match &npz_dir {
             Some(d) => crate::error::catch(&npz::frame_file(d, ids[i]), || {
@@ -686,7 +685,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
             None => frame_messages(&frames[i], ep.scene, opts, Vec::new()),
         })
     };
-    let r = std::thread::scope(|scope| -> Result<()> {
+    let written = std::thread::scope(|scope| -> Result<usize> {
         // However this closure ends (an error from any frame, a write error), the feeder must
         // stop waiting for slots that will never be released, or the scope never joins.
         struct StopOnDrop<'s>(&'s Slots);
@@ -714,7 +713,6 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
         });
         let mut ready: BTreeMap<usize, Result<Vec<Msg>>> = BTreeMap::new();
         let mut next = 0;
-        let next_ref = &mut written_frames;
         let mut unreported = 0u64;
         for (i, r) in rx {
             ready.insert(i, r);
@@ -751,15 +749,13 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
                 }
             }
         }
-        *next_ref = next;
-        Ok(())
-    });
-    r?;
+        Ok(next)
+    })?;
     // Every frame must have come back: a task that vanished (a panic) is never a short file.
-    if written_frames != ids.len() {
+    if written != ids.len() {
         return Err(Error::new(
             tmp,
-            format!("wrote {written_frames} of {} frames", ids.len()),
+            format!("wrote {written} of {} frames", ids.len()),
         ));
     }
     w.finish().map_err(mcap_err)?;

@@ -81,19 +81,15 @@ fn npz_bad_frames(
         .filter_map(|&f| {
             let r = check_frame(dir, f, keys);
             pb.inc(1);
-            r.err().map(|e| (f, e.to_string()))
+            r.err().map(|e| (f, e.detail))
         })
         .collect();
     pb.finish_and_clear();
     crate::cancel::check()?;
     failed.sort();
-    for (f, why) in failed {
+    for (f, reason) in failed {
         bad.push((f, f));
         let file = npz::frame_file(dir, f).display().to_string();
-        let reason = why
-            .strip_prefix(&format!("{file}: "))
-            .unwrap_or(&why)
-            .to_string();
         problems.push(Problem {
             split: s.name.clone(),
             kind: "frames",
