@@ -25,6 +25,7 @@ enum Cmd {
     Windows(cli::windows::Args),
     Stats(cli::stats::Args),
     Split(cli::split::Args),
+    Merge(cli::merge::Args),
     Schema(cli::schema::Args),
 }
 
@@ -69,6 +70,7 @@ fn run(cmd: Cmd) -> calvin_tool::error::Result<ExitCode> {
         Cmd::Windows(a) => cli::windows::run(a),
         Cmd::Stats(a) => cli::stats::run(a),
         Cmd::Split(a) => cli::split::run(a),
+        Cmd::Merge(a) => cli::merge::run(a),
         Cmd::Schema(a) => cli::schema::run(a),
     }
 }

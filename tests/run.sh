@@ -15,6 +15,13 @@ fi
 # The release profile: the README's main job already built it, so only the test harnesses compile.
 cargo test --release --locked
 CALVIN_TOOL="$PWD/target/release/calvin-tool" "$PY" -m pytest -q -rs tests/python
+# Sharded runs through a real one-node Slurm (needs root and Debian's slurm packages; .ci/run
+# installs them): a 4-task array and a dependent merge, equal to a single run; a fault case.
+if [ "$(id -u)" = 0 ] && command -v slurmctld >/dev/null && command -v sbatch >/dev/null && command -v munged >/dev/null; then
+  PY="$PWD/$PY" CALVIN_TOOL="$PWD/target/release/calvin-tool" bash tests/slurm/run.sh
+else
+  echo "tests/run.sh: Slurm test skipped (needs root and slurmctld slurmd slurm-client munge: apt-get install them, as .ci/run does)" >&2
+fi
 # The benchmark in smoke mode: every command and baseline runs on 120 frames and their outputs
 # agree; nothing is timed (docs/BENCHMARKS.md has the real run).
 "$PY" bench/run.py --smoke

@@ -23,9 +23,11 @@ use crate::derive::features;
 use crate::derive::features::WIDTH;
 use crate::error::{Error, IoContext, Result};
 use crate::model::{conventions, BlockOrder, Episode, Frame};
+use crate::pipeline::shard::{self, Cuts, Piece, Plan};
+use crate::pipeline::CONVERT as SPEC;
 use crate::progress;
 use crate::schema::{DiffDirection, ObsSchema};
-use crate::sink::output::{Output, Spec};
+use crate::sink::output::Output;
 use crate::sink::{mcap as mcap_sink, parquet as pq, write_json, Written};
 use crate::source::calvin::npz;
 use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
@@ -85,6 +87,11 @@ pub struct Args {
     /// OUT/problems.json (without it the first bad frame is an error)
     #[arg(long)]
     pub skip_bad: bool,
+    #[arg(long, value_name = "N", value_parser = cli::positive, help = shard::NUM_SHARDS_HELP)]
+    pub num_shards: Option<usize>,
+    /// Which shard this run writes, 0..N-1 (with --num-shards)
+    #[arg(long, value_name = "I")]
+    pub shard_index: Option<usize>,
     /// No progress bar, no summary line
     #[arg(long, short)]
     pub quiet: bool,
@@ -103,6 +110,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
         a.to.contains(&Target::Parquet),
         a.to.contains(&Target::Mcap),
     );
+    let shard = shard::from_args(a.num_shards, a.shard_index)?;
+    if shard.is_some() && a.skip_bad {
+        return Err(Error::msg(
+            "--skip-bad cuts episodes by what the whole dataset holds and cannot be sharded: run `calvin-tool validate` first, or convert without shards",
+        ));
+    }
     let keys = if to_mcap {
         mcap_sink::npz_keys(a.images, a.tactile)
     } else {
@@ -133,24 +146,66 @@ pub fn run(a: Args) -> Result<ExitCode> {
             }
         }
     }
-    let out = Output::begin(&a.out, SPEC, a.force)?;
-    let dir = out.dir();
-    let pq_dir = dir.join("parquet");
-    let mut written: Vec<Written> = Vec::new();
-    let mut counts = serde_json::Map::new();
     let source = std::fs::canonicalize(&ds.root)
         .unwrap_or(ds.root.clone())
         .display()
         .to_string();
+    // A shard cuts the frames where every requested output may be cut: MCAP files are whole.
+    let plan = shard.map(|sh| {
+        let cuts = if to_mcap {
+            // Positions (frames laid end to end) where each file starts.
+            let mut at = Vec::new();
+            let mut base = 0;
+            for ep in splits.iter().flat_map(|s| s.episodes.iter()) {
+                for (f, _) in mcap_sink::slice_ranges(ep, a.mcap_max_frames) {
+                    at.push(base + f - ep.start);
+                }
+                base += ep.len();
+            }
+            Cuts::At(at)
+        } else {
+            Cuts::Anywhere
+        };
+        Plan::new(&splits, sh, &cuts)
+    });
+    let shard_doc = plan
+        .as_ref()
+        .map(|p| p.describe(&splits, fingerprint(&a, &source, &splits)));
+    let out_dir = shard::out_dir(&a.out, shard);
+    if let Some(doc) = &shard_doc {
+        if shard::already_done(&out_dir, SPEC.manifest, doc, a.force) {
+            return Ok(ExitCode::SUCCESS);
+        }
+    }
+    let out = Output::begin(&out_dir, SPEC, a.force)?;
+    let dir = out.dir();
+    let pq_dir = dir.join("parquet");
+    let mut written: Vec<Written> = Vec::new();
+    let mut counts = serde_json::Map::new();
 
-    for s in &splits {
+    for (k, s) in splits.iter().enumerate() {
+        // This run's frames of the split: whole episodes, or the shard's pieces of them.
+        let pieces: Vec<Piece> = match &plan {
+            Some(p) => p.pieces(k, s),
+            None => s
+                .episodes
+                .iter()
+                .map(|e| Piece {
+                    split: k,
+                    episode: e.index,
+                    first: e.start,
+                    last: e.end,
+                })
+                .collect(),
+        };
+        let n_frames: u64 = pieces.iter().map(|p| p.last - p.first + 1).sum();
         counts.insert(
             s.name.clone(),
             json!({"frames": s.frame_count(), "episodes": s.episodes.len(),
                    "annotations": s.lang_folder(&a.lang_folder).map_or(0, |l| l.annotations.len())}),
         );
         if to_mcap {
-            written.extend(write_mcap(&a, s, &source, &out)?);
+            written.extend(write_mcap(&a, s, &pieces, &source, &out)?);
         }
         if !to_parquet {
             continue;
@@ -163,9 +218,10 @@ pub fn run(a: Args) -> Result<ExitCode> {
         };
         let mut w =
             pq::FramesWriter::new(&fdir, &s.name, layout, a.row_group_rows, a.rows_per_file)?;
-        let pb = progress::bar(s.frame_count(), &format!("{} parquet", s.name), a.quiet);
+        let pb = progress::bar(n_frames, &format!("{} parquet", s.name), a.quiet);
         pipelined_rows(
             s,
+            &pieces,
             PIPE_CHUNK,
             a.block_order,
             a.scene_diff,
@@ -231,26 +287,48 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "conventions": conventions(),
         "files": written.iter().map(rel).collect::<Vec<_>>(),
     });
+    let mut manifest = manifest;
+    if let Some(doc) = shard_doc {
+        manifest["shard"] = doc;
+    }
     write_json(&dir.join(SPEC.manifest), &manifest)?;
     out.commit()?;
-    let frames: u64 = splits.iter().map(|s| s.frame_count()).sum();
+    let frames: u64 = match &plan {
+        Some(p) => p.range().1 - p.range().0,
+        None => splits.iter().map(|s| s.frame_count()).sum(),
+    };
     if !a.quiet {
         eprintln!(
             "wrote {} files for {frames} frames from {} to {}",
             written.len() + 1,
             ds.root.display(),
-            a.out.display()
+            out_dir.display()
         );
     }
     cli::report_skipped(&problems, &a.out.join("problems.json"));
     Ok(ExitCode::SUCCESS)
 }
 
-/// convert's outputs in OUT; the manifest is moved into place last.
-const SPEC: Spec = Spec {
-    manifest: "manifest.json",
-    owns: &["parquet", "mcap", "problems.json"],
-};
+/// Everything that makes two shards parts of the same run: the source, its frames, and every
+/// option that changes a byte of the output (`merge` requires it equal in all shards).
+fn fingerprint(a: &Args, source: &str, splits: &[&Split]) -> serde_json::Value {
+    json!({
+        "command": "convert",
+        "version": env!("CARGO_PKG_VERSION"),
+        "source": source,
+        "splits": splits.iter().map(|s| json!({"name": s.name, "frames": s.frame_count(), "episodes": s.episodes.len()})).collect::<Vec<_>>(),
+        "to": a.to.iter().map(|t| format!("{t:?}").to_lowercase()).collect::<Vec<_>>(),
+        "schema": a.schema.name(),
+        "block_order": a.block_order,
+        "scene_diff": a.scene_diff,
+        "lang_folder": a.lang_folder,
+        "row_group_rows": a.row_group_rows,
+        "rows_per_file": a.rows_per_file,
+        "images": format!("{:?}", a.images).to_lowercase(),
+        "tactile": a.tactile,
+        "mcap_max_frames": a.mcap_max_frames,
+    })
+}
 
 type RowChunk = (usize, Vec<Frame>, Vec<[f64; WIDTH]>);
 
@@ -264,6 +342,7 @@ const PIPE_CHUNK: u64 = 512;
 /// neighbours: the last frame of each chunk is held back until the next one arrives.
 fn pipelined_rows(
     s: &Split,
+    pieces: &[Piece],
     chunk: u64,
     order: BlockOrder,
     diff: DiffDirection,
@@ -276,9 +355,11 @@ fn pipelined_rows(
         let (ftx, frx) = std::sync::mpsc::sync_channel::<Result<(usize, Vec<Frame>, bool)>>(32);
         let (rtx, rrx) = std::sync::mpsc::sync_channel::<Result<RowChunk>>(2);
         scope.spawn(move || {
-            for (k, ep) in s.episodes.iter().enumerate() {
+            for (k, p) in pieces.iter().enumerate() {
+                let ep = &s.episodes[p.episode];
+                // One frame either side of a piece cut inside its episode: its diffs need them.
                 let r = s
-                    .for_each_chunk_of(ep, chunk, |c| {
+                    .for_each_chunk_in(ep, p.first.saturating_sub(1), p.last + 1, chunk, |c| {
                         ftx.send(Ok((k, c.to_vec(), false))).map_err(|_| stopped())
                     })
                     .and_then(|_| ftx.send(Ok((k, Vec::new(), true))).map_err(|_| stopped()));
@@ -306,7 +387,7 @@ fn pipelined_rows(
                 let off = usize::from(has_prev);
                 let n = (window.len() - off).saturating_sub(usize::from(!complete));
                 if n > 0 {
-                    let ep = &s.episodes[k];
+                    let ep = &s.episodes[pieces[k].episode];
                     let mut rows = features::episode_rows(&window, ep.scene, order, diff);
                     rows.truncate(off + n);
                     rows.drain(..off);
@@ -325,14 +406,27 @@ fn pipelined_rows(
         });
         for m in rrx {
             let (k, frames, rows) = m?;
-            f(&s.episodes[k], &frames, &rows)?;
+            // Only the piece's own frames: the context frames read beside it belong to others.
+            let p = &pieces[k];
+            let keep = |fr: &Frame| p.first <= fr.frame && fr.frame <= p.last;
+            let lo = frames.iter().position(keep).unwrap_or(frames.len());
+            let hi = frames.iter().rposition(keep).map_or(lo, |i| i + 1);
+            if lo < hi {
+                f(&s.episodes[p.episode], &frames[lo..hi], &rows[lo..hi])?;
+            }
         }
         Ok(())
     })
 }
 
 /// One MCAP file per recording of the split (sliced at `--mcap-max-frames`).
-fn write_mcap(a: &Args, s: &Split, source: &str, out: &Output) -> Result<Vec<Written>> {
+fn write_mcap(
+    a: &Args,
+    s: &Split,
+    pieces: &[Piece],
+    source: &str,
+    out: &Output,
+) -> Result<Vec<Written>> {
     let dir = out.dir().join("mcap").join(&s.name);
     std::fs::create_dir_all(&dir).at(&dir)?;
     let opts = mcap_sink::Options {
@@ -350,11 +444,13 @@ fn write_mcap(a: &Args, s: &Split, source: &str, out: &Output) -> Result<Vec<Wri
         _ => None,
     };
     let mut slices = Vec::new();
-    for ep in &s.episodes {
-        let step = a.mcap_max_frames.unwrap_or(ep.len());
-        let mut first = ep.start;
-        while first <= ep.end {
-            let last = (first + step - 1).min(ep.end);
+    for p in pieces {
+        let ep = &s.episodes[p.episode];
+        // A shard's pieces start and end at file boundaries (the plan cuts only there).
+        for (first, last) in mcap_sink::slice_ranges(ep, a.mcap_max_frames)
+            .into_iter()
+            .filter(|&(f, _)| p.first <= f && f <= p.last)
+        {
             slices.push(mcap_sink::Slice {
                 split: s,
                 episode: ep,
@@ -369,13 +465,13 @@ fn write_mcap(a: &Args, s: &Split, source: &str, out: &Output) -> Result<Vec<Wri
                 task_embeddings: lang.and_then(|l| l.task_embeddings.as_ref()),
                 statistics_yaml: stats.clone(),
             });
-            first = last + 1;
         }
     }
     // Files are written one per core at a time: each file's zstd runs serially in its writer
     // thread, and with one writer the inflating cores wait on it (docs/BENCHMARKS.md). Every
     // writer shares the rayon pool for reading and encoding.
-    let pb = progress::bar(s.frame_count(), &format!("{} mcap", s.name), a.quiet);
+    let n_frames: u64 = slices.iter().map(|sl| sl.last - sl.first + 1).sum();
+    let pb = progress::bar(n_frames, &format!("{} mcap", s.name), a.quiet);
     let next = std::sync::atomic::AtomicUsize::new(0);
     let failed = std::sync::atomic::AtomicBool::new(false);
     let workers = rayon::current_num_threads().min(slices.len()).max(1);
@@ -440,12 +536,55 @@ mod tests {
                 want.extend(frames.iter().map(|f| f.frame).zip(rows));
             }
             assert!(want.iter().any(|(_, r)| r[53..].iter().any(|&d| d != 0.0)));
+            let whole: Vec<Piece> = s
+                .episodes
+                .iter()
+                .map(|e| Piece {
+                    split: 0,
+                    episode: e.index,
+                    first: e.start,
+                    last: e.end,
+                })
+                .collect();
+            // Pieces cut inside episodes (as shards cut them) give the same rows as well.
+            let cut: Vec<Piece> = whole
+                .iter()
+                .flat_map(|p| {
+                    let mid = p.first + (p.last - p.first) / 3;
+                    [
+                        Piece { last: mid, ..*p },
+                        Piece {
+                            first: mid + 1,
+                            ..*p
+                        },
+                    ]
+                })
+                .collect();
+            let mut got = Vec::new();
+            pipelined_rows(s, &cut, 5, BlockOrder::Colour, diff, |_, frames, rows| {
+                got.extend(frames.iter().map(|f| f.frame).zip(rows.iter().copied()));
+                Ok(())
+            })
+            .unwrap();
+            let bits = |v: &[(u64, [f64; WIDTH])]| -> Vec<(u64, Vec<u64>)> {
+                v.iter()
+                    .map(|(f, r)| (*f, r.map(f64::to_bits).to_vec()))
+                    .collect()
+            };
+            assert_eq!(bits(&got), bits(&want), "pieces {diff:?}");
             for chunk in [1, 2, 7, 64, crate::source::CHUNK] {
                 let mut got = Vec::new();
-                pipelined_rows(s, chunk, BlockOrder::Colour, diff, |_, frames, rows| {
-                    got.extend(frames.iter().map(|f| f.frame).zip(rows.iter().copied()));
-                    Ok(())
-                })
+                pipelined_rows(
+                    s,
+                    &whole,
+                    chunk,
+                    BlockOrder::Colour,
+                    diff,
+                    |_, frames, rows| {
+                        got.extend(frames.iter().map(|f| f.frame).zip(rows.iter().copied()));
+                        Ok(())
+                    },
+                )
                 .unwrap();
                 assert_eq!(got.len(), want.len(), "chunk {chunk}");
                 for (g, w) in got.iter().zip(&want) {

@@ -1,5 +1,5 @@
 //! `calvin-tool stats DATASET --out OUT [--split training] [--scene-diff backward|forward]
-//!  [--block-order colour|raw] [--calvin-yaml]`
+//!  [--block-order colour|raw] [--calvin-yaml] [--num-shards N --shard-index I]`
 //!
 //! For every numeric frame column (RO, SO, actions, relative actions, raw and scaled scene
 //! diffs) over one split (training by default): count, mean, std (population, ddof 0, as numpy
@@ -9,34 +9,29 @@
 //! writes `OUT/statistics.yaml` in CALVIN's structure (robot_obs and scene_obs NormalizeVector
 //! mean/std over CALVIN's raw vectors, act_min_bound/act_max_bound over `actions`).
 //!
-//! Sharded runs: `--episodes A..B` describes only those episodes (indices, end exclusive);
-//! `stats --merge S1/stats.json S2/stats.json ... --out OUT` combines their exact partials into the
-//! same mean/std/min/max/count, bit for bit, as one run over all of them. Quantiles cannot be merged
-//! exactly and are written as null by a merge.
+//! Sharded (`--num-shards`, docs/cluster.md): a shard describes its frames and keeps their
+//! values (`stats_values.npy`, float64 `[columns, frames]`) so that `calvin-tool merge` gives the
+//! single run's stats.json byte for byte, exact quantiles included.
 
 use std::path::PathBuf;
 use std::process::ExitCode;
 
 use rayon::prelude::*;
-use serde_json::{json, Map, Value};
+use serde_json::json;
 
 use crate::derive::features;
-use crate::derive::stats::{Column, Partial};
-use crate::error::{Error, IoContext, Result};
+use crate::derive::stats::{self, Column, Meta, Partial};
+use crate::error::{Error, Result};
 use crate::model::BlockOrder;
+use crate::pipeline::shard::{self, Cuts, Plan};
+use crate::pipeline::{STATS as SPEC, STATS_VALUES as VALUES};
 use crate::progress;
 use crate::schema::DiffDirection;
-use crate::sink::output::{Output, Spec};
-use crate::sink::temp_name;
-use crate::sink::write_json;
+use crate::sink::npy::NpyWriter;
+use crate::sink::output::Output;
+use crate::sink::{write_json, write_text};
 use crate::source::calvin::npz;
 use crate::source::Dataset;
-
-/// stats' outputs in OUT; stats.json is its manifest, moved into place last.
-const SPEC: Spec = Spec {
-    manifest: "stats.json",
-    owns: &["statistics.yaml", "stats_problems.json"],
-};
 
 /// Column statistics (and CALVIN's statistics.yaml) over a split.
 #[derive(clap::Args)]
@@ -49,12 +44,6 @@ pub struct Args {
     /// The split to describe (default: training, or the one split DATASET has)
     #[arg(long)]
     pub split: Option<String>,
-    /// Only these episodes (a shard): START..END, indices sorted by start frame, END exclusive
-    #[arg(long, value_parser = parse_range)]
-    pub episodes: Option<(usize, usize)>,
-    /// Combine the stats.json files of shards (DATASET is then the first of them)
-    #[arg(long, num_args = 1.., value_name = "STATS_JSON")]
-    pub merge: Vec<PathBuf>,
     /// Scene-diff convention of the diff columns: backward (diff_*, sdiff_*) or forward (fdiff_*, fsdiff_*)
     #[arg(long, value_enum, default_value = "backward")]
     pub scene_diff: DiffDirection,
@@ -73,92 +62,19 @@ pub struct Args {
     /// Leave out missing or corrupt frames and list them in OUT/stats_problems.json
     #[arg(long)]
     pub skip_bad: bool,
-}
-
-fn yaml_list(v: &[f64], indent: &str) -> String {
-    // `{:?}` prints the shortest text that parses back to the same f64 (YAML reads it as a float)
-    v.iter().map(|x| format!("{indent}- {x:?}\n")).collect()
-}
-
-fn parse_range(s: &str) -> std::result::Result<(usize, usize), String> {
-    let (a, b) = s.split_once("..").ok_or("expected START..END")?;
-    let (a, b) = (
-        a.parse::<usize>().map_err(|e| e.to_string())?,
-        b.parse::<usize>().map_err(|e| e.to_string())?,
-    );
-    if a >= b {
-        return Err("START must be below END".into());
-    }
-    Ok((a, b))
-}
-
-/// `--merge`: add the shards' partials; mean/std/min/max/count as a single run gives them.
-fn merge(a: &Args) -> Result<ExitCode> {
-    let files: Vec<PathBuf> = std::iter::once(a.dataset.clone())
-        .chain(a.merge.iter().cloned())
-        .collect();
-    let mut total: Vec<(String, Partial)> = Vec::new();
-    let mut frames = 0;
-    let mut split: Option<String> = a.split.clone();
-    for f in &files {
-        let text = std::fs::read_to_string(f).at(f)?;
-        let doc: Value = serde_json::from_str(&text).map_err(|e| Error::new(f, e.to_string()))?;
-        frames += doc["frames"].as_u64().unwrap_or(0);
-        let s = doc["split"].as_str().unwrap_or("training").to_string();
-        match &split {
-            Some(want) if *want != s => {
-                return Err(Error::new(
-                    f,
-                    format!("describes split {s:?}, not {want:?}"),
-                ))
-            }
-            _ => split = Some(s),
-        }
-        let parts = doc["partials"]
-            .as_object()
-            .ok_or_else(|| Error::new(f, "no partials (not a calvin-tool stats.json)"))?;
-        if total.is_empty() {
-            total = parts
-                .keys()
-                .map(|k| (k.clone(), Partial::default()))
-                .collect();
-        }
-        for (name, p) in total.iter_mut() {
-            let q = parts
-                .get(name)
-                .and_then(Partial::from_json)
-                .ok_or_else(|| Error::new(f, format!("no partial for {name}")))?;
-            p.merge(&q);
-        }
-    }
-    let mut columns = Map::new();
-    let mut partials = Map::new();
-    for (name, p) in &total {
-        let mut c =
-            json!({"count": p.count, "mean": p.mean(), "std": p.std(), "min": p.min, "max": p.max});
-        for (k, _) in crate::derive::stats::QUANTILES {
-            c[k] = Value::Null;
-        }
-        columns.insert(name.clone(), c);
-        partials.insert(name.clone(), p.to_json());
-    }
-    let out = Output::begin(&a.out, SPEC, a.force)?;
-    write_json(
-        &out.dir().join(SPEC.manifest),
-        &json!({
-            "files": [SPEC.manifest],
-            "split": split, "frames": frames, "merged_from": files.iter().map(|f| f.display().to_string()).collect::<Vec<_>>(),
-            "quantiles": "null: exact quantiles cannot be merged from shards; run stats over the whole split for them",
-            "std": "population (ddof = 0)", "columns": Value::Object(columns), "partials": Value::Object(partials),
-        }),
-    )?;
-    out.commit()?;
-    Ok(ExitCode::SUCCESS)
+    #[arg(long, value_name = "N", value_parser = crate::cli::positive, help = shard::NUM_SHARDS_HELP)]
+    pub num_shards: Option<usize>,
+    /// Which shard this run writes, 0..N-1 (with --num-shards)
+    #[arg(long, value_name = "I")]
+    pub shard_index: Option<usize>,
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
-    if !a.merge.is_empty() {
-        return merge(&a);
+    let shard = shard::from_args(a.num_shards, a.shard_index)?;
+    if shard.is_some() && a.skip_bad {
+        return Err(Error::msg(
+            "--skip-bad cuts episodes by what the whole dataset holds and cannot be sharded: run `calvin-tool validate` first, or run without shards",
+        ));
     }
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let s = match &a.split {
@@ -177,27 +93,81 @@ pub fn run(a: Args) -> Result<ExitCode> {
             Error::new(&ds.root, "no training split here: choose one with --split")
         })?,
     };
-    let split_name = s.name.clone();
-    let fields = features::all_fields(a.block_order, a.scene_diff);
-    let mut cols: Vec<Column> = (0..fields.len()).map(|_| Column::default()).collect();
-    let mut raw_scene: Vec<Partial> = vec![Partial::default(); 24];
-    let (lo, hi) = a.episodes.unwrap_or((0, s.episodes.len()));
-    let episodes = s.episodes.get(lo..hi.min(s.episodes.len())).unwrap_or(&[]);
-    if episodes.is_empty() {
+    if s.episodes.is_empty() {
         return Err(Error::new(
-            &ds.root,
-            format!(
-                "no episodes in {lo}..{hi} of {} ({} episodes)",
-                split_name,
-                s.episodes.len()
-            ),
+            &s.dir,
+            format!("split {} has no episodes", s.name),
         ));
     }
-    let n_frames: u64 = episodes.iter().map(|e| e.len()).sum();
-    let pb = progress::bar(n_frames, &split_name, a.quiet);
-    for ep in episodes {
-        let frames = s.episode_frames(ep, |n| pb.inc(n))?;
+    let source = std::fs::canonicalize(&ds.root)
+        .unwrap_or(ds.root.clone())
+        .display()
+        .to_string();
+    let fields = features::all_fields(a.block_order, a.scene_diff);
+    let names: Vec<String> = fields.iter().map(|f| f.name.clone()).collect();
+    let plan = shard.map(|sh| Plan::new(&[s], sh, &Cuts::Anywhere));
+    let pieces: Vec<(usize, u64, u64)> = match &plan {
+        Some(p) => p
+            .pieces(0, s)
+            .iter()
+            .map(|x| (x.episode, x.first, x.last))
+            .collect(),
+        None => s
+            .episodes
+            .iter()
+            .map(|e| (e.index, e.start, e.end))
+            .collect(),
+    };
+    // A shard describes its own frames (merge describes the split's).
+    let meta = Meta {
+        split: s.name.clone(),
+        frames: pieces.iter().map(|(_, f, l)| l - f + 1).sum(),
+        episodes: pieces.len(),
+        source: source.clone(),
+        scene_diff: json!(a.scene_diff),
+        block_order: json!(a.block_order),
+        skip_bad: a.skip_bad,
+        problems: json!(problems),
+    };
+    let shard_doc = plan.as_ref().map(|p| {
+        let run = json!({
+            "command": "stats", "version": env!("CARGO_PKG_VERSION"), "source": source,
+            "splits": [{"name": s.name, "frames": s.frame_count(), "episodes": s.episodes.len()}],
+            "scene_diff": a.scene_diff, "block_order": a.block_order, "calvin_yaml": a.calvin_yaml,
+        });
+        p.describe(&[s], run)
+    });
+    let out_dir = shard::out_dir(&a.out, shard);
+    if let Some(doc) = &shard_doc {
+        if shard::already_done(&out_dir, SPEC.manifest, doc, a.force) {
+            return Ok(ExitCode::SUCCESS);
+        }
+    }
+
+    let mut cols: Vec<Column> = (0..fields.len()).map(|_| Column::default()).collect();
+    let mut raw_scene: Vec<Partial> = vec![Partial::default(); 24];
+    let n_frames: u64 = pieces.iter().map(|(_, f, l)| l - f + 1).sum();
+    let pb = progress::bar(n_frames, &s.name, a.quiet);
+    for &(e, first, last) in &pieces {
+        let ep = &s.episodes[e];
+        // One frame of context either side of a piece cut inside its episode (its diffs).
+        let (lo, hi) = (
+            first.saturating_sub(1).max(ep.start),
+            (last + 1).min(ep.end),
+        );
+        let mut frames = Vec::with_capacity((hi - lo + 1) as usize);
+        s.for_each_chunk_in(ep, lo, hi, crate::source::CHUNK, |c| {
+            frames.extend_from_slice(c);
+            pb.inc(
+                c.iter()
+                    .filter(|f| first <= f.frame && f.frame <= last)
+                    .count() as u64,
+            );
+            Ok(())
+        })?;
         let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
+        let (skip, take) = ((first - lo) as usize, (last - first + 1) as usize);
+        let (rows, frames) = (&rows[skip..skip + take], &frames[skip..skip + take]);
         // Columns are independent (and exact sums do not depend on order): one task each.
         cols.par_iter_mut().enumerate().for_each(|(j, c)| {
             c.values.reserve(rows.len());
@@ -208,24 +178,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
         });
     }
     pb.finish_and_clear();
-    let summaries: Vec<Value> = cols.par_iter_mut().map(|c| c.summary()).collect();
-    let mut columns = Map::new();
-    let mut partials = Map::new();
-    for ((f, c), summary) in fields.iter().zip(&cols).zip(summaries) {
-        partials.insert(f.name.clone(), c.partial.to_json());
-        columns.insert(f.name.clone(), summary);
-    }
-    let ro: Vec<&Partial> = cols[..15].iter().map(|c| &c.partial).collect();
-    let act: Vec<&Partial> = cols[39..46].iter().map(|c| &c.partial).collect();
-    let calvin = json!({
-        "robot_obs": {"mean": ro.iter().map(|p| p.mean()).collect::<Vec<_>>(), "std": ro.iter().map(|p| p.std()).collect::<Vec<_>>()},
-        "scene_obs": {"mean": raw_scene.iter().map(|p| p.mean()).collect::<Vec<_>>(), "std": raw_scene.iter().map(|p| p.std()).collect::<Vec<_>>(),
-                      "note": "CALVIN's raw scene_obs (scene-dependent block slots), as CALVIN's loaders normalise it"},
-        "act_min_bound": act.iter().map(|p| p.min).collect::<Vec<_>>(),
-        "act_max_bound": act.iter().map(|p| p.max).collect::<Vec<_>>(),
-    });
     crate::cli::warn_notes(&[s], a.quiet);
-    let out = Output::begin(&a.out, SPEC, a.force)?;
+
+    let out = Output::begin(&out_dir, SPEC, a.force)?;
     let mut files = vec![SPEC.manifest.to_string()];
     if a.calvin_yaml {
         files.push("statistics.yaml".into());
@@ -234,61 +189,38 @@ pub fn run(a: Args) -> Result<ExitCode> {
         files.push("stats_problems.json".into());
         crate::cli::write_problems(&out.dir().join("stats_problems.json"), &problems)?;
     }
-    let mut doc = json!({
-        "split": split_name,
-        "frames": n_frames,
-        "episodes": episodes.len(),
-        "episode_range": [lo, lo + episodes.len()],
-        "source": ds.root.display().to_string(),
-        "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
-        "scene_diff": a.scene_diff,
-        "block_order": a.block_order,
-        "std": "population (ddof = 0)",
-        "quantiles": "exact, numpy's linear method",
-        "columns": Value::Object(columns),
-        "calvin": calvin,
-        "partials": Value::Object(partials),
-        "skip_bad": a.skip_bad,
-        "problems": problems,
-    });
-    if a.calvin_yaml {
-        let target = "calvin_models.calvin_agent.utils.transforms.NormalizeVector";
-        let c = &doc["calvin"];
-        let v = |x: &Value| {
-            x.as_array()
-                .unwrap()
-                .iter()
-                .map(|y| y.as_f64().unwrap())
-                .collect::<Vec<_>>()
-        };
-        let mut y = String::new();
-        for key in ["robot_obs", "scene_obs"] {
-            y += &format!(
-                "{key}:\n- _target_: {target}\n  mean:\n{}  std:\n{}",
-                yaml_list(&v(&c[key]["mean"]), "  "),
-                yaml_list(&v(&c[key]["std"]), "  ")
-            );
+    if shard_doc.is_some() {
+        // The values themselves: exact quantiles of the merged split need every one.
+        let path = out.dir().join(VALUES);
+        let mut w = NpyWriter::create(&path, "<f8", &[cols.len() as u64, n_frames])?;
+        for c in &cols {
+            w.push_f64(&c.values)?;
         }
-        y += &format!(
-            "act_min_bound:\n{}act_max_bound:\n{}",
-            yaml_list(&v(&c["act_min_bound"]), ""),
-            yaml_list(&v(&c["act_max_bound"]), "")
-        );
-        let path = out.dir().join("statistics.yaml");
-        let tmp = temp_name(&path);
-        std::fs::write(&tmp, y).at(&tmp)?;
-        std::fs::rename(&tmp, &path).at(&path)?;
+        w.finish()?;
+        files.push(VALUES.into());
+    }
+    let mut doc = stats::document(&meta, &names, &mut cols, &raw_scene);
+    if a.calvin_yaml {
+        write_text(
+            &out.dir().join("statistics.yaml"),
+            &stats::calvin_yaml(&doc),
+        )?;
     }
     doc["files"] = json!(files);
+    if let Some(sd) = shard_doc {
+        doc["shard"] = sd;
+        doc["raw_scene_partials"] =
+            json!(raw_scene.iter().map(|p| p.to_json()).collect::<Vec<_>>());
+    }
     write_json(&out.dir().join(SPEC.manifest), &doc)?;
     out.commit()?;
-    crate::cli::report_skipped(&problems, &a.out.join("stats_problems.json"));
+    crate::cli::report_skipped(&problems, &out_dir.join("stats_problems.json"));
     if !a.quiet {
         eprintln!(
             "wrote {} ({} columns over {n_frames} {} frames)",
-            a.out.join("stats.json").display(),
+            out_dir.join("stats.json").display(),
             fields.len(),
-            split_name
+            s.name
         );
     }
     Ok(ExitCode::SUCCESS)

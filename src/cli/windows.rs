@@ -21,13 +21,15 @@ use crate::derive::features::{self, WIDTH};
 use crate::derive::windows::{self, Window};
 use crate::error::{Error, Result};
 use crate::model::BlockOrder;
+use crate::pipeline::shard::{self, Cuts, Plan};
+use crate::pipeline::WINDOWS as SPEC;
 use crate::schema::DiffDirection;
 use crate::sink::npy::NpyWriter;
-use crate::sink::output::{Output, Spec};
+use crate::sink::output::Output;
 use crate::sink::parquet::write_table;
 use crate::sink::write_json;
 use crate::source::calvin::npz;
-use crate::source::{Dataset, DEFAULT_LANG};
+use crate::source::{Dataset, Split, DEFAULT_LANG};
 
 /// Cut labeled and unlabeled windows into .npy tensors.
 #[derive(clap::Args)]
@@ -84,6 +86,11 @@ pub struct Args {
     /// gap) and list them in OUT/windows/problems.json
     #[arg(long)]
     pub skip_bad: bool,
+    #[arg(long, value_name = "N", value_parser = crate::cli::positive, help = shard::NUM_SHARDS_HELP)]
+    pub num_shards: Option<usize>,
+    /// Which shard this run writes, 0..N-1 (with --num-shards)
+    #[arg(long, value_name = "I")]
+    pub shard_index: Option<usize>,
     /// No progress bar, no summary line
     #[arg(long, short)]
     pub quiet: bool,
@@ -176,13 +183,13 @@ fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
     Ok((mean, scale))
 }
 
-/// windows' outputs in OUT; features.json is its manifest, moved into place last.
-const SPEC: Spec = Spec {
-    manifest: "windows/features.json",
-    owns: &["windows"],
-};
-
 pub fn run(a: Args) -> Result<ExitCode> {
+    let shard = shard::from_args(a.num_shards, a.shard_index)?;
+    if shard.is_some() && a.skip_bad {
+        return Err(Error::msg(
+            "--skip-bad cuts episodes by what the whole dataset holds and cannot be sharded: run `calvin-tool validate` first, or run without shards",
+        ));
+    }
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let splits = ds.select(&a.splits)?;
     if a.labeled_len == 0 || a.unlabeled_len == 0 || a.stride == 0 {
@@ -236,28 +243,45 @@ pub fn run(a: Args) -> Result<ExitCode> {
             }
         }
     }
-    let out = Output::begin(&a.out, SPEC, a.force)?;
+    let plan = shard.map(|sh| Plan::new(&splits, sh, &Cuts::Anywhere));
+    let shard_doc = plan
+        .as_ref()
+        .map(|p| p.describe(&splits, fingerprint(&a, &ds.root, &splits, &sel)));
+    let out_dir = shard::out_dir(&a.out, shard);
+    if let Some(doc) = &shard_doc {
+        if shard::already_done(&out_dir, SPEC.manifest, doc, a.force) {
+            return Ok(ExitCode::SUCCESS);
+        }
+    }
+    let out = Output::begin(&out_dir, SPEC, a.force)?;
     let root = out.dir().join("windows");
     let f = sel.cols.len() as u64;
     let mut written = Vec::new();
     let mut counts = serde_json::Map::new();
-    for s in &splits {
+    for (k, s) in splits.iter().enumerate() {
         let dir = root.join(&s.name);
+        // A shard writes the labeled windows whose last frame it holds, and the unlabeled
+        // windows whose first frame it holds: every window once.
+        let owns = |ep: &crate::model::Episode, frame: u64| {
+            plan.as_ref().is_none_or(|p| p.owns(k, ep, frame))
+        };
         std::fs::create_dir_all(&dir).map_err(|e| Error::new(&dir, e.to_string()))?;
         let anns = s
             .lang_folder(&a.lang_folder)
             .map(|l| l.annotations.as_slice())
             .unwrap_or(&[]);
-        let order = windows::labeled_order(s, anns);
-        let plans: Vec<_> = s
+        let mut order = windows::labeled_order(s, anns);
+        order.retain(|(e, ann)| owns(e, ann.end - 1));
+        let plans: Vec<Vec<u64>> = s
             .episodes
             .iter()
-            .map(|e| windows::unlabeled_starts(e, a.unlabeled_len, a.stride, a.keep_tail))
+            .map(|e| {
+                let (st, tail) =
+                    windows::unlabeled_starts(e, a.unlabeled_len, a.stride, a.keep_tail);
+                st.into_iter().chain(tail).filter(|&f| owns(e, f)).collect()
+            })
             .collect();
-        let n_unl: u64 = plans
-            .iter()
-            .map(|(st, tail)| st.len() as u64 + tail.is_some() as u64)
-            .sum();
+        let n_unl: u64 = plans.iter().map(|st| st.len() as u64).sum();
         let mut lab = NpyWriter::create(
             &dir.join("labeled.npy"),
             "<f4",
@@ -276,20 +300,31 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let (mut li, mut ui) = (Index::default(), Index::default());
         let mut buf = Vec::new();
         let mut next = 0;
-        for (ep, (starts, tail)) in s.episodes.iter().zip(&plans) {
+        for (ep, starts) in s.episodes.iter().zip(&plans) {
             let mine = order[next..]
                 .iter()
                 .take_while(|(e, _)| e.index == ep.index)
                 .count();
-            if starts.is_empty() && tail.is_none() && mine == 0 {
+            if starts.is_empty() && mine == 0 {
                 continue;
             }
-            let frames = s.episode_frames(ep, |_| ())?;
-            let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
+            let labeled: Vec<Window> = order[next..next + mine]
+                .iter()
+                .map(|(_, ann)| windows::labeled(ep, ann, a.labeled_len))
+                .collect();
+            let unlabeled: Vec<Window> = starts
+                .iter()
+                .map(|&st| windows::unlabeled(ep, st, a.unlabeled_len))
+                .collect();
+            // Only the frames the windows cover, and one either side for their diffs.
+            let all_w = || labeled.iter().chain(&unlabeled).flat_map(|w| &w.frames);
+            let lo = all_w().copied().min().unwrap_or(ep.start);
+            let hi = all_w().copied().max().unwrap_or(ep.end);
+            let (first, rows) = frame_rows(s, ep, lo, hi, a.block_order, a.scene_diff)?;
             let mut emit = |w: &Window, out: &mut NpyWriter, idx: &mut Index| -> Result<()> {
                 buf.clear();
                 for fr in &w.frames {
-                    sel.row(&rows[(fr - ep.start) as usize], &mut buf);
+                    sel.row(&rows[(fr - first) as usize], &mut buf);
                 }
                 out.push_f32(&buf)?;
                 idx.episode.push(ep.index as i64);
@@ -299,9 +334,8 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 idx.pad.push(w.pad as i64);
                 Ok(())
             };
-            for (_, ann) in &order[next..next + mine] {
-                let w = windows::labeled(ep, ann, a.labeled_len);
-                emit(&w, &mut lab, &mut li)?;
+            for ((_, ann), w) in order[next..next + mine].iter().zip(&labeled) {
+                emit(w, &mut lab, &mut li)?;
                 let tid = ann.task_id.ok_or_else(|| {
                     Error::msg(format!(
                         "annotation {}: unknown task {:?}",
@@ -315,12 +349,8 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 li.annotation.push(Some(ann.index as i64));
             }
             next += mine;
-            for st in starts.iter().copied().chain(*tail) {
-                emit(
-                    &windows::unlabeled(ep, st, a.unlabeled_len),
-                    &mut unl,
-                    &mut ui,
-                )?;
+            for w in &unlabeled {
+                emit(w, &mut unl, &mut ui)?;
                 ui.task.push(None);
                 ui.task_id.push(None);
                 ui.instruction.push(None);
@@ -372,9 +402,13 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "problems": problems,
         "files": written.iter().map(|w| json!({"path": out.rel(Path::new(&w.path)), "rows": w.rows, "bytes": w.bytes})).collect::<Vec<_>>(),
     });
+    let mut doc = doc;
+    if let Some(sd) = shard_doc {
+        doc["shard"] = sd;
+    }
     write_json(&out.dir().join(SPEC.manifest), &doc)?;
     out.commit()?;
-    let root = a.out.join("windows");
+    let root = out_dir.join("windows");
     crate::cli::report_skipped(&problems, &root.join("problems.json"));
     if !a.quiet {
         eprintln!(
@@ -385,4 +419,47 @@ pub fn run(a: Args) -> Result<ExitCode> {
         );
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// Feature rows of frames `lo..=hi` of `ep`, read with one frame of context either side (scene
+/// diffs need the neighbour); returns the first frame read and the rows from it.
+fn frame_rows(
+    s: &Split,
+    ep: &crate::model::Episode,
+    lo: u64,
+    hi: u64,
+    order: BlockOrder,
+    diff: DiffDirection,
+) -> Result<(u64, Vec<[f64; WIDTH]>)> {
+    let (first, last) = (lo.saturating_sub(1).max(ep.start), (hi + 1).min(ep.end));
+    let mut frames = Vec::with_capacity((last - first + 1) as usize);
+    s.for_each_chunk_in(ep, first, last, crate::source::CHUNK, |c| {
+        frames.extend_from_slice(c);
+        Ok(())
+    })?;
+    // A read that starts or ends inside the episode treats its end frame as an episode edge:
+    // only that context frame's own row is wrong, and no window uses it.
+    Ok((
+        first,
+        features::episode_rows(&frames, ep.scene, order, diff),
+    ))
+}
+
+/// What makes two window shards parts of the same run (`merge` requires it equal).
+fn fingerprint(a: &Args, root: &Path, splits: &[&Split], sel: &Selection) -> serde_json::Value {
+    json!({
+        "command": "windows",
+        "version": env!("CARGO_PKG_VERSION"),
+        "source": std::fs::canonicalize(root).unwrap_or(root.to_path_buf()).display().to_string(),
+        "splits": splits.iter().map(|s| json!({"name": s.name, "frames": s.frame_count(), "episodes": s.episodes.len()})).collect::<Vec<_>>(),
+        "features": a.features,
+        "labeled_len": a.labeled_len,
+        "unlabeled_len": a.unlabeled_len,
+        "stride": a.stride,
+        "keep_tail": a.keep_tail,
+        "scene_diff": a.scene_diff,
+        "block_order": a.block_order,
+        "lang_folder": a.lang_folder,
+        "normalize": {"mean": sel.mean, "std": sel.scale},
+    })
 }

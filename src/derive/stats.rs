@@ -84,6 +84,27 @@ impl ExactSum {
         &self.partials
     }
 
+    /// The one expansion of this exact value that repeated rounding gives (largest last):
+    /// equal sums print equal, whatever order their terms were added in (a sharded run's
+    /// stats.json is byte-identical to the single run's).
+    pub fn canonical(&self) -> Vec<f64> {
+        let mut rest = self.clone();
+        let mut out = Vec::new();
+        loop {
+            let v = rest.value();
+            if v == 0.0 {
+                break;
+            }
+            out.push(v);
+            if !v.is_finite() || out.len() > 64 {
+                break;
+            }
+            rest.add(-v);
+        }
+        out.reverse();
+        out
+    }
+
     pub fn from_partials(p: &[f64]) -> Self {
         let mut s = ExactSum::default();
         p.iter().for_each(|&x| s.add(x));
@@ -113,6 +134,24 @@ impl Default for Partial {
     }
 }
 
+/// min in IEEE total order (-0.0 below 0.0), NaN ignored: the same whatever the order of the
+/// values (f64::min may return either zero).
+fn lesser(a: f64, b: f64) -> f64 {
+    if b.is_nan() || (!a.is_nan() && a.total_cmp(&b).is_le()) {
+        a
+    } else {
+        b
+    }
+}
+
+fn greater(a: f64, b: f64) -> f64 {
+    if b.is_nan() || (!a.is_nan() && a.total_cmp(&b).is_ge()) {
+        a
+    } else {
+        b
+    }
+}
+
 // double-double helpers (Dekker/Knuth), exact with FMA
 fn two_sum(a: f64, b: f64) -> (f64, f64) {
     let s = a + b;
@@ -138,8 +177,8 @@ fn dd_div(a: (f64, f64), b: f64) -> (f64, f64) {
 impl Partial {
     pub fn add(&mut self, x: f64) {
         self.count += 1;
-        self.min = self.min.min(x);
-        self.max = self.max.max(x);
+        self.min = lesser(self.min, x);
+        self.max = greater(self.max, x);
         self.sum.add(x);
         let sq = x * x;
         self.sum_sq.add(sq);
@@ -148,8 +187,8 @@ impl Partial {
 
     pub fn merge(&mut self, o: &Partial) {
         self.count += o.count;
-        self.min = self.min.min(o.min);
-        self.max = self.max.max(o.max);
+        self.min = lesser(self.min, o.min);
+        self.max = greater(self.max, o.max);
         self.sum.merge(&o.sum);
         self.sum_sq.merge(&o.sum_sq);
     }
@@ -170,7 +209,7 @@ impl Partial {
 
     pub fn to_json(&self) -> Value {
         json!({"count": self.count, "min": self.min, "max": self.max,
-               "sum_partials": self.sum.partials(), "sum_sq_partials": self.sum_sq.partials()})
+               "sum_partials": self.sum.canonical(), "sum_sq_partials": self.sum_sq.canonical()})
     }
 
     pub fn from_json(v: &Value) -> Option<Partial> {
@@ -246,6 +285,86 @@ impl Column {
     }
 }
 
+/// What a stats.json says besides its numbers, in the order it says it.
+pub struct Meta {
+    pub split: String,
+    pub frames: u64,
+    pub episodes: usize,
+    pub source: String,
+    pub scene_diff: Value,
+    pub block_order: Value,
+    pub skip_bad: bool,
+    pub problems: Value,
+}
+
+/// stats.json of one split: `columns` (summaries, exact quantiles), CALVIN's normalisation
+/// vectors over raw `scene_obs`, and the exact `partials`. One function for a run and for a
+/// merge of shards, so that both print the same bytes.
+pub fn document(m: &Meta, names: &[String], cols: &mut [Column], raw_scene: &[Partial]) -> Value {
+    use rayon::prelude::*;
+    let summaries: Vec<Value> = cols.par_iter_mut().map(|c| c.summary()).collect();
+    let mut columns = serde_json::Map::new();
+    let mut partials = serde_json::Map::new();
+    for ((n, c), summary) in names.iter().zip(cols.iter()).zip(summaries) {
+        partials.insert(n.clone(), c.partial.to_json());
+        columns.insert(n.clone(), summary);
+    }
+    let ro: Vec<&Partial> = cols[..15].iter().map(|c| &c.partial).collect();
+    let act: Vec<&Partial> = cols[39..46].iter().map(|c| &c.partial).collect();
+    let calvin = json!({
+        "robot_obs": {"mean": ro.iter().map(|p| p.mean()).collect::<Vec<_>>(), "std": ro.iter().map(|p| p.std()).collect::<Vec<_>>()},
+        "scene_obs": {"mean": raw_scene.iter().map(|p| p.mean()).collect::<Vec<_>>(), "std": raw_scene.iter().map(|p| p.std()).collect::<Vec<_>>(),
+                      "note": "CALVIN's raw scene_obs (scene-dependent block slots), as CALVIN's loaders normalise it"},
+        "act_min_bound": act.iter().map(|p| p.min).collect::<Vec<_>>(),
+        "act_max_bound": act.iter().map(|p| p.max).collect::<Vec<_>>(),
+    });
+    json!({
+        "split": m.split,
+        "frames": m.frames,
+        "episodes": m.episodes,
+        "source": m.source,
+        "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
+        "scene_diff": m.scene_diff,
+        "block_order": m.block_order,
+        "std": "population (ddof = 0)",
+        "quantiles": "exact, numpy's linear method",
+        "columns": Value::Object(columns),
+        "calvin": calvin,
+        "partials": Value::Object(partials),
+        "skip_bad": m.skip_bad,
+        "problems": m.problems,
+    })
+}
+
+/// CALVIN's statistics.yaml from a stats.json's `calvin` block.
+pub fn calvin_yaml(doc: &Value) -> String {
+    // `{:?}` prints the shortest text that parses back to the same f64 (YAML reads it as a float)
+    fn list(v: &Value, indent: &str) -> String {
+        v.as_array()
+            .into_iter()
+            .flatten()
+            .filter_map(|x| x.as_f64())
+            .map(|x| format!("{indent}- {x:?}\n"))
+            .collect()
+    }
+    let target = "calvin_models.calvin_agent.utils.transforms.NormalizeVector";
+    let c = &doc["calvin"];
+    let mut y = String::new();
+    for key in ["robot_obs", "scene_obs"] {
+        y += &format!(
+            "{key}:\n- _target_: {target}\n  mean:\n{}  std:\n{}",
+            list(&c[key]["mean"], "  "),
+            list(&c[key]["std"], "  ")
+        );
+    }
+    y += &format!(
+        "act_min_bound:\n{}act_max_bound:\n{}",
+        list(&c["act_min_bound"], ""),
+        list(&c["act_max_bound"], "")
+    );
+    y
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -280,6 +399,25 @@ mod tests {
         );
         assert_eq!(merged.mean().to_bits(), whole.mean().to_bits());
         assert_eq!(merged.std().to_bits(), whole.std().to_bits());
+        // and they print the same: stats.json of a merge is byte-identical to one run's
+        assert_eq!(merged.to_json(), whole.to_json());
+        assert!(whole.sum.canonical().len() > 1);
+    }
+
+    #[test]
+    fn min_and_max_of_signed_zeros_do_not_depend_on_order() {
+        let mut a = Partial::default();
+        let mut b = Partial::default();
+        [0.0, -0.0, 1.0].iter().for_each(|&x| a.add(x));
+        [1.0, -0.0, 0.0].iter().for_each(|&x| b.add(x));
+        assert_eq!(a.min.to_bits(), (-0.0f64).to_bits());
+        assert_eq!(b.min.to_bits(), (-0.0f64).to_bits());
+        let mut c = Partial::default();
+        [-0.0, 0.0, f64::NAN].iter().for_each(|&x| c.add(x));
+        assert_eq!(
+            (c.min.to_bits(), c.max.to_bits()),
+            ((-0.0f64).to_bits(), 0.0f64.to_bits())
+        );
     }
 
     #[test]

@@ -471,6 +471,20 @@ fn annotation_cdr(a: &Annotation) -> Vec<u8> {
 }
 
 /// What one file covers.
+/// The files a recording is written to: `(first, last)` frames of each, at most `max` frames
+/// a file (one file when `max` is none).
+pub fn slice_ranges(ep: &Episode, max: Option<u64>) -> Vec<(u64, u64)> {
+    let step = max.unwrap_or(ep.len()).max(1);
+    let mut out = Vec::new();
+    let mut first = ep.start;
+    while first <= ep.end {
+        let last = first.saturating_add(step - 1).min(ep.end);
+        out.push((first, last));
+        first = last + 1;
+    }
+    out
+}
+
 pub struct Slice<'a> {
     pub split: &'a Split,
     pub episode: &'a Episode,

@@ -31,3 +31,11 @@ pub fn write_json(path: &Path, v: &serde_json::Value) -> crate::error::Result<()
     std::fs::write(&tmp, serde_json::to_string_pretty(v).expect("json") + "\n").at(&tmp)?;
     std::fs::rename(&tmp, path).at(path)
 }
+
+/// Write text under a temporary name, then rename.
+pub fn write_text(path: &Path, text: &str) -> crate::error::Result<()> {
+    use crate::error::IoContext;
+    let tmp = temp_name(path);
+    std::fs::write(&tmp, text).at(&tmp)?;
+    std::fs::rename(&tmp, path).at(path)
+}

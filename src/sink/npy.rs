@@ -57,10 +57,30 @@ impl NpyWriter {
 
     pub fn push_f32(&mut self, row: &[f32]) -> Result<()> {
         debug_assert_eq!(row.len() as u64, self.row_len);
+        self.push_values(row.iter().map(|x| x.to_le_bytes()))
+    }
+
+    pub fn push_f64(&mut self, row: &[f64]) -> Result<()> {
+        debug_assert_eq!(row.len() as u64, self.row_len);
+        self.push_values(row.iter().map(|x| x.to_le_bytes()))
+    }
+
+    fn push_values<const N: usize>(&mut self, vals: impl Iterator<Item = [u8; N]>) -> Result<()> {
         let w = self.w.as_mut().expect("open");
-        for x in row {
-            w.write_all(&x.to_le_bytes()).at(&self.tmp)?;
+        for b in vals {
+            w.write_all(&b).at(&self.tmp)?;
         }
+        self.rows += 1;
+        Ok(())
+    }
+
+    /// One row as raw little-endian bytes (a row copied from another file of the same dtype).
+    pub fn push_bytes(&mut self, row: &[u8]) -> Result<()> {
+        self.w
+            .as_mut()
+            .expect("open")
+            .write_all(row)
+            .at(&self.tmp)?;
         self.rows += 1;
         Ok(())
     }

@@ -32,6 +32,7 @@ pub const INTENT: &str = ".calvin-tool-commit.json";
 
 /// What a command writes: its manifest (relative to OUT, moved last) and the top-level names it
 /// owns (used to tell a fresh OUT from one holding an earlier run's output).
+#[derive(Clone, Copy)]
 pub struct Spec {
     pub manifest: &'static str,
     pub owns: &'static [&'static str],
@@ -76,7 +77,8 @@ pub struct Output {
     out: PathBuf,
     syncer: Syncer,
     staging: PathBuf,
-    spec: Spec,
+    /// Usually one; a merge commits the outputs of several commands as one transaction.
+    specs: Vec<Spec>,
     force: bool,
     created_out: bool,
     _lock: File,
@@ -138,7 +140,15 @@ fn lock(out: &Path) -> Result<File> {
 
 /// Files listed by an earlier run's manifest (and an unfinished commit's intent): the only
 /// files `--force` may replace or remove.
-fn owned_files(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
+fn owned_files(out: &Path, specs: &[Spec]) -> Result<BTreeSet<String>> {
+    let mut owned = BTreeSet::new();
+    for spec in specs {
+        owned.extend(owned_by(out, spec)?);
+    }
+    Ok(owned)
+}
+
+fn owned_by(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
     let mut owned = BTreeSet::new();
     for (doc, key) in [(spec.manifest, "files"), (INTENT, "files")] {
         let p = out.join(doc);
@@ -150,7 +160,12 @@ fn owned_files(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
         let v: serde_json::Value = serde_json::from_str(&text)
             .map_err(|e| Error::new(&p, format!("not a calvin-tool manifest: {e}")))?;
         // An unfinished commit of another command (they share OUT) owns nothing of this one's.
-        if doc == INTENT && v.get("manifest").and_then(|m| m.as_str()) != Some(spec.manifest) {
+        let mine = |m: &serde_json::Value| m.as_str() == Some(spec.manifest);
+        let of_spec = v.get("manifest").is_some_and(mine)
+            || v.get("manifests")
+                .and_then(|m| m.as_array())
+                .is_some_and(|a| a.iter().any(mine));
+        if doc == INTENT && !of_spec {
             continue;
         }
         match v.get(key).and_then(|f| f.as_array()) {
@@ -224,6 +239,11 @@ impl Output {
     /// Lock OUT and open a staging folder for the run. Without `force`, OUT must not hold this
     /// command's output from an earlier run.
     pub fn begin(out: &Path, spec: Spec, force: bool) -> Result<Output> {
+        Output::begin_all(out, &[spec], force)
+    }
+
+    /// [`Output::begin`] for the outputs of several commands, committed together (a merge).
+    pub fn begin_all(out: &Path, specs: &[Spec], force: bool) -> Result<Output> {
         if out.exists() && !out.is_dir() {
             return Err(Error::new(out, "exists and is not a folder"));
         }
@@ -234,15 +254,17 @@ impl Output {
             out: out.to_path_buf(),
             syncer: Syncer::start(),
             staging: PathBuf::new(),
-            spec,
+            specs: specs.to_vec(),
             force,
             created_out,
             _lock: lock,
             committed: false,
         };
         if !force {
-            let existing: Vec<&str> = std::iter::once(o.spec.manifest)
-                .chain(o.spec.owns.iter().copied())
+            let existing: Vec<&str> = o
+                .specs
+                .iter()
+                .flat_map(|sp| std::iter::once(sp.manifest).chain(sp.owns.iter().copied()))
                 .filter(|n| out.join(n).exists())
                 .collect();
             if let Some(first) = existing.first() {
@@ -306,13 +328,15 @@ impl Output {
     pub fn commit(mut self) -> Result<()> {
         cancel::check()?;
         let new = walk(&self.staging, &self.staging)?;
-        if !new.iter().any(|f| f == self.spec.manifest) {
-            return Err(Error::new(
-                self.staging.join(self.spec.manifest),
-                "the run wrote no manifest (a bug)",
-            ));
+        for sp in &self.specs {
+            if !new.iter().any(|f| f == sp.manifest) {
+                return Err(Error::new(
+                    self.staging.join(sp.manifest),
+                    "the run wrote no manifest (a bug)",
+                ));
+            }
         }
-        let owned = owned_files(&self.out, &self.spec)?;
+        let owned = owned_files(&self.out, &self.specs)?;
         for f in &new {
             let dst = self.out.join(f);
             if std::fs::symlink_metadata(&dst).is_ok() && !(self.force && owned.contains(f)) {
@@ -350,7 +374,8 @@ impl Output {
     fn swap(&self, new: &[String], owned: &BTreeSet<String>) -> Result<()> {
         let out = &self.out;
         let intent = out.join(INTENT);
-        let doc = json!({"manifest": self.spec.manifest, "files": new, "replacing": owned});
+        let manifests: Vec<&str> = self.specs.iter().map(|sp| sp.manifest).collect();
+        let doc = json!({"manifest": manifests[0], "manifests": manifests, "files": new, "replacing": owned});
         let fsync = fsync_on();
         let mut f = File::create(&intent).at(&intent)?;
         f.write_all(doc.to_string().as_bytes()).at(&intent)?;
@@ -358,13 +383,15 @@ impl Output {
             f.sync_all().at(&intent)?;
             sync_dir(out)?;
         }
-        let manifest = out.join(self.spec.manifest);
-        if manifest.exists() {
-            std::fs::remove_file(&manifest).at(&manifest)?;
+        for m in &manifests {
+            let manifest = out.join(m);
+            if manifest.exists() {
+                std::fs::remove_file(&manifest).at(&manifest)?;
+            }
         }
         let mut dirs = BTreeSet::new();
         let keep: BTreeSet<&String> = new.iter().collect();
-        for f in new.iter().filter(|f| *f != self.spec.manifest) {
+        for f in new.iter().filter(|f| !manifests.contains(&f.as_str())) {
             let (src, dst) = (self.staging.join(f), out.join(f));
             let parent = dst.parent().unwrap_or(out).to_path_buf();
             std::fs::create_dir_all(&parent).at(&parent)?;
@@ -386,10 +413,12 @@ impl Output {
                 d = dir.parent();
             }
         }
-        let src = self.staging.join(self.spec.manifest);
-        std::fs::create_dir_all(manifest.parent().unwrap_or(out)).at(out)?;
-        std::fs::rename(&src, &manifest).at(&manifest)?;
-        dirs.insert(manifest.parent().unwrap_or(out).to_path_buf());
+        for m in &manifests {
+            let (src, manifest) = (self.staging.join(m), out.join(m));
+            std::fs::create_dir_all(manifest.parent().unwrap_or(out)).at(out)?;
+            std::fs::rename(&src, &manifest).at(&manifest)?;
+            dirs.insert(manifest.parent().unwrap_or(out).to_path_buf());
+        }
         if fsync {
             for d in dirs.iter().filter(|d| d.exists()) {
                 sync_dir(d)?;

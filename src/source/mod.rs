@@ -300,15 +300,32 @@ impl Split {
         &self,
         ep: &Episode,
         chunk: u64,
+        f: impl FnMut(&[Frame]) -> Result<()>,
+    ) -> Result<()> {
+        self.for_each_chunk_in(ep, ep.start, ep.end, chunk, f)
+    }
+
+    /// Frames `first..=last` of `ep` (clamped to it), a chunk at a time: what a shard reads.
+    pub fn for_each_chunk_in(
+        &self,
+        ep: &Episode,
+        first: u64,
+        last: u64,
+        chunk: u64,
         mut f: impl FnMut(&[Frame]) -> Result<()>,
     ) -> Result<()> {
         let chunk = chunk.max(1);
+        let (first, last) = (first.max(ep.start), last.min(ep.end));
+        if first > last {
+            return Ok(());
+        }
+        let inside = |fr: &Frame| first <= fr.frame && fr.frame <= last;
         crate::cancel::check()?;
         match &self.store {
             FrameStore::Npz(dir) => {
-                let mut start = ep.start;
-                while start <= ep.end {
-                    let end = (start + chunk - 1).min(ep.end);
+                let mut start = first;
+                while start <= last {
+                    let end = (start + chunk - 1).min(last);
                     let frames: Vec<Frame> = (start..=end)
                         .into_par_iter()
                         // A bug tripped by one frame is an error naming that frame's file.
@@ -324,15 +341,17 @@ impl Split {
                 Ok(())
             }
             FrameStore::Parquet(parts) => {
-                let frames = parquet::read_episode(parts, ep)?;
+                let mut frames = parquet::read_episode(parts, ep)?;
+                frames.retain(inside);
                 frames.chunks(chunk as usize).try_for_each(f)
             }
             FrameStore::Mcap(eps) => {
                 let slices = eps
                     .get(ep.index)
                     .ok_or_else(|| Error::msg(format!("episode {} has no MCAP file", ep.index)))?;
-                for (first, last, path) in slices {
-                    let frames = mcap::read_frames(path, ep.scene, *first, *last)?;
+                for (a, z, path) in slices.iter().filter(|(a, z, _)| *a <= last && first <= *z) {
+                    let mut frames = mcap::read_frames(path, ep.scene, *a, *z)?;
+                    frames.retain(inside);
                     for c in frames.chunks(chunk as usize) {
                         f(c)?;
                     }

@@ -28,7 +28,15 @@ fn root(path: &Path) -> Option<PathBuf> {
         .find(|p| p.join("episodes.parquet").is_file() && p.join("frames").is_dir())
 }
 
-fn read_all(path: &Path) -> Result<Vec<RecordBatch>> {
+pub(crate) fn read_schema(path: &Path) -> Result<arrow::datatypes::SchemaRef> {
+    let f = File::open(path).at(path)?;
+    Ok(ParquetRecordBatchReaderBuilder::try_new(f)
+        .at(path)?
+        .schema()
+        .clone())
+}
+
+pub(crate) fn read_all(path: &Path) -> Result<Vec<RecordBatch>> {
     let f = File::open(path).at(path)?;
     let b = ParquetRecordBatchReaderBuilder::try_new(f).at(path)?;
     b.build().at(path)?.map(|r| r.at(path)).collect()
@@ -48,7 +56,7 @@ fn strs(path: &Path, b: &RecordBatch, name: &str) -> Result<Vec<String>> {
     Ok((0..s.len()).map(|i| s.value(i).to_string()).collect())
 }
 
-fn ints(path: &Path, b: &RecordBatch, name: &str) -> Result<Vec<Option<i64>>> {
+pub(crate) fn ints(path: &Path, b: &RecordBatch, name: &str) -> Result<Vec<Option<i64>>> {
     let c = col(path, b, name)?;
     if let Some(a) = c.as_primitive_opt::<Int64Type>() {
         return Ok((0..a.len())

@@ -266,18 +266,14 @@ def test_an_episode_shorter_than_w_gives_no_window_or_one_padded(tool, tmp_path)
 
 def test_sharded_stats_merge_bit_for_bit(tool, tmp_path):
     tool("stats", D, "--out", tmp_path / "all", "--quiet")
-    tool("stats", D, "--episodes", "0..1", "--out", tmp_path / "a", "--quiet")
-    tool("stats", D, "--episodes", "1..3", "--out", tmp_path / "b", "--quiet")
-    tool("stats", tmp_path / "b" / "stats.json", "--merge", tmp_path / "a" / "stats.json", "--out", tmp_path / "m")
-    whole = json.loads((tmp_path / "all" / "stats.json").read_text())["columns"]
-    a = json.loads((tmp_path / "a" / "stats.json").read_text())
-    assert a["frames"] == 80 and a["columns"]["tcp_pos_x"]["count"] == 80  # the shard is one episode
+    for i in range(2):
+        tool("stats", D, "--num-shards", 2, "--shard-index", i, "--out", tmp_path / "s", "--quiet")
+    a = json.loads((tmp_path / "s" / "shard-0000-of-0002" / "stats.json").read_text())
+    assert a["frames"] == 100 and a["columns"]["tcp_pos_x"]["count"] == 100  # half of 200 frames
+    tool("merge", tmp_path / "s", "--out", tmp_path / "m")
+    assert (tmp_path / "m" / "stats.json").read_bytes() == (tmp_path / "all" / "stats.json").read_bytes()
     merged = json.loads((tmp_path / "m" / "stats.json").read_text())
-    assert merged["frames"] == 200
-    for name, c in whole.items():
-        for k in ("count", "mean", "std", "min", "max"):
-            assert merged["columns"][name][k] == c[k], (name, k)  # exact, whatever the shard order
-        assert merged["columns"][name]["q50"] is None
+    assert merged["frames"] == 200 and merged["columns"]["tcp_pos_x"]["q50"] is not None
 
 
 def test_convert_forward_scene_diff_columns(tool, tmp_path):
