@@ -1,4 +1,4 @@
-"""A Rerun blueprint for calvin-tool MCAP recordings: cameras, state plots, language, 3D transforms.
+"""A Rerun blueprint for calvin-tool MCAP recordings: cameras, state plots, language, the 3D scene.
 
     python docs/calvin_blueprint.py calvin.rbl      # then: rerun episode.rrd calvin.rbl
 
@@ -25,10 +25,19 @@ def blueprint():
                 rrb.TimeSeriesView(name="rel_actions", origin="/rel_actions/position"),
             ),
             rrb.Vertical(
-                rrb.Spatial3DView(name="TCP and blocks", origin="/tf"),
+                # the whole tree under world: blocks, TCP marker and path, both camera frustums
+                # looking at the table from the static camera's side, 1 m away (that camera
+                # itself sits 3.9 m back; the view without a blueprint frames it too)
+                rrb.Spatial3DView(
+                    name="3D: blocks, TCP path, cameras",
+                    origin="/",
+                    eye_controls=rrb.EyeControls3D(
+                        position=[1.0, -0.8, 1.2], look_target=[0.0, -0.05, 0.45], eye_up=[0, 0, 1]
+                    ),
+                ),
                 rrb.TextLogView(name="language", origin="/language"),
             ),
-            column_shares=[1, 2, 1.3],
+            column_shares=[1, 1.6, 1.8],
         ),
         collapse_panels=True,
     )

@@ -111,7 +111,14 @@ fn every_file_reads_back_with_counts_and_values_equal() {
                                     .iter()
                                     .map(|t| t.child_frame_id.as_str())
                                     .collect::<Vec<_>>(),
-                                ["tcp", "red_block", "blue_block", "pink_block"]
+                                [
+                                    "tcp",
+                                    "red_block",
+                                    "blue_block",
+                                    "pink_block",
+                                    "static_camera",
+                                    "gripper_camera"
+                                ]
                             );
                         }
                         "/rgb_static" => {
@@ -127,13 +134,25 @@ fn every_file_reads_back_with_counts_and_values_equal() {
                             assert_eq!(&img.data[..], &want[..]);
                         }
                         "/depth_gripper" => {
-                            let img = RawImage::decode(&m.data[..]).unwrap();
-                            assert_eq!((img.width, img.encoding.as_str()), (84, "32FC1"));
+                            // sensor_msgs/msg/Image (CDR): Rerun's DepthImage
+                            let img = calvin_tool::msg::cdr::read_image(&m.data).unwrap();
+                            assert_eq!(
+                                (
+                                    img.stamp_ns,
+                                    img.frame_id.as_str(),
+                                    img.height,
+                                    img.width,
+                                    img.encoding.as_str(),
+                                    img.step
+                                ),
+                                (m.log_time, "gripper_camera", 84, 84, "32FC1", 336)
+                            );
+                            let px = img.data;
                             let want = Npz::open(&npz::frame_file(&dir, frame))
                                 .unwrap()
                                 .data(npz::DEPTH_GRIPPER)
                                 .unwrap();
-                            assert_eq!(&img.data[..], &want[..]);
+                            assert_eq!(px, &want[..]);
                         }
                         "/language" => {
                             let log = Log::decode(&m.data[..]).unwrap();
@@ -170,7 +189,19 @@ fn every_file_reads_back_with_counts_and_values_equal() {
                 ] {
                     assert_eq!(counts.get(t).copied(), Some(n), "{t} in {}", path.display());
                 }
-                assert_eq!(counts.get("/scene").copied(), Some(1));
+                // The 3D scene: sent once per file (its frames move through /tf).
+                for t in [
+                    "/scene/red_block",
+                    "/scene/blue_block",
+                    "/scene/pink_block",
+                    "/scene/tcp",
+                    "/scene/tcp_path",
+                    "/static_camera/calibration",
+                    "/gripper_camera/calibration",
+                ] {
+                    assert_eq!(counts.get(t).copied(), Some(1), "{t} in {}", path.display());
+                }
+                assert_eq!(counts.get("/scene"), None);
                 let starting = anns
                     .iter()
                     .filter(|a| first <= a.start && a.start <= last)
@@ -250,8 +281,10 @@ fn a_corrupt_mcap_is_a_clear_error() {
     let mut buf = std::fs::read(&path).unwrap();
     let summary = mcap::Summary::read(&buf).unwrap().unwrap();
     let chunk = &summary.chunk_indexes[0];
-    let mid = (chunk.chunk_start_offset + chunk.chunk_length / 2) as usize;
-    buf[mid] ^= 0xff;
+    // The chunk's uncompressed CRC (opcode, length, start/end time, size, then the CRC): the
+    // data still inflates, and only the CRC check can tell.
+    let crc = (chunk.chunk_start_offset + 1 + 8 + 24) as usize;
+    buf[crc] ^= 0xff;
     std::fs::write(&path, &buf).unwrap();
     let r = run(
         &["validate", out.join("mcap").to_str().unwrap()],

@@ -1,6 +1,7 @@
 //! `calvin-tool convert DATASET --out OUT [--to parquet,mcap] [--splits training,validation]
 //!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]
-//!  [--images raw|none] [--tactile] [--mcap-max-frames N]`
+//!  [--images raw|none] [--tactile] [--mcap-max-frames N] [--mcap-compression zstd|lz4|none]
+//!  [--num-shards N --shard-index I]`
 //!
 //! DATASET is a CALVIN root or split folder, or our MCAP (a file or a folder of them). Writes:
 //! - `mcap/<split>/episode_<first>_<last>.mcap`: one file per recording (or slice), for Foxglove
@@ -79,6 +80,12 @@ pub struct Args {
     /// MCAP: at most this many frames per file (viewers hold a whole file in memory)
     #[arg(long)]
     pub mcap_max_frames: Option<u64>,
+    /// MCAP: chunk compression (docs/BENCHMARKS.md compares them)
+    #[arg(long, value_enum, default_value = "zstd")]
+    pub mcap_compression: mcap_sink::Compression,
+    /// MCAP: zstd level, 1 (fastest) to 19 (smallest); 0 is zstd's default (3)
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=19))]
+    pub mcap_zstd_level: u32,
     /// Replace the files an earlier convert wrote into OUT (per its manifest; other files are
     /// never touched), once the new output is complete
     #[arg(long)]
@@ -327,6 +334,8 @@ fn fingerprint(a: &Args, source: &str, splits: &[&Split]) -> serde_json::Value {
         "images": format!("{:?}", a.images).to_lowercase(),
         "tactile": a.tactile,
         "mcap_max_frames": a.mcap_max_frames,
+        "mcap_compression": format!("{:?}", a.mcap_compression).to_lowercase(),
+        "mcap_zstd_level": a.mcap_zstd_level,
     })
 }
 
@@ -431,6 +440,8 @@ fn write_mcap(
     std::fs::create_dir_all(&dir).at(&dir)?;
     let opts = mcap_sink::Options {
         images: a.images,
+        compression: a.mcap_compression,
+        zstd_level: a.mcap_zstd_level,
         tactile: a.tactile,
         block_order: a.block_order,
         lang_folder: a.lang_folder.clone(),

@@ -98,9 +98,14 @@ pub fn files() -> Vec<(String, String)> {
                 vector(topics::REL_ACTIONS, schema::rel_action()),
             ],
             "annotation": {"topic": topics::ANNOTATION, "schema": topics::ANNOTATION_TYPE, "encoding": "cdr"},
-            "foxglove": {"/tf": "foxglove.FrameTransforms", "/scene": "foxglove.SceneUpdate", "/language": "foxglove.Log",
-                         "/rgb_static": "foxglove.RawImage", "/rgb_gripper": "foxglove.RawImage",
-                         "/depth_static": "foxglove.RawImage", "/depth_gripper": "foxglove.RawImage"},
+            "foxglove": {"/tf": "foxglove.FrameTransforms", "/language": "foxglove.Log",
+                         "/scene/red_block": "foxglove.VoxelGrid", "/scene/blue_block": "foxglove.VoxelGrid",
+                         "/scene/pink_block": "foxglove.VoxelGrid", "/scene/tcp": "foxglove.PointCloud",
+                         "/scene/tcp_path": "foxglove.PointCloud",
+                         "/static_camera/calibration": "foxglove.CameraCalibration",
+                         "/gripper_camera/calibration": "foxglove.CameraCalibration",
+                         "/rgb_static": "foxglove.RawImage", "/rgb_gripper": "foxglove.RawImage"},
+            "depth": {"topics": ["/depth_static", "/depth_gripper"], "schema": topics::IMAGE, "encoding": "cdr", "image_encoding": "32FC1"},
             "metadata": [topics::META_RECORDING, topics::META_ANNOTATIONS],
             "attachments": [topics::ATT_STATISTICS, topics::ATT_TASK_EMBEDDINGS],
         }),
@@ -117,6 +122,7 @@ pub fn files() -> Vec<(String, String)> {
         "mcap/calvin_msgs_Annotation.msg".into(),
         topics::annotation_schema(),
     ));
+    text.push(("mcap/sensor_msgs_Image.msg".into(), topics::image_schema()));
     text
 }
 

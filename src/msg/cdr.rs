@@ -1,4 +1,5 @@
-//! XCDR1 little-endian encoding of the two ROS 2 messages we define (JointState, Annotation).
+//! XCDR1 little-endian encoding of the ROS 2 messages we write (JointState, Image for depth,
+//! our Annotation).
 //! Alignment counts from after the 4-byte encapsulation header, as ROS 2 does.
 
 use crate::error::{Error, Result};
@@ -27,6 +28,9 @@ impl Writer {
     pub fn u32(&mut self, v: u32) {
         self.align(4);
         self.buf.extend(v.to_le_bytes());
+    }
+    pub fn u8(&mut self, v: u8) {
+        self.buf.push(v);
     }
     pub fn i32(&mut self, v: i32) {
         self.align(4);
@@ -107,6 +111,14 @@ impl<'a> Reader<'a> {
     pub fn i32(&mut self) -> Result<i32> {
         Ok(self.u32()? as i32)
     }
+    pub fn u8(&mut self) -> Result<u8> {
+        Ok(self.take(1)?[0])
+    }
+    /// A `uint8[]` sequence, borrowed.
+    pub fn bytes(&mut self) -> Result<&'a [u8]> {
+        let n = self.count(1)?;
+        self.take(n)
+    }
     pub fn i64(&mut self) -> Result<i64> {
         self.align(8);
         Ok(i64::from_le_bytes(self.take(8)?.try_into().unwrap()))
@@ -154,6 +166,58 @@ impl<'a> Reader<'a> {
         let frame = self.string()?;
         Ok(((sec * 1_000_000_000 + ns) as u64, frame))
     }
+}
+
+/// Everything of a `sensor_msgs/msg/Image` before its pixels (the `data` length included): the
+/// pixels follow as they are, so the message is built around them without a copy.
+pub fn image_head(
+    ns: u64,
+    frame_id: &str,
+    h: u32,
+    w: u32,
+    encoding: &str,
+    step: u32,
+    len: usize,
+) -> Vec<u8> {
+    let mut m = Writer::new();
+    m.header(ns, frame_id);
+    m.u32(h);
+    m.u32(w);
+    m.string(encoding);
+    m.u8(0); // is_bigendian
+    m.u32(step);
+    m.u32(len as u32);
+    m.finish()
+}
+
+/// A decoded `sensor_msgs/msg/Image` (the pixels borrowed).
+#[derive(Debug)]
+pub struct Image<'a> {
+    pub stamp_ns: u64,
+    pub frame_id: String,
+    pub height: u32,
+    pub width: u32,
+    pub encoding: String,
+    pub step: u32,
+    pub data: &'a [u8],
+}
+
+pub fn read_image(data: &[u8]) -> Result<Image<'_>> {
+    let mut r = Reader::new(data)?;
+    let (stamp_ns, frame_id) = r.header()?;
+    let (height, width) = (r.u32()?, r.u32()?);
+    let encoding = r.string()?;
+    let _big_endian = r.u8()?;
+    let step = r.u32()?;
+    Ok(Image {
+        stamp_ns,
+        frame_id,
+        height,
+        width,
+        encoding,
+        step,
+        data: r.bytes()?,
+    })
 }
 
 /// `sensor_msgs/msg/JointState` with names and positions only.

@@ -5,7 +5,6 @@ pub const SCENE_OBS: &str = "/scene_obs";
 pub const ACTIONS: &str = "/actions";
 pub const REL_ACTIONS: &str = "/rel_actions";
 pub const TF: &str = "/tf";
-pub const SCENE: &str = "/scene";
 pub const LANGUAGE: &str = "/language";
 pub const ANNOTATION: &str = "/language/annotation";
 
@@ -28,6 +27,15 @@ pub const JOINT_STATE: &str = "sensor_msgs/msg/JointState";
 pub fn joint_state_schema() -> String {
     format!(
         "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n{SEP}\n{HEADER}{SEP}\n{TIME}"
+    )
+}
+
+/// `sensor_msgs/msg/Image`: the depth cameras (Rerun makes a DepthImage only of this).
+pub const IMAGE: &str = "sensor_msgs/msg/Image";
+
+pub fn image_schema() -> String {
+    format!(
+        "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\nuint8 is_bigendian\nuint32 step\nuint8[] data\n{SEP}\n{HEADER}{SEP}\n{TIME}"
     )
 }
 

@@ -14,8 +14,8 @@ use std::io::BufWriter;
 use std::path::Path;
 
 use foxglove::messages::{
-    Color, CubePrimitive, FrameTransform, FrameTransforms, Log, Pose, Quaternion, RawImage,
-    SceneEntity, SceneUpdate, Timestamp, Vector3,
+    CameraCalibration, FrameTransform, FrameTransforms, Log, PointCloud, Quaternion, RawImage,
+    Timestamp, Vector3, VoxelGrid,
 };
 use foxglove::Encode;
 use serde_json::json;
@@ -24,7 +24,7 @@ use super::{temp_name, Written};
 use crate::derive::pose::quat_from_euler;
 use crate::error::{Error, IoContext, Result};
 use crate::model::{Annotation, BlockOrder, Episode, Frame, Scene, COLOURS};
-use crate::msg::{cdr, topics};
+use crate::msg::{cdr, scene as s3d, topics};
 use crate::schema;
 use crate::source::calvin::npz::{self, Key, Npz};
 use crate::source::{FrameStore, Split, TaskEmbedding};
@@ -43,34 +43,28 @@ pub enum Images {
     None,
 }
 
+/// MCAP chunk compression (`--mcap-compression`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Compression {
+    /// zstd (the default; `--mcap-zstd-level`)
+    Zstd,
+    /// lz4: faster to write, larger, and slower to read
+    Lz4,
+    /// uncompressed chunks
+    None,
+}
+
 #[derive(Debug, Clone)]
 pub struct Options {
     pub images: Images,
+    pub compression: Compression,
+    /// zstd level (0 = zstd's default, 3)
+    pub zstd_level: u32,
     pub tactile: bool,
     pub block_order: BlockOrder,
     pub lang_folder: String,
     pub source: String,
 }
-
-/// Block box sizes (m) per scene in colour order (red, blue, pink), from each scene's
-/// `movable_objects` URDFs: small 0.05 cube, middle 0.07 x 0.05 x 0.05, big 0.10 x 0.05 x 0.05.
-fn block_sizes(scene: Scene) -> [[f64; 3]; 3] {
-    const S: [f64; 3] = [0.05, 0.05, 0.05];
-    const M: [f64; 3] = [0.07, 0.05, 0.05];
-    const B: [f64; 3] = [0.10, 0.05, 0.05];
-    match scene {
-        Scene::A => [M, B, S],
-        Scene::B => [S, B, M],
-        Scene::C => [B, S, M],
-        Scene::D => [M, S, B],
-    }
-}
-
-const RGBA: [[f64; 4]; 3] = [
-    [0.9, 0.1, 0.1, 1.0],
-    [0.1, 0.3, 0.9, 1.0],
-    [1.0, 0.4, 0.7, 1.0],
-];
 
 fn ts(ns: u64) -> Option<Timestamp> {
     Some(Timestamp::new(
@@ -117,7 +111,13 @@ enum Ch {
     Actions,
     RelActions,
     Tf,
-    Scene,
+    BlockRed,
+    BlockBlue,
+    BlockPink,
+    TcpMarker,
+    TcpPath,
+    StaticCalibration,
+    GripperCalibration,
     Language,
     Annotation,
     RgbStatic,
@@ -160,9 +160,12 @@ fn register<W: std::io::Write + std::io::Seek>(
         w.add_schema(&s.name, &s.encoding, &s.data)
     };
     let tf = proto(w, FrameTransforms::get_schema())?;
-    let scene = proto(w, SceneUpdate::get_schema())?;
+    let voxels = proto(w, VoxelGrid::get_schema())?;
+    let cloud = proto(w, PointCloud::get_schema())?;
+    let calib = proto(w, CameraCalibration::get_schema())?;
     let log = proto(w, Log::get_schema())?;
     let raw = proto(w, RawImage::get_schema())?;
+    let ros_image = w.add_schema(topics::IMAGE, "ros2msg", topics::image_schema().as_bytes())?;
     let none = BTreeMap::new();
     let mut ids = vec![
         w.add_channel(js, topics::ROBOT_OBS, "cdr", &none)?,
@@ -178,16 +181,25 @@ fn register<W: std::io::Write + std::io::Seek>(
         w.add_channel(js, topics::ACTIONS, "cdr", &none)?,
         w.add_channel(js, topics::REL_ACTIONS, "cdr", &none)?,
         w.add_channel(tf, topics::TF, "protobuf", &none)?,
-        w.add_channel(scene, topics::SCENE, "protobuf", &none)?,
+        w.add_channel(voxels, s3d::BLOCK_TOPICS[0], "protobuf", &none)?,
+        w.add_channel(voxels, s3d::BLOCK_TOPICS[1], "protobuf", &none)?,
+        w.add_channel(voxels, s3d::BLOCK_TOPICS[2], "protobuf", &none)?,
+        w.add_channel(cloud, s3d::TCP_MARKER, "protobuf", &none)?,
+        w.add_channel(cloud, s3d::TCP_PATH, "protobuf", &none)?,
+        w.add_channel(calib, s3d::STATIC_CALIBRATION, "protobuf", &none)?,
+        w.add_channel(calib, s3d::GRIPPER_CALIBRATION, "protobuf", &none)?,
         w.add_channel(log, topics::LANGUAGE, "protobuf", &none)?,
         w.add_channel(ann, topics::ANNOTATION, "cdr", &none)?,
     ];
-    for (i, (topic, _)) in IMAGE_TOPICS.iter().enumerate() {
+    for (i, (topic, ch)) in IMAGE_TOPICS.iter().enumerate() {
         let wanted = opts.images == Images::Raw && (i < 4 || opts.tactile);
-        ids.push(if wanted {
-            w.add_channel(raw, topic, "protobuf", &none)?
-        } else {
-            u16::MAX
+        let depth = matches!(ch, Ch::DepthStatic | Ch::DepthGripper);
+        ids.push(match (wanted, depth) {
+            (false, _) => u16::MAX,
+            // ROS 2 Image for the camera depth: Rerun draws it as depth (a DepthImage under the
+            // camera's pinhole), which it does not for a 32FC1 RawImage; Foxglove reads both.
+            (true, true) => w.add_channel(ros_image, topic, "cdr", &none)?,
+            (true, false) => w.add_channel(raw, topic, "protobuf", &none)?,
         });
     }
     Ok(Channels { ids })
@@ -196,12 +208,22 @@ fn register<W: std::io::Write + std::io::Seek>(
 /// An encoded message: bytes `buf[start..]` (images are encoded in place, see [`image_message`]).
 type Msg = (Ch, Vec<u8>, usize);
 
-/// A RawImage message built around its pixels without copying them: `buf[data]` holds the pixels
-/// (after an npy header, or a reserved prefix); the other fields are encoded by the foxglove schema's
-/// encoder and written just before them, followed by the `data` field's tag and length (protobuf
-/// fields may come in any order). Returns the buffer and where the message starts in it.
+/// How an image message is encoded: foxglove `RawImage` (protobuf), or ROS 2
+/// `sensor_msgs/msg/Image` (CDR; the depth cameras, which Rerun then draws as depth).
+#[derive(Clone, Copy, PartialEq)]
+enum Wire {
+    Raw,
+    Ros,
+}
+
+/// An image message built around its pixels without copying them: `buf[data]` holds the pixels
+/// (after an npy header, or a reserved prefix); every other field is encoded just before them
+/// (for protobuf by the foxglove schema's encoder, then the `data` field's tag and length, since
+/// protobuf fields may come in any order; for CDR everything up to the `data` length). Returns the
+/// buffer and where the message starts in it.
 #[allow(clippy::too_many_arguments)]
 fn image_message(
+    wire: Wire,
     ns: u64,
     frame_id: &str,
     h: u32,
@@ -211,24 +233,31 @@ fn image_message(
     mut buf: Vec<u8>,
     data: std::ops::Range<usize>,
 ) -> (Vec<u8>, usize) {
-    let head = RawImage {
-        timestamp: ts(ns),
-        frame_id: frame_id.into(),
-        width: w,
-        height: h,
-        encoding: encoding.into(),
-        step: w * bytes_per_px,
-        data: Default::default(),
+    let step = w * bytes_per_px;
+    let mut hb = match wire {
+        Wire::Ros => cdr::image_head(ns, frame_id, h, w, encoding, step, data.len()),
+        Wire::Raw => {
+            let head = RawImage {
+                timestamp: ts(ns),
+                frame_id: frame_id.into(),
+                width: w,
+                height: h,
+                encoding: encoding.into(),
+                step,
+                data: Default::default(),
+            };
+            let mut hb = Vec::with_capacity(head.encoded_len().unwrap_or(64) + 11);
+            head.encode(&mut hb).expect("a Vec grows");
+            hb.push(6 << 3 | 2); // field 6, length-delimited
+            let mut n = data.len() as u64;
+            while n >= 0x80 {
+                hb.push(n as u8 | 0x80);
+                n >>= 7;
+            }
+            hb.push(n as u8);
+            hb
+        }
     };
-    let mut hb = Vec::with_capacity(head.encoded_len().unwrap_or(64) + 11);
-    head.encode(&mut hb).expect("a Vec grows");
-    hb.push(6 << 3 | 2); // field 6, length-delimited
-    let mut n = data.len() as u64;
-    while n >= 0x80 {
-        hb.push(n as u8 | 0x80);
-        n >>= 7;
-    }
-    hb.push(n as u8);
     buf.truncate(data.end);
     if hb.len() <= data.start {
         let start = data.start - hb.len();
@@ -331,7 +360,11 @@ fn npz_frame_messages(dir: &Path, frame: u64, scene: Scene, opts: &Options) -> R
         let (h, w) = (key.shape[0] as u32, key.shape[1] as u32);
         let buf = std::mem::take(&mut bufs[4 + i]);
         let r = z.data_in(key, &buf)?;
-        let (m, start) = image_message(ns, frame_id, h, w, encoding, bpp, buf, r);
+        let wire = match ch {
+            Ch::DepthStatic | Ch::DepthGripper => Wire::Ros,
+            _ => Wire::Raw,
+        };
+        let (m, start) = image_message(wire, ns, frame_id, h, w, encoding, bpp, buf, r);
         planes.push((ch, m, start));
     }
     if opts.tactile {
@@ -344,6 +377,7 @@ fn npz_frame_messages(dir: &Path, frame: u64, scene: Scene, opts: &Options) -> R
                 let (fid, px) = (format!("tactile_{k}"), (item * c) as u32);
                 let end = data.len();
                 let (m, start) = image_message(
+                    Wire::Raw,
                     ns,
                     &fid,
                     h as u32,
@@ -397,54 +431,30 @@ fn frame_messages(f: &Frame, scene: Scene, opts: &Options, images: Vec<Msg>) -> 
             &colour[6 + 6 * c..12 + 6 * c],
         ));
     }
+    tfs.extend(s3d::camera_transforms(ts(ns)));
     out.push((Ch::Tf, pb(&FrameTransforms { transforms: tfs }), 0));
     out.extend(images);
     out
 }
 
-fn scene_update(ns: u64, scene: Scene) -> Vec<u8> {
-    let sizes = block_sizes(scene);
-    let entities = COLOURS
-        .iter()
-        .enumerate()
-        .map(|(c, name)| SceneEntity {
-            timestamp: ts(ns),
-            frame_id: format!("{name}_block"),
-            id: format!("{name}_block"),
-            frame_locked: true,
-            cubes: vec![CubePrimitive {
-                pose: Some(Pose {
-                    position: Some(Vector3 {
-                        x: 0.0,
-                        y: 0.0,
-                        z: 0.0,
-                    }),
-                    orientation: Some(Quaternion {
-                        x: 0.0,
-                        y: 0.0,
-                        z: 0.0,
-                        w: 1.0,
-                    }),
-                }),
-                size: Some(Vector3 {
-                    x: sizes[c][0],
-                    y: sizes[c][1],
-                    z: sizes[c][2],
-                }),
-                color: Some(Color {
-                    r: RGBA[c][0],
-                    g: RGBA[c][1],
-                    b: RGBA[c][2],
-                    a: RGBA[c][3],
-                }),
-            }],
-            ..Default::default()
-        })
-        .collect();
-    pb(&SceneUpdate {
-        deletions: vec![],
-        entities,
-    })
+/// The scene's messages of a file, sent at its first frame: blocks, TCP marker and path, cameras.
+fn scene_messages(ns: u64, scene: Scene, path: &[[f64; 3]]) -> Vec<(Ch, Vec<u8>)> {
+    let t = ts(ns);
+    vec![
+        (Ch::BlockRed, pb(&s3d::block(t, 0, scene))),
+        (Ch::BlockBlue, pb(&s3d::block(t, 1, scene))),
+        (Ch::BlockPink, pb(&s3d::block(t, 2, scene))),
+        (Ch::TcpMarker, pb(&s3d::tcp_marker(t))),
+        (Ch::TcpPath, pb(&s3d::tcp_path(t, path))),
+        (
+            Ch::StaticCalibration,
+            pb(&s3d::calibration(t, s3d::STATIC_CAMERA, s3d::STATIC)),
+        ),
+        (
+            Ch::GripperCalibration,
+            pb(&s3d::calibration(t, s3d::GRIPPER_CAMERA, s3d::GRIPPER)),
+        ),
+    ]
 }
 
 pub fn annotation_json(a: &Annotation) -> serde_json::Value {
@@ -561,8 +571,14 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
     let mcap_err =
         |e: mcap::McapError| Error::new(tmp, format!("MCAP: {}", crate::error::chain(&e)));
     let file = File::create(tmp).at(tmp)?;
+    let (compression, level) = match opts.compression {
+        Compression::Zstd => (Some(mcap::Compression::Zstd), opts.zstd_level),
+        Compression::Lz4 => (Some(mcap::Compression::Lz4), 0),
+        Compression::None => (None, 0),
+    };
     let mut w = mcap::WriteOptions::new()
-        .compression(Some(mcap::Compression::Zstd))
+        .compression(compression)
+        .compression_level(level)
         // zstd in this thread: the rayon pool is already busy inflating and encoding the next
         // batch, so zstd worker threads would only add contention.
         .compression_threads(0)
@@ -687,6 +703,25 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
         Some(_) => (s.first..=s.last).collect(),
         None => frames.iter().map(|f| f.frame).collect(),
     };
+    // The file's TCP path goes out with its first frame: from the frames at hand, or (images
+    // from npz) a state-only pass first, ~1% of inflating the images.
+    let mut path: Vec<[f64; 3]> = Vec::with_capacity(ids.len());
+    if npz_dir.is_some() {
+        s.split
+            .for_each_chunk_in(ep, s.first, s.last, crate::source::CHUNK, |c| {
+                path.extend(
+                    c.iter()
+                        .map(|f| [f.robot_obs[0], f.robot_obs[1], f.robot_obs[2]]),
+                );
+                Ok(())
+            })?;
+    } else {
+        path.extend(
+            frames
+                .iter()
+                .map(|f| [f.robot_obs[0], f.robot_obs[1], f.robot_obs[2]]),
+        );
+    }
     let mut anns: Vec<&&Annotation> = s.annotations.iter().collect();
     anns.sort_by_key(|a| (a.start, a.index));
     let mut next_ann = 0;
@@ -734,8 +769,10 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
                 let msgs = r?;
                 let frame = ids[next];
                 let ns = frame_ns(frame);
-                if frame == s.first {
-                    send(&mut w, Ch::Scene, frame, &scene_update(ns, ep.scene))?;
+                if next == 0 {
+                    for (c, data) in scene_messages(ns, ep.scene, &path) {
+                        send(&mut w, c, frame, &data)?;
+                    }
                 }
                 for (c, data, start) in msgs {
                     send(&mut w, c, frame, &data[start..])?;

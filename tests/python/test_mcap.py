@@ -120,3 +120,28 @@ def test_rerun_converts_an_episode_with_transforms_images_text_and_values(conver
     assert len(texts) == len(want) >= 3
     for (s, task, ann), text in zip(sorted(want), texts):
         assert task in text and ann in text
+
+
+@pytest.mark.parametrize("flags,want", [(["--mcap-compression", "lz4"], "lz4"), (["--mcap-compression", "none"], ""),
+                                        (["--mcap-zstd-level", "19"], "zstd")])
+def test_mcap_compression_choices_read_back_exactly(tool, tmp_path, flags, want):
+    import pyarrow.parquet as pq
+    from mcap.records import Chunk
+
+    d = cn.FIXTURES / "mini_D"
+    tool("convert", d, "--out", tmp_path / "a", "--to", "mcap", "--quiet", *flags)
+    files = sorted((tmp_path / "a" / "mcap").rglob("*.mcap"))
+    assert len(files) == 5
+    for path in files:
+        with open(path, "rb") as f:
+            assert list(StreamReader(f, validate_crcs=True).records)  # decompressed, CRCs checked
+        with open(path, "rb") as f:
+            chunks = [r for r in StreamReader(f, validate_crcs=True, emit_chunks=True).records if isinstance(r, Chunk)]
+        assert chunks and {c.compression for c in chunks} == {want}, path.name
+    # our MCAP source reads every choice back into the npz path's exact Parquet rows
+    tool("convert", tmp_path / "a" / "mcap", "--out", tmp_path / "b", "--to", "parquet", "--quiet")
+    tool("convert", d, "--out", tmp_path / "c", "--to", "parquet", "--quiet")
+    for split in ("training", "validation"):
+        b = pq.read_table(tmp_path / "b" / "parquet" / "frames" / f"split={split}")
+        c = pq.read_table(tmp_path / "c" / "parquet" / "frames" / f"split={split}")
+        assert b.num_rows == c.num_rows > 0 and b.equals(c), split
