@@ -245,3 +245,18 @@ def test_parquet_only_shards_cut_inside_recordings(tool, cluster_data, single, t
     for split in ("training", "validation"):
         assert cc.frames_table(single, split).equals(cc.frames_table(tmp_path / "m", split)), split
     assert not (tmp_path / "m" / "mcap").exists()
+
+
+def test_more_shards_than_mcap_files_leaves_empty_shards_that_merge(tool, tmp_path):
+    # mini_D has 5 recordings: 7 MCAP shards can only cut at 4 places, so two shards hold nothing
+    d = FIXTURES / "mini_D"
+    for i in range(7):
+        for cmd, opts in (("convert", ["--images", "none"]), ("windows", ["--unlabeled-len", "16", "--stride", "8"])):
+            tool(cmd, d, "--out", tmp_path / "s", "--quiet", "--num-shards", 7, "--shard-index", i, *opts)
+    sizes = [json.loads((tmp_path / "s" / f"shard-{i:04d}-of-0007" / "manifest.json").read_text())["shard"]["frames"]
+             for i in range(7)]
+    assert sum(sizes) == 340 and sizes.count(0) == 2, sizes
+    tool("merge", tmp_path / "s", "--out", tmp_path / "m")
+    tool("convert", d, "--out", tmp_path / "one", "--quiet", "--images", "none")
+    tool("windows", d, "--out", tmp_path / "one", "--quiet", "--unlabeled-len", "16", "--stride", "8")
+    cc.assert_same(tmp_path / "one", tmp_path / "m", kinds=("convert", "windows"))
