@@ -117,12 +117,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         a.to.contains(&Target::Parquet),
         a.to.contains(&Target::Mcap),
     );
-    let shard = shard::from_args(a.num_shards, a.shard_index)?;
-    if shard.is_some() && a.skip_bad {
-        return Err(Error::msg(
-            "--skip-bad cuts episodes by what the whole dataset holds and cannot be sharded: run `calvin-tool validate` first, or convert without shards",
-        ));
-    }
+    let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
     let keys = if to_mcap {
         mcap_sink::npz_keys(a.images, a.tactile)
     } else {
@@ -175,15 +170,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
         };
         Plan::new(&splits, sh, &cuts)
     });
-    let shard_doc = plan
-        .as_ref()
-        .map(|p| p.describe(&splits, fingerprint(&a, &source, &splits)));
-    let out_dir = shard::out_dir(&a.out, shard);
-    if let Some(doc) = &shard_doc {
-        if shard::already_done(&out_dir, SPEC.manifest, doc, a.force) {
-            return Ok(ExitCode::SUCCESS);
-        }
-    }
+    let run = fingerprint(&a, &source);
+    let Some((out_dir, shard_doc)) =
+        shard::target(&a.out, plan.as_ref(), &splits, run, SPEC.manifest, a.force)
+    else {
+        return Ok(ExitCode::SUCCESS);
+    };
     let out = Output::begin(&out_dir, SPEC, a.force)?;
     let dir = out.dir();
     let pq_dir = dir.join("parquet");
@@ -192,19 +184,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
 
     for (k, s) in splits.iter().enumerate() {
         // This run's frames of the split: whole episodes, or the shard's pieces of them.
-        let pieces: Vec<Piece> = match &plan {
-            Some(p) => p.pieces(k, s),
-            None => s
-                .episodes
-                .iter()
-                .map(|e| Piece {
-                    split: k,
-                    episode: e.index,
-                    first: e.start,
-                    last: e.end,
-                })
-                .collect(),
-        };
+        let pieces = shard::pieces(plan.as_ref(), k, s);
         let n_frames: u64 = pieces.iter().map(|p| p.last - p.first + 1).sum();
         counts.insert(
             s.name.clone(),
@@ -318,12 +298,11 @@ pub fn run(a: Args) -> Result<ExitCode> {
 
 /// Everything that makes two shards parts of the same run: the source, its frames, and every
 /// option that changes a byte of the output (`merge` requires it equal in all shards).
-fn fingerprint(a: &Args, source: &str, splits: &[&Split]) -> serde_json::Value {
+fn fingerprint(a: &Args, source: &str) -> serde_json::Value {
     json!({
         "command": "convert",
         "version": env!("CARGO_PKG_VERSION"),
         "source": source,
-        "splits": splits.iter().map(|s| json!({"name": s.name, "frames": s.frame_count(), "episodes": s.episodes.len()})).collect::<Vec<_>>(),
         "to": a.to.iter().map(|t| format!("{t:?}").to_lowercase()).collect::<Vec<_>>(),
         "schema": a.schema.name(),
         "block_order": a.block_order,
@@ -547,16 +526,7 @@ mod tests {
                 want.extend(frames.iter().map(|f| f.frame).zip(rows));
             }
             assert!(want.iter().any(|(_, r)| r[53..].iter().any(|&d| d != 0.0)));
-            let whole: Vec<Piece> = s
-                .episodes
-                .iter()
-                .map(|e| Piece {
-                    split: 0,
-                    episode: e.index,
-                    first: e.start,
-                    last: e.end,
-                })
-                .collect();
+            let whole = shard::pieces(None, 0, s);
             // Pieces cut inside episodes (as shards cut them) give the same rows as well.
             let cut: Vec<Piece> = whole
                 .iter()

@@ -70,12 +70,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
-    let shard = shard::from_args(a.num_shards, a.shard_index)?;
-    if shard.is_some() && a.skip_bad {
-        return Err(Error::msg(
-            "--skip-bad cuts episodes by what the whole dataset holds and cannot be sharded: run `calvin-tool validate` first, or run without shards",
-        ));
-    }
+    let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let s = match &a.split {
         Some(name) => ds.split(name).ok_or_else(|| {
@@ -106,22 +101,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let fields = features::all_fields(a.block_order, a.scene_diff);
     let names: Vec<String> = fields.iter().map(|f| f.name.clone()).collect();
     let plan = shard.map(|sh| Plan::new(&[s], sh, &Cuts::Anywhere));
-    let pieces: Vec<(usize, u64, u64)> = match &plan {
-        Some(p) => p
-            .pieces(0, s)
-            .iter()
-            .map(|x| (x.episode, x.first, x.last))
-            .collect(),
-        None => s
-            .episodes
-            .iter()
-            .map(|e| (e.index, e.start, e.end))
-            .collect(),
-    };
+    let pieces = shard::pieces(plan.as_ref(), 0, s);
+    let n_frames: u64 = pieces.iter().map(|p| p.last - p.first + 1).sum();
     // A shard describes its own frames (merge describes the split's).
     let meta = Meta {
         split: s.name.clone(),
-        frames: pieces.iter().map(|(_, f, l)| l - f + 1).sum(),
+        frames: n_frames,
         episodes: pieces.len(),
         source: source.clone(),
         scene_diff: json!(a.scene_diff),
@@ -129,42 +114,24 @@ pub fn run(a: Args) -> Result<ExitCode> {
         skip_bad: a.skip_bad,
         problems: json!(problems),
     };
-    let shard_doc = plan.as_ref().map(|p| {
-        let run = json!({
-            "command": "stats", "version": env!("CARGO_PKG_VERSION"), "source": source,
-            "splits": [{"name": s.name, "frames": s.frame_count(), "episodes": s.episodes.len()}],
-            "scene_diff": a.scene_diff, "block_order": a.block_order, "calvin_yaml": a.calvin_yaml,
-        });
-        p.describe(&[s], run)
+    let run = json!({
+        "command": "stats", "version": env!("CARGO_PKG_VERSION"), "source": source,
+        "scene_diff": a.scene_diff, "block_order": a.block_order, "calvin_yaml": a.calvin_yaml,
     });
-    let out_dir = shard::out_dir(&a.out, shard);
-    if let Some(doc) = &shard_doc {
-        if shard::already_done(&out_dir, SPEC.manifest, doc, a.force) {
-            return Ok(ExitCode::SUCCESS);
-        }
-    }
+    let Some((out_dir, shard_doc)) =
+        shard::target(&a.out, plan.as_ref(), &[s], run, SPEC.manifest, a.force)
+    else {
+        return Ok(ExitCode::SUCCESS);
+    };
 
     let mut cols: Vec<Column> = (0..fields.len()).map(|_| Column::default()).collect();
     let mut raw_scene: Vec<Partial> = vec![Partial::default(); 24];
-    let n_frames: u64 = pieces.iter().map(|(_, f, l)| l - f + 1).sum();
     let pb = progress::bar(n_frames, &s.name, a.quiet);
-    for &(e, first, last) in &pieces {
-        let ep = &s.episodes[e];
-        // One frame of context either side of a piece cut inside its episode (its diffs).
-        let (lo, hi) = (
-            first.saturating_sub(1).max(ep.start),
-            (last + 1).min(ep.end),
-        );
-        let mut frames = Vec::with_capacity((hi - lo + 1) as usize);
-        s.for_each_chunk_in(ep, lo, hi, crate::source::CHUNK, |c| {
-            frames.extend_from_slice(c);
-            pb.inc(
-                c.iter()
-                    .filter(|f| first <= f.frame && f.frame <= last)
-                    .count() as u64,
-            );
-            Ok(())
-        })?;
+    for p in &pieces {
+        let (ep, first, last) = (&s.episodes[p.episode], p.first, p.last);
+        // A piece cut inside its episode is read with its neighbours (their diffs).
+        let (lo, frames) = s.frames_around(ep, first, last)?;
+        pb.inc(last - first + 1);
         let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
         let (skip, take) = ((first - lo) as usize, (last - first + 1) as usize);
         let (rows, frames) = (&rows[skip..skip + take], &frames[skip..skip + take]);

@@ -29,7 +29,7 @@ use crate::sink::output::Output;
 use crate::sink::parquet::write_table;
 use crate::sink::write_json;
 use crate::source::calvin::npz;
-use crate::source::{Dataset, Split, DEFAULT_LANG};
+use crate::source::{Dataset, DEFAULT_LANG};
 
 /// Cut labeled and unlabeled windows into .npy tensors.
 #[derive(clap::Args)]
@@ -184,12 +184,7 @@ fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
-    let shard = shard::from_args(a.num_shards, a.shard_index)?;
-    if shard.is_some() && a.skip_bad {
-        return Err(Error::msg(
-            "--skip-bad cuts episodes by what the whole dataset holds and cannot be sharded: run `calvin-tool validate` first, or run without shards",
-        ));
-    }
+    let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let splits = ds.select(&a.splits)?;
     if a.labeled_len == 0 || a.unlabeled_len == 0 || a.stride == 0 {
@@ -244,15 +239,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
         }
     }
     let plan = shard.map(|sh| Plan::new(&splits, sh, &Cuts::Anywhere));
-    let shard_doc = plan
-        .as_ref()
-        .map(|p| p.describe(&splits, fingerprint(&a, &ds.root, &splits, &sel)));
-    let out_dir = shard::out_dir(&a.out, shard);
-    if let Some(doc) = &shard_doc {
-        if shard::already_done(&out_dir, SPEC.manifest, doc, a.force) {
-            return Ok(ExitCode::SUCCESS);
-        }
-    }
+    let run = fingerprint(&a, &ds.root, &sel);
+    let Some((out_dir, shard_doc)) =
+        shard::target(&a.out, plan.as_ref(), &splits, run, SPEC.manifest, a.force)
+    else {
+        return Ok(ExitCode::SUCCESS);
+    };
     let out = Output::begin(&out_dir, SPEC, a.force)?;
     let root = out.dir().join("windows");
     let f = sel.cols.len() as u64;
@@ -320,7 +312,10 @@ pub fn run(a: Args) -> Result<ExitCode> {
             let all_w = || labeled.iter().chain(&unlabeled).flat_map(|w| &w.frames);
             let lo = all_w().copied().min().unwrap_or(ep.start);
             let hi = all_w().copied().max().unwrap_or(ep.end);
-            let (first, rows) = frame_rows(s, ep, lo, hi, a.block_order, a.scene_diff)?;
+            // Rows of those frames, read with a neighbour either side: a context frame's own
+            // row (diff 0 at a read edge inside the episode) is never used by a window.
+            let (first, frames) = s.frames_around(ep, lo, hi)?;
+            let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
             let mut emit = |w: &Window, out: &mut NpyWriter, idx: &mut Index| -> Result<()> {
                 buf.clear();
                 for fr in &w.frames {
@@ -421,37 +416,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-/// Feature rows of frames `lo..=hi` of `ep`, read with one frame of context either side (scene
-/// diffs need the neighbour); returns the first frame read and the rows from it.
-fn frame_rows(
-    s: &Split,
-    ep: &crate::model::Episode,
-    lo: u64,
-    hi: u64,
-    order: BlockOrder,
-    diff: DiffDirection,
-) -> Result<(u64, Vec<[f64; WIDTH]>)> {
-    let (first, last) = (lo.saturating_sub(1).max(ep.start), (hi + 1).min(ep.end));
-    let mut frames = Vec::with_capacity((last - first + 1) as usize);
-    s.for_each_chunk_in(ep, first, last, crate::source::CHUNK, |c| {
-        frames.extend_from_slice(c);
-        Ok(())
-    })?;
-    // A read that starts or ends inside the episode treats its end frame as an episode edge:
-    // only that context frame's own row is wrong, and no window uses it.
-    Ok((
-        first,
-        features::episode_rows(&frames, ep.scene, order, diff),
-    ))
-}
-
 /// What makes two window shards parts of the same run (`merge` requires it equal).
-fn fingerprint(a: &Args, root: &Path, splits: &[&Split], sel: &Selection) -> serde_json::Value {
+fn fingerprint(a: &Args, root: &Path, sel: &Selection) -> serde_json::Value {
     json!({
         "command": "windows",
         "version": env!("CARGO_PKG_VERSION"),
         "source": std::fs::canonicalize(root).unwrap_or(root.to_path_buf()).display().to_string(),
-        "splits": splits.iter().map(|s| json!({"name": s.name, "frames": s.frame_count(), "episodes": s.episodes.len()})).collect::<Vec<_>>(),
         "features": a.features,
         "labeled_len": a.labeled_len,
         "unlabeled_len": a.unlabeled_len,

@@ -40,7 +40,22 @@ pub const NUM_SHARDS_HELP: &str = "Cut the run into N shards of about equal fram
 
 /// The shard of this run: from the flags, else from a Slurm array task's environment, else none
 /// (a single run). `--num-shards 1` alone is a single run whatever the environment says.
-pub fn from_args(num: Option<usize>, index: Option<usize>) -> Result<Option<Shard>> {
+/// `--skip-bad` is refused with shards: it recuts recordings by what the whole dataset holds.
+pub fn from_args(
+    num: Option<usize>,
+    index: Option<usize>,
+    skip_bad: bool,
+) -> Result<Option<Shard>> {
+    let shard = parse_args(num, index)?;
+    if shard.is_some() && skip_bad {
+        return Err(Error::msg(
+            "--skip-bad cuts recordings by what the whole dataset holds and cannot be sharded: run `calvin-tool validate` first, or run without shards",
+        ));
+    }
+    Ok(shard)
+}
+
+fn parse_args(num: Option<usize>, index: Option<usize>) -> Result<Option<Shard>> {
     let env = |k: &str| std::env::var(k).ok().filter(|v| !v.is_empty());
     let (count, index, from) = match (num, index) {
         (Some(n), Some(i)) => (n, i, "--shard-index"),
@@ -193,9 +208,13 @@ impl Plan {
         out
     }
 
-    /// What a shard manifest records (and `merge` checks): the shard, its boundaries and its
-    /// frame ranges per split.
-    pub fn describe(&self, splits: &[&Split], fingerprint: Value) -> Value {
+    /// What a shard manifest records (and `merge` checks): the shard, its boundaries, its
+    /// frame ranges per split, and the run (`run`: the command's options, plus the splits' sizes).
+    pub fn describe(&self, splits: &[&Split], mut run: Value) -> Value {
+        run["splits"] = splits
+            .iter()
+            .map(|s| json!({"name": s.name, "frames": s.frame_count(), "episodes": s.episodes.len()}))
+            .collect();
         let (lo, hi) = self.range();
         let ranges: Vec<Value> = splits
             .iter()
@@ -214,8 +233,43 @@ impl Plan {
             "frames": hi - lo,
             "total_frames": self.total(),
             "ranges": ranges,
-            "run": fingerprint,
+            "run": run,
         })
+    }
+}
+
+/// This run's frames of split `k`: the shard's pieces, or every episode whole.
+pub fn pieces(plan: Option<&Plan>, k: usize, s: &Split) -> Vec<Piece> {
+    match plan {
+        Some(p) => p.pieces(k, s),
+        None => s
+            .episodes
+            .iter()
+            .map(|e| Piece {
+                split: k,
+                episode: e.index,
+                first: e.start,
+                last: e.end,
+            })
+            .collect(),
+    }
+}
+
+/// Where this run writes (OUT, or its shard folder) and the shard record for its manifest;
+/// `None` when the shard is complete already and is skipped.
+pub fn target(
+    out: &Path,
+    plan: Option<&Plan>,
+    splits: &[&Split],
+    run: Value,
+    manifest: &str,
+    force: bool,
+) -> Option<(PathBuf, Option<Value>)> {
+    let doc = plan.map(|p| p.describe(splits, run));
+    let dir = out_dir(out, plan.map(|p| p.shard));
+    match &doc {
+        Some(d) if already_done(&dir, manifest, d, force) => None,
+        _ => Some((dir, doc)),
     }
 }
 
@@ -231,7 +285,7 @@ fn nearest(at: &[u64], target: u64) -> Option<u64> {
 }
 
 /// The output folder of this run: OUT itself, or OUT/shard-IIII-of-NNNN.
-pub fn out_dir(out: &Path, shard: Option<Shard>) -> PathBuf {
+fn out_dir(out: &Path, shard: Option<Shard>) -> PathBuf {
     match shard {
         Some(s) => out.join(dir_name(s.index, s.count)),
         None => out.to_path_buf(),
@@ -240,7 +294,7 @@ pub fn out_dir(out: &Path, shard: Option<Shard>) -> PathBuf {
 
 /// A shard rerun: if `dir`'s manifest says the same shard of the same run is complete, the
 /// run is skipped (preempted array tasks are resubmitted whole). Returns whether to skip.
-pub fn already_done(dir: &Path, manifest: &str, shard: &Value, force: bool) -> bool {
+fn already_done(dir: &Path, manifest: &str, shard: &Value, force: bool) -> bool {
     if force {
         return false;
     }
