@@ -26,6 +26,7 @@ enum Cmd {
     Stats(cli::stats::Args),
     Split(cli::split::Args),
     Merge(cli::merge::Args),
+    Report(cli::report::Args),
     Schema(cli::schema::Args),
 }
 
@@ -71,6 +72,7 @@ fn run(cmd: Cmd) -> calvin_tool::error::Result<ExitCode> {
         Cmd::Stats(a) => cli::stats::run(a),
         Cmd::Split(a) => cli::split::run(a),
         Cmd::Merge(a) => cli::merge::run(a),
+        Cmd::Report(a) => cli::report::run(a),
         Cmd::Schema(a) => cli::schema::run(a),
     }
 }

@@ -58,6 +58,8 @@ pub enum Scene {
 }
 
 impl Scene {
+    pub const ALL: [Scene; 4] = [Scene::A, Scene::B, Scene::C, Scene::D];
+
     pub fn from_calvin(name: &str) -> Option<Scene> {
         match name.strip_prefix("calvin_scene_").unwrap_or(name) {
             "A" => Some(Scene::A),

@@ -3,6 +3,7 @@ pub mod convert;
 pub mod dump;
 pub mod info;
 pub mod merge;
+pub mod report;
 pub mod schema;
 pub mod split;
 pub mod stats;

@@ -1,6 +1,7 @@
 //! Values computed from the frame model.
 pub mod features;
 pub mod pose;
+pub mod report;
 pub mod scene_diff;
 pub mod split;
 pub mod stats;

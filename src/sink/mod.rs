@@ -3,6 +3,7 @@ pub mod mcap;
 pub mod npy;
 pub mod output;
 pub mod parquet;
+pub mod report;
 
 use std::path::{Path, PathBuf};
 

@@ -227,11 +227,11 @@ pub fn files_below(base: &Path, dir: &Path) -> Result<Vec<String>> {
     walk(base, dir)
 }
 
-fn fsync_on() -> bool {
+pub(crate) fn fsync_on() -> bool {
     std::env::var("CALVIN_TOOL_FSYNC").map_or(true, |v| v != "0")
 }
 
-fn sync_dir(d: &Path) -> Result<()> {
+pub(crate) fn sync_dir(d: &Path) -> Result<()> {
     File::open(d).and_then(|f| f.sync_all()).at(d)
 }
 

@@ -4,6 +4,7 @@
 //! code whatever the source.
 
 pub mod calvin;
+pub mod describe;
 pub mod mcap;
 pub mod parquet;
 pub mod skip;

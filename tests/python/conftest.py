@@ -36,6 +36,16 @@ def tool():
     return run
 
 
+@pytest.fixture(scope="session")
+def cluster_data(tmp_path_factory):
+    """fixtures/make_fixtures.py --cluster: ~3,000 frames, gaps, overlapping annotations (numpy-written)."""
+    import sys
+    root = tmp_path_factory.mktemp("cluster") / "data"
+    subprocess.run([sys.executable, str(FIXTURES / "make_fixtures.py"), "--cluster", str(root)], check=True,
+                   capture_output=True)
+    return root
+
+
 DATASETS = ["mini_D", "mini_ABC", "sim_sample"]
 
 

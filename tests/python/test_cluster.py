@@ -20,14 +20,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 import cluster_check as cc  # noqa: E402
 
 
-@pytest.fixture(scope="session")
-def cluster_data(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cluster") / "data"
-    subprocess.run([sys.executable, str(FIXTURES / "make_fixtures.py"), "--cluster", str(root)], check=True,
-                   capture_output=True)
-    return root
-
-
 def run_all(tool, data, out, *extra, env=None):
     """convert, windows and stats of one run (or one shard) into `out`."""
     for cmd, opts in (("convert", cc.CONVERT), ("windows", cc.WINDOWS), ("stats", cc.STATS)):
