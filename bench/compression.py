@@ -86,18 +86,7 @@ def main():
     for label, w, n, r in rows:
         lines.append(f"| {label} | {w:.3f} s | {a.frames / w:,.0f} | {n / 2**20:,.1f} MiB | {n / a.frames:,.0f} | "
                      f"{r:.3f} s | {w / base[1]:.2f}x, {n / base[2]:.2f}x |")
-    text = "\n".join(lines)
-    print(text)
-    if a.write:
-        path = a.write if os.path.isabs(a.write) else os.path.join(bench.ROOT, a.write)
-        doc = open(path).read()
-        if BEGIN in doc:
-            i, j = doc.index(BEGIN), doc.index(END)
-            doc = doc[:i + len(BEGIN)] + "\n" + text + "\n" + doc[j:]
-        else:
-            raise SystemExit(f"bench: {path} has no {BEGIN} marker")
-        open(path, "w").write(doc)
-        print(f"wrote {path}")
+    bench.publish(lines, a.write, BEGIN, END)
 
 
 if __name__ == "__main__":

@@ -73,6 +73,21 @@ class Bench:
         return med, rss
 
 
+def publish(lines, path, begin, end):
+    """Print a result section; with a path (BENCHMARKS.md), put it between its markers `begin` and `end`."""
+    text = "\n".join(lines)
+    print(text)
+    if not path:
+        return
+    path = path if os.path.isabs(path) else os.path.join(ROOT, path)
+    doc = open(path).read()
+    if begin not in doc:
+        raise SystemExit(f"bench: {path} has no {begin} marker")
+    i, j = doc.index(begin), doc.index(end)
+    open(path, "w").write(doc[:i + len(begin)] + "\n" + text + "\n" + doc[j:])
+    print(f"wrote {path}")
+
+
 def frames_of(data):
     import numpy as np
     eps = np.load(os.path.join(data, "training", "ep_start_end_ids.npy"))

@@ -49,9 +49,15 @@ pub struct Histogram {
 }
 
 impl Histogram {
-    /// From sorted, finite values (NaN are left out, as they fall outside every bin).
+    /// From values sorted in total order (NaN and infinities, at the ends, are left out: they
+    /// fall in no bin).
     pub fn of_sorted(sorted: &[f64], bins: usize) -> Histogram {
-        let finite: Vec<f64> = sorted.iter().copied().filter(|x| x.is_finite()).collect();
+        let first = sorted.iter().position(|x| x.is_finite());
+        let last = sorted.iter().rposition(|x| x.is_finite());
+        let finite = match (first, last) {
+            (Some(a), Some(b)) => &sorted[a..=b],
+            _ => &[][..],
+        };
         let bins = bins.max(1);
         let (mut lo, mut hi) = match (finite.first(), finite.last()) {
             (Some(&a), Some(&b)) => (a, b),
@@ -68,7 +74,7 @@ impl Histogram {
         edges[bins] = hi;
         let norm = bins as f64 / (hi - lo);
         let mut counts = vec![0u64; bins];
-        for &x in &finite {
+        for &x in finite {
             let mut i = (((x - lo) * norm) as usize).min(bins);
             if i == bins {
                 i -= 1;

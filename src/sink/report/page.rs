@@ -109,7 +109,7 @@ table{border-collapse:collapse;margin:8px 0;font-size:.85em}th,td{border:1px sol
 th{background:#eee}td:first-child,th:first-child{text-align:left}figure{margin:12px 0}figcaption{font-size:.9em;color:#333}
 svg{max-width:100%;height:auto}details{margin:6px 0}summary{cursor:pointer;color:#0057a0}
 .legend span{margin-right:14px;font-size:.9em}.legend i{display:inline-block;width:12px;height:12px;margin-right:4px;vertical-align:-1px}
-nav a{margin-right:12px}.wide{overflow-x:auto}td:nth-child(2){white-space:nowrap}.note{color:#555;font-size:.9em}.tracks{display:flex;flex-wrap:wrap;gap:8px}";
+nav a{margin-right:12px}.wide{overflow-x:auto}td:nth-child(2),td[data-v]{white-space:nowrap}.note{color:#555;font-size:.9em}.tracks{display:flex;flex-wrap:wrap;gap:8px}";
 
 /// The whole page.
 pub fn render(i: &Inputs) -> Result<String, String> {
