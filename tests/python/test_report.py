@@ -116,6 +116,18 @@ def check_numbers(page, info, stats_by_split, columns):
             assert [int(c) for c in h["counts"].split()] == counts.tolist(), (n, col)
             assert [float(e) for e in h["edges"].split()] == edges.tolist(), (n, col)
     assert checked == 46 * len(stats_by_split), checked
+    scenes = {e["scene"] for s in info["splits"] for e in s["episode_list"]}
+    if len(scenes) == 1:
+        # one scene with fewer frames than the point budget: every frame is drawn, so the top view's
+        # ranges are numpy's over all splits
+        (sc,) = scenes
+        frames = sum(s["frames"] for s in info["splits"])
+        for obj, col in (("TCP", "tcp_pos"), ("red block", "red_block_pos"), ("pink block", "pink_block_pos")):
+            assert v[f"tracks.{sc}.{obj}.points"]["text"] == str(frames)
+            for axis in "xy":
+                allv = np.concatenate([columns[n][f"{col}_{axis}"] for n in columns])
+                assert float(v[f"tracks.{sc}.{obj}.{axis}_min"]["v"]) == allv.min()
+                assert float(v[f"tracks.{sc}.{obj}.{axis}_max"]["v"]) == allv.max()
     return v
 
 
