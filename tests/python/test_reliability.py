@@ -514,7 +514,8 @@ FUZZ_RUNS = int(os.environ.get("CALVIN_FUZZ_RUNS", "160"))
 
 def test_mutation_fuzz_of_the_whole_binary(tmp_path):
     """Seeded: each run breaks one file of a fresh copy of mini_D and runs convert (MCAP + Parquet)
-    into a fresh OUT or over a good one with --force (and validate on every third). Asserts 0
+    into a fresh OUT or over a good one with --force (validate on every third, report over an
+    earlier report on every fourth). Asserts 0
     hangs, 0 panics, 0 runs above 1 GiB, and that a failed run leaves exactly the previous output."""
     rng = random.Random(int(os.environ.get("CALVIN_FUZZ_SEED", "20261215")))
     good = good_output(tmp_path, "good")
@@ -549,6 +550,21 @@ def test_mutation_fuzz_of_the_whole_binary(tmp_path):
             v = run("validate", ds, "--quiet", timeout=30)
             assert not v.timed_out and v.rc in (0, 1, 2) and "panicked" not in v.err, f"{label}: validate {v.rc}\n{v.err}"
             assert v.rss_kb < RSS_MAX_KB
+        if k % 4 == 1:
+            # report over an earlier report: it completes, or fails cleanly with the old page kept
+            page = tmp_path / f"report{k}" / "report.html"
+            page.parent.mkdir()
+            page.write_text("an earlier report")
+            rep = run("report", ds, "--out", page, "--force", "--quiet", timeout=30)
+            assert not rep.timed_out and rep.rss_kb < RSS_MAX_KB, f"{label}: report"
+            assert "panicked" not in rep.err and "internal error" not in rep.err, f"{label}: {rep.err}"
+            if rep.rc == 0:
+                assert page.read_text().startswith("<!DOCTYPE html>"), label
+            else:
+                assert rep.rc == 2 and rep.err.startswith("error: "), f"{label}: report {rep.rc}\n{rep.err}"
+                assert page.read_text() == "an earlier report", label
+            assert os.listdir(page.parent) == ["report.html"], f"{label}: {os.listdir(page.parent)}"
+            shutil.rmtree(page.parent)
         shutil.rmtree(ds)
         shutil.rmtree(out, ignore_errors=True)
     assert tree(good) == good_tree
