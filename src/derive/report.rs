@@ -210,7 +210,7 @@ pub fn gather(
             .collect();
         out.push(SplitReport {
             name: s.name.clone(),
-            frames: s.episodes.iter().map(|e| e.len()).sum(),
+            frames: s.frame_count(),
             columns,
         });
     }

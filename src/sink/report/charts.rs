@@ -8,7 +8,6 @@ use plotters::prelude::*;
 use crate::derive::report::{ColumnReport, Tracks};
 use crate::model::Scene;
 
-pub const BLACK_: RGBColor = RGBColor(0, 0, 0);
 const GREY: RGBColor = RGBColor(153, 153, 153);
 /// Okabe-Ito: vermillion marks what is missing.
 pub const MISSING: RGBColor = RGBColor(0xD5, 0x5E, 0x00);
@@ -27,7 +26,7 @@ pub fn scene_colour(s: Scene) -> RGBColor {
 /// Track series: TCP black, then red, blue, pink blocks as vermillion, blue, reddish purple.
 pub fn series_colour(i: usize) -> RGBColor {
     [
-        BLACK_,
+        BLACK,
         MISSING,
         RGBColor(0x00, 0x72, 0xB2),
         RGBColor(0xCC, 0x79, 0xA7),
@@ -193,7 +192,7 @@ pub fn timeline(
             steps.push((lo as f64 + (i + 1) as f64 * w, k as f64));
         }
         c.draw_series(
-            AreaSeries::new(steps, 0.0, SKY.filled()).border_style(BLACK_.stroke_width(1)),
+            AreaSeries::new(steps, 0.0, SKY.filled()).border_style(BLACK.stroke_width(1)),
         )
         .map_err(err)?;
         Ok(())
@@ -244,7 +243,7 @@ pub fn histograms(title: &str, cols: &[&ColumnReport], per_row: usize) -> Result
             )
             .map_err(err)?;
             let at = |k: &str| col.summary[k].as_f64().unwrap_or(f64::NAN);
-            for (k, colour) in [("q01", GREY), ("q99", GREY), ("mean", BLACK_)] {
+            for (k, colour) in [("q01", GREY), ("q99", GREY), ("mean", BLACK)] {
                 let v = at(k);
                 if v.is_finite() {
                     c.draw_series(std::iter::once(PathElement::new(

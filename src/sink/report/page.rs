@@ -10,9 +10,9 @@ use serde_json::Value;
 use super::charts::{self, hex, scene_colour};
 use crate::derive::report::{ColumnReport, Gathered, Tracks};
 use crate::derive::stats::QUANTILES;
-use crate::model::{Scene, TASKS};
+use crate::model::{Annotation, Scene, TASKS};
 use crate::source::skip::Problem;
-use crate::source::{Dataset, DEFAULT_LANG};
+use crate::source::{Dataset, Split, DEFAULT_LANG};
 
 /// Everything the page shows.
 pub struct Inputs<'a> {
@@ -74,6 +74,12 @@ fn fcell(key: &str, v: f64) -> String {
 
 fn icell(key: &str, v: impl std::fmt::Display) -> String {
     format!("<td data-k=\"{}\">{v}</td>", esc(key))
+}
+
+/// One split's figure under its heading (id `{kind}-{split}`).
+fn split_figure(o: &mut String, kind: &str, split: &str, svg: &str, caption: &str, details: &str) {
+    let _ = writeln!(o, "<h3>{}</h3>", esc(split));
+    o.push_str(&figure(&format!("{kind}-{split}"), svg, caption, details));
 }
 
 fn figure(id: &str, svg: &str, caption: &str, details: &str) -> String {
@@ -250,14 +256,17 @@ fn summary(o: &mut String, i: &Inputs) {
     o.push_str("</section>\n");
 }
 
+/// The split's annotations in the default language folder (none without one).
+fn annotations(split: &Split) -> &[Annotation] {
+    split
+        .lang_folder(DEFAULT_LANG)
+        .map_or(&[][..], |l| &l.annotations[..])
+}
+
 /// Task names in CALVIN's order, then tasks CALVIN does not list (as `info` orders them).
-fn task_rows(split: &crate::source::Split) -> (Vec<String>, Vec<[u64; 4]>, Vec<u64>) {
+fn task_rows(split: &Split) -> (Vec<String>, Vec<[u64; 4]>, Vec<u64>) {
     let mut names: Vec<String> = TASKS.iter().map(|t| t.to_string()).collect();
-    let anns = split
-        .lang
-        .iter()
-        .find(|l| l.name == DEFAULT_LANG)
-        .map_or(&[][..], |l| &l.annotations[..]);
+    let anns = annotations(split);
     let mut unknown: Vec<String> = anns
         .iter()
         .filter(|a| a.task_id.is_none())
@@ -308,9 +317,10 @@ fn tasks(o: &mut String, i: &Inputs) -> Result<(), String> {
         }
         t += "</table></details>";
         let total: u64 = totals.iter().sum();
-        let _ = writeln!(o, "<h3>{}</h3>", esc(&s.name));
-        o.push_str(&figure(
-            &format!("tasks-{}", s.name),
+        split_figure(
+            o,
+            "tasks",
+            &s.name,
             &svg,
             &format!(
                 "{}: {total} annotations of {} tasks ({DEFAULT_LANG}), stacked by the scene of their recording.",
@@ -318,7 +328,7 @@ fn tasks(o: &mut String, i: &Inputs) -> Result<(), String> {
                 totals.iter().filter(|&&k| k > 0).count()
             ),
             &t,
-        ));
+        );
     }
     o.push_str("</section>\n");
     Ok(())
@@ -353,11 +363,7 @@ fn timeline(o: &mut String, i: &Inputs) -> Result<(), String> {
             let _ = writeln!(o, "<p>{}: no recordings.</p>", esc(&s.name));
             continue;
         };
-        let anns = s
-            .lang
-            .iter()
-            .find(|l| l.name == DEFAULT_LANG)
-            .map_or(&[][..], |l| &l.annotations[..]);
+        let anns = annotations(s);
         let cov = crate::derive::report::coverage(anns, lo, hi, 800);
         let recs: Vec<(u64, u64, Scene)> = s
             .episodes
@@ -397,9 +403,10 @@ fn timeline(o: &mut String, i: &Inputs) -> Result<(), String> {
             let _ = write!(t, "<p>Gaps (frame ids, inclusive): {}</p>", g.join(", "));
         }
         t += "</details>";
-        let _ = writeln!(o, "<h3>{}</h3>", esc(&s.name));
-        o.push_str(&figure(
-            &format!("timeline-{}", s.name),
+        split_figure(
+            o,
+            "timeline",
+            &s.name,
             &svg,
             &format!(
                 "{}: frame ids {lo} to {hi}, {} recordings, {} windows, at most {} over one frame.",
@@ -409,7 +416,7 @@ fn timeline(o: &mut String, i: &Inputs) -> Result<(), String> {
                 cov.iter().max().unwrap_or(&0)
             ),
             &t,
-        ));
+        );
     }
     o.push_str("</section>\n");
     Ok(())
