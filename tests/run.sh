@@ -6,8 +6,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PY=.venv/bin/python
-if [ ! -x "$PY" ] || ! "$PY" -c "import numpy, pyarrow, polars, yaml, omegaconf, pytest, mcap, mcap_ros2, rerun, zstandard, foxglove_schemas_protobuf, mcap_protobuf" 2>/dev/null; then
-  echo "tests/run.sh: creating .venv and installing tests/python/requirements.txt (numpy, pyarrow, polars, mcap, rerun-sdk, ...): about a minute the first time" >&2
+if [ ! -x "$PY" ] || ! "$PY" -c "import numpy, pyarrow, polars, yaml, omegaconf, pytest, pandas, datasets, mcap, mcap_ros2, rerun, zstandard, foxglove_schemas_protobuf, mcap_protobuf" 2>/dev/null; then
+  echo "tests/run.sh: creating .venv and installing tests/python/requirements.txt (numpy, pyarrow, polars, pandas, datasets, mcap, rerun-sdk, ...): about a minute the first time" >&2
   python3 -m venv .venv
   "$PY" -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt
 fi

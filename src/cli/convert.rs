@@ -1,6 +1,8 @@
 //! `calvin-tool convert DATASET --out OUT [--to parquet,mcap] [--splits training,validation]
 //!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]
 //!  [--images raw|none] [--tactile] [--mcap-max-frames N] [--mcap-compression zstd|lz4|none]
+//!  [--lerobot-episodes annotations|recordings] [--lerobot-task instruction|name]
+//!  [--lerobot-action relative|absolute] [--video-codec C --video-crf N --video-pix-fmt F ...]
 //!  [--num-shards N --shard-index I]`
 //!
 //! DATASET is a CALVIN root or split folder, or our MCAP (a file or a folder of them). Writes:
@@ -8,6 +10,7 @@
 //!   and Rerun, and as the interchange format (docs/mcap.md)
 //! - `parquet/frames/split=<split>/part-NNNNN.parquet`: one row per frame, (episode, frame) order
 //! - `parquet/episodes.parquet`, `parquet/annotations.parquet`, `parquet/task_embeddings.parquet`
+//! - `lerobot/<split>/`: a LeRobot v3.0 dataset per split (`--to lerobot`, docs/lerobot.md)
 //! - `manifest.json`: source, splits, counts, conventions, every file written (written last)
 //!
 //! For Parquet only the four state members of each npz are inflated; frames are read in parallel
@@ -29,7 +32,7 @@ use crate::pipeline::CONVERT as SPEC;
 use crate::progress;
 use crate::schema::{DiffDirection, ObsSchema};
 use crate::sink::output::Output;
-use crate::sink::{mcap as mcap_sink, parquet as pq, write_json, Written};
+use crate::sink::{lerobot, mcap as mcap_sink, parquet as pq, write_json, Written};
 use crate::source::calvin::npz;
 use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
@@ -37,6 +40,8 @@ use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 pub enum Target {
     Parquet,
     Mcap,
+    /// LeRobot v3.0 datasets, OUT/lerobot/<split> (docs/lerobot.md)
+    Lerobot,
 }
 
 /// Convert CALVIN npz episodes (or our MCAP) to MCAP and Parquet.
@@ -71,7 +76,7 @@ pub struct Args {
     /// Rows per frames file before a new part starts
     #[arg(long, default_value_t = 1 << 20)]
     pub rows_per_file: u64,
-    /// MCAP: camera images (raw) or a state-only file (none)
+    /// MCAP and LeRobot: camera images (raw; LeRobot: videos) or state only (none)
     #[arg(long, value_enum, default_value = "raw")]
     pub images: mcap_sink::Images,
     /// MCAP: also the two DIGIT tactile sensors (rgb and depth)
@@ -86,6 +91,40 @@ pub struct Args {
     /// MCAP: zstd level, 1 (fastest) to 19 (smallest); 0 is zstd's default (3)
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=19))]
     pub mcap_zstd_level: u32,
+    /// LeRobot: one episode per language annotation, or per CALVIN recording (every frame)
+    #[arg(long, value_enum, default_value = "annotations")]
+    pub lerobot_episodes: lerobot::episodes::Layout,
+    /// LeRobot: an annotation's task text, the instruction or CALVIN's task name
+    #[arg(long, value_enum, default_value = "instruction")]
+    pub lerobot_task: lerobot::episodes::TaskText,
+    /// LeRobot: the `action` feature, CALVIN's rel_actions (relative) or actions (absolute)
+    #[arg(long, value_enum, default_value = "relative")]
+    pub lerobot_action: lerobot::Action,
+    /// LeRobot: files per chunk folder (LeRobot's default)
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub lerobot_chunk_size: u64,
+    /// LeRobot: data (and episodes) Parquet files roll at about this many MB (LeRobot's default)
+    #[arg(long, default_value_t = 100.0, value_parser = cli::positive_f64)]
+    pub lerobot_data_file_mb: f64,
+    /// LeRobot: video files roll at about this many MB (LeRobot's default)
+    #[arg(long, default_value_t = 200.0, value_parser = cli::positive_f64)]
+    pub lerobot_video_file_mb: f64,
+    /// LeRobot videos: ffmpeg encoder (LeRobot's default libsvtav1, AV1; libx264rgb with
+    /// --video-crf 0 --video-pix-fmt rgb24 is lossless)
+    #[arg(long, default_value = "libsvtav1")]
+    pub video_codec: String,
+    /// LeRobot videos: pixel format of the encoded stream
+    #[arg(long, default_value = "yuv420p")]
+    pub video_pix_fmt: String,
+    /// LeRobot videos: constant rate factor (quality; lower is better, 0 lossless for x264)
+    #[arg(long, default_value_t = 30)]
+    pub video_crf: u32,
+    /// LeRobot videos: a keyframe every this many frames (LeRobot: 2, for fast random access)
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..))]
+    pub video_gop: u32,
+    /// LeRobot videos: encoder preset (default: 12 for libsvtav1, as LeRobot; ffmpeg's otherwise)
+    #[arg(long)]
+    pub video_preset: Option<String>,
     /// Replace the files an earlier convert wrote into OUT (per its manifest; other files are
     /// never touched), once the new output is complete
     #[arg(long)]
@@ -113,16 +152,41 @@ pub fn run(a: Args) -> Result<ExitCode> {
     if a.mcap_max_frames == Some(0) {
         return Err(Error::msg("--mcap-max-frames must be positive"));
     }
-    let (to_parquet, to_mcap) = (
+    let (to_parquet, to_mcap, to_lerobot) = (
         a.to.contains(&Target::Parquet),
         a.to.contains(&Target::Mcap),
+        a.to.contains(&Target::Lerobot),
     );
+    let lerobot_videos = to_lerobot && a.images == mcap_sink::Images::Raw;
+    if to_lerobot && a.num_shards.is_some() {
+        return Err(Error::msg(
+            "--to lerobot does not shard yet: run it without --num-shards (LeRobot's episode and \
+             frame indices run across the whole dataset)",
+        ));
+    }
+    let video = lerobot_videos.then(|| lerobot::video::VideoOptions {
+        codec: a.video_codec.clone(),
+        pix_fmt: a.video_pix_fmt.clone(),
+        crf: a.video_crf,
+        gop: a.video_gop,
+        preset: a.video_preset.clone(),
+    });
+    if video.is_some() {
+        lerobot::video::check_ffmpeg()?;
+    }
     let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
-    let keys = if to_mcap {
+    let mut keys = if to_mcap {
         mcap_sink::npz_keys(a.images, a.tactile)
     } else {
         npz::STATE.to_vec()
     };
+    if lerobot_videos {
+        for (_, k) in lerobot::CAMERAS {
+            if !keys.iter().any(|x| x.name == k.name) {
+                keys.push(k);
+            }
+        }
+    }
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &keys, a.quiet)?;
     let splits = ds.select(&a.splits)?;
     if a.lang_folder != DEFAULT_LANG
@@ -193,6 +257,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
         );
         if to_mcap {
             written.extend(write_mcap(&a, s, &pieces, &source, &out)?);
+        }
+        if to_lerobot {
+            written.extend(write_lerobot(&a, s, &source, &out, video.clone())?);
         }
         if !to_parquet {
             continue;
@@ -275,6 +342,15 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "files": written.iter().map(rel).collect::<Vec<_>>(),
     });
     let mut manifest = manifest;
+    if to_lerobot {
+        manifest["lerobot"] = json!({
+            "codebase_version": lerobot::CODEBASE_VERSION,
+            "episodes": a.lerobot_episodes,
+            "task_text": a.lerobot_task,
+            "action": a.lerobot_action,
+            "videos": video,
+        });
+    }
     if let Some(doc) = shard_doc {
         manifest["shard"] = doc;
     }
@@ -404,6 +480,53 @@ fn pipelined_rows(
             }
         }
         Ok(())
+    })
+}
+
+/// The split as a LeRobot dataset in OUT/lerobot/<split>.
+fn write_lerobot(
+    a: &Args,
+    s: &Split,
+    source: &str,
+    out: &Output,
+    video: Option<lerobot::video::VideoOptions>,
+) -> Result<Vec<Written>> {
+    let root = out.dir().join("lerobot").join(&s.name);
+    std::fs::create_dir_all(&root).at(&root)?;
+    let opts = lerobot::Options {
+        layout: a.lerobot_episodes,
+        task_text: a.lerobot_task,
+        action: a.lerobot_action,
+        video,
+        lang_folder: a.lang_folder.clone(),
+        chunks_size: a.lerobot_chunk_size,
+        data_files_size_in_mb: a.lerobot_data_file_mb,
+        video_files_size_in_mb: a.lerobot_video_file_mb,
+        source: source.to_string(),
+    };
+    let total: u64 = match a.lerobot_episodes {
+        lerobot::episodes::Layout::Recordings => s.frame_count(),
+        lerobot::episodes::Layout::Annotations => s.lang_folder(&a.lang_folder).map_or(0, |l| {
+            l.annotations
+                .iter()
+                .map(|x| x.end.saturating_sub(x.start))
+                .sum()
+        }),
+    };
+    let pb = progress::bar(total, &format!("{} lerobot", s.name), a.quiet);
+    let quiet = a.quiet;
+    let w = lerobot::write_split(s, &opts, &root, &|n| pb.inc(n), &|m| {
+        if !quiet {
+            pb.suspend(|| eprintln!("calvin-tool: {m}"));
+        }
+    });
+    pb.finish_and_clear();
+    // Name files where they will be (OUT/...), not in the staging folder that is about to go.
+    w.map_err(|mut e| {
+        if let Some(rel) = e.path.as_ref().and_then(|p| p.strip_prefix(out.dir()).ok()) {
+            e.path = Some(a.out.join(rel));
+        }
+        e
     })
 }
 

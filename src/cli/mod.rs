@@ -66,6 +66,14 @@ pub(crate) fn warn_notes(splits: &[&Split], quiet: bool) {
     }
 }
 
+/// clap parser for sizes that must be above 0 (`--lerobot-data-file-mb`).
+pub fn positive_f64(s: &str) -> std::result::Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(x) if x > 0.0 && x.is_finite() => Ok(x),
+        _ => Err(format!("{s:?} is not a positive number")),
+    }
+}
+
 /// clap parser for counts that must be 1 or more (`--n`), with a plain message for 0 and -1.
 pub fn positive(s: &str) -> std::result::Result<usize, String> {
     match s.parse::<i64>() {

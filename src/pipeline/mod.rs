@@ -8,7 +8,7 @@ use crate::sink::output::Spec;
 /// convert's outputs in OUT; the manifest is moved into place last.
 pub const CONVERT: Spec = Spec {
     manifest: "manifest.json",
-    owns: &["parquet", "mcap", "problems.json"],
+    owns: &["parquet", "mcap", "lerobot", "problems.json"],
 };
 
 /// windows' outputs in OUT; features.json is its manifest.

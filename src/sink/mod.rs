@@ -1,4 +1,5 @@
 //! Where frames go. Every sink writes under a temporary name and renames when complete.
+pub mod lerobot;
 pub mod mcap;
 pub mod npy;
 pub mod output;

@@ -1,5 +1,6 @@
 """Reference readings of a CALVIN folder with numpy alone: what calvin-tool must agree with."""
 
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ def tasks():
     return list(doc["tasks"].keys())
 
 
+@functools.lru_cache(maxsize=None)
 def slot_colours(scene):
     """Colour of each scene_obs block slot: the scene yaml's movable_objects order."""
     doc = yaml.safe_load(open(FIXTURES / "calvin" / "scenes" / f"calvin_scene_{scene}.yaml"))

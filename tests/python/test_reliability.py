@@ -515,7 +515,7 @@ FUZZ_RUNS = int(os.environ.get("CALVIN_FUZZ_RUNS", "160"))
 def test_mutation_fuzz_of_the_whole_binary(tmp_path):
     """Seeded: each run breaks one file of a fresh copy of mini_D and runs convert (MCAP + Parquet)
     into a fresh OUT or over a good one with --force (validate on every third, report over an
-    earlier report on every fourth). Asserts 0
+    earlier report on every fourth, a state-only LeRobot export on every fourth). Asserts 0
     hangs, 0 panics, 0 runs above 1 GiB, and that a failed run leaves exactly the previous output."""
     rng = random.Random(int(os.environ.get("CALVIN_FUZZ_SEED", "20261215")))
     good = good_output(tmp_path, "good")
@@ -565,6 +565,21 @@ def test_mutation_fuzz_of_the_whole_binary(tmp_path):
                 assert page.read_text() == "an earlier report", label
             assert os.listdir(page.parent) == ["report.html"], f"{label}: {os.listdir(page.parent)}"
             shutil.rmtree(page.parent)
+        if k % 4 == 3:
+            # the LeRobot export (state only: no ffmpeg needed): complete datasets, or nothing at all
+            lr = tmp_path / f"lerobot{k}"
+            le = run("convert", ds, "--out", lr, "--to", "lerobot", "--images", "none", "--quiet", timeout=30)
+            assert not le.timed_out and le.rss_kb < RSS_MAX_KB, f"{label}: lerobot"
+            assert "panicked" not in le.err and "internal error" not in le.err, f"{label}: {le.err}"
+            if le.rc == 0:
+                for split in json.loads((lr / "manifest.json").read_text())["splits"]:
+                    info = json.loads((lr / "lerobot" / split / "meta" / "info.json").read_text())
+                    assert info["total_frames"] == sum(pq.read_metadata(f).num_rows for f in
+                                                       (lr / "lerobot" / split / "data").glob("*/*.parquet"))
+            else:
+                assert le.rc == 2 and le.err.startswith("error: "), f"{label}: lerobot {le.rc}\n{le.err}"
+                assert not lr.exists() or os.listdir(lr) == [], f"{label}: {os.listdir(lr)}"
+            shutil.rmtree(lr, ignore_errors=True)
         shutil.rmtree(ds)
         shutil.rmtree(out, ignore_errors=True)
     assert tree(good) == good_tree

@@ -1,0 +1,1072 @@
+//! A CALVIN split as a LeRobot v3.0 dataset (`convert --to lerobot`, docs/lerobot.md).
+//!
+//! LeRobot's own code is the spec (`src/lerobot/datasets/` of huggingface/lerobot): `meta/info.json`,
+//! `meta/stats.json`, `meta/tasks.parquet` (a pandas frame indexed by the task text),
+//! `meta/episodes/chunk-XXX/file-XXX.parquet`, `data/chunk-XXX/file-XXX.parquet` and, with cameras,
+//! `videos/<key>/chunk-XXX/file-XXX.mp4`. Episodes are written in order, frames read in parallel by
+//! a reader thread while this one writes; files roll between episodes at the size limits, as
+//! LeRobot's writer rolls them.
+
+pub mod episodes;
+pub mod stats;
+pub mod video;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{
+    Array, ArrayRef, FixedSizeListArray, Float32Array, Float64Array, Int64Array, ListArray,
+    RecordBatch, StringArray,
+};
+use arrow::buffer::OffsetBuffer;
+use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use rayon::prelude::*;
+use serde_json::{json, Value};
+
+use crate::error::{Error, IoContext, Result};
+use crate::model::{BlockOrder, Frame};
+use crate::schema;
+use crate::sink::parquet::{write_table, TableWriter};
+use crate::sink::{write_json, Written};
+use crate::source::calvin::npz::{self, Key, Npz};
+use crate::source::{FrameStore, Split};
+use episodes::{Layout, Plan, TaskText};
+use video::{Encoder, VideoOptions};
+
+pub const CODEBASE_VERSION: &str = "v3.0";
+pub const FPS: u32 = 30;
+pub const ROBOT_TYPE: &str = "franka";
+const CHUNK_FILE: &str = "chunk-{chunk_index:03d}/file-{file_index:03d}";
+
+/// `--lerobot-action`
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Action {
+    /// CALVIN's rel_actions (scaled, clipped relative TCP motion + gripper)
+    Relative,
+    /// CALVIN's actions (absolute target TCP pose + gripper)
+    Absolute,
+}
+
+#[derive(Debug, Clone)]
+pub struct Options {
+    pub layout: Layout,
+    pub task_text: TaskText,
+    pub action: Action,
+    /// None: a state-only dataset.
+    pub video: Option<VideoOptions>,
+    pub lang_folder: String,
+    pub chunks_size: u64,
+    /// MB (2^20 bytes); fractions allowed (tests roll files on small data).
+    pub data_files_size_in_mb: f64,
+    pub video_files_size_in_mb: f64,
+    pub source: String,
+}
+
+/// The two RGB cameras, as LeRobot video features.
+pub const CAMERAS: [(&str, Key); 2] = [
+    ("observation.images.static", npz::RGB_STATIC),
+    ("observation.images.gripper", npz::RGB_GRIPPER),
+];
+
+/// What a feature holds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Kind {
+    /// float32 vector of this width
+    Vector(usize),
+    /// int64 or float32 scalar
+    Int,
+    Float,
+    /// camera index into [`CAMERAS`]
+    Video(usize),
+}
+
+struct Feature {
+    name: &'static str,
+    kind: Kind,
+    names: Option<Vec<String>>,
+}
+
+/// Every feature of the dataset in info.json's order: the one list the data columns, the stats
+/// and info.json are made from.
+fn features(o: &Options) -> Vec<Feature> {
+    let names = |v: Vec<schema::Field>| Some(v.into_iter().map(|f| f.name).collect());
+    let action = match o.action {
+        Action::Relative => schema::rel_action(),
+        Action::Absolute => schema::action(),
+    };
+    let mut v = vec![
+        Feature {
+            name: "observation.state",
+            kind: Kind::Vector(15),
+            names: names(schema::ro()),
+        },
+        Feature {
+            name: "observation.environment_state",
+            kind: Kind::Vector(24),
+            names: names(schema::so(BlockOrder::Colour)),
+        },
+        Feature {
+            name: "action",
+            kind: Kind::Vector(7),
+            names: names(action),
+        },
+    ];
+    if o.video.is_some() {
+        for (i, (name, _)) in CAMERAS.iter().enumerate() {
+            v.push(Feature {
+                name,
+                kind: Kind::Video(i),
+                names: Some(["height", "width", "channels"].map(String::from).to_vec()),
+            });
+        }
+    }
+    v.push(Feature {
+        name: "timestamp",
+        kind: Kind::Float,
+        names: None,
+    });
+    for name in [
+        "frame_index",
+        "episode_index",
+        "index",
+        "task_index",
+        "calvin_frame",
+    ] {
+        v.push(Feature {
+            name,
+            kind: Kind::Int,
+            names: None,
+        });
+    }
+    v
+}
+
+fn item(dt: DataType) -> Arc<Field> {
+    Arc::new(Field::new("item", dt, true))
+}
+
+fn data_schema(feats: &[Feature]) -> SchemaRef {
+    let fields: Vec<Field> = feats
+        .iter()
+        .filter_map(|f| match f.kind {
+            Kind::Vector(n) => Some(Field::new(
+                f.name,
+                DataType::FixedSizeList(item(DataType::Float32), n as i32),
+                true,
+            )),
+            Kind::Float => Some(Field::new(f.name, DataType::Float32, true)),
+            Kind::Int => Some(Field::new(f.name, DataType::Int64, true)),
+            Kind::Video(_) => None,
+        })
+        .collect();
+    Arc::new(Schema::new(fields))
+}
+
+/// A frame's values of the non-video features, in feature order (floats as stored: f32).
+fn frame_values(o: &Options, fr: &Frame, scene: crate::model::Scene) -> [Vec<f32>; 3] {
+    let state = fr.robot_obs.map(|x| x as f32).to_vec();
+    let env = fr.so(scene, BlockOrder::Colour).map(|x| x as f32).to_vec();
+    let act = match o.action {
+        Action::Relative => fr.rel_actions,
+        Action::Absolute => fr.actions,
+    }
+    .map(|x| x as f32)
+    .to_vec();
+    [state, env, act]
+}
+
+/// `(chunk, file)` of a rolled file series.
+#[derive(Debug, Clone, Copy, Default)]
+struct At {
+    chunk: u64,
+    file: u64,
+}
+
+impl At {
+    fn next(self, chunks_size: u64) -> At {
+        if self.file + 1 >= chunks_size {
+            At {
+                chunk: self.chunk + 1,
+                file: 0,
+            }
+        } else {
+            At {
+                chunk: self.chunk,
+                file: self.file + 1,
+            }
+        }
+    }
+
+    fn path(self, base: &Path, ext: &str) -> PathBuf {
+        base.join(format!("chunk-{:03}", self.chunk))
+            .join(format!("file-{:03}.{ext}", self.file))
+    }
+}
+
+/// The data files: rolled between episodes when the next episode would pass the size limit
+/// (estimated from the uncompressed row width, as LeRobot estimates from its files).
+struct DataFiles {
+    base: PathBuf,
+    schema: SchemaRef,
+    at: At,
+    rows: u64,
+    max_rows: u64,
+    chunks_size: u64,
+    writer: Option<TableWriter>,
+    written: Vec<Written>,
+}
+
+impl DataFiles {
+    fn start_episode(&mut self, len: u64) -> Result<At> {
+        if self.writer.is_some() && self.rows + len > self.max_rows {
+            self.written
+                .push(self.writer.take().expect("open").finish()?);
+            self.at = self.at.next(self.chunks_size);
+            self.rows = 0;
+        }
+        if self.writer.is_none() {
+            let p = self.at.path(&self.base, "parquet");
+            let dir = p.parent().expect("chunk folder");
+            std::fs::create_dir_all(dir).at(dir)?;
+            self.writer = Some(TableWriter::create(&p, self.schema.clone(), 1 << 16)?);
+        }
+        self.rows += len;
+        Ok(self.at)
+    }
+
+    fn finish(mut self) -> Result<Vec<Written>> {
+        if let Some(w) = self.writer.take() {
+            self.written.push(w.finish()?);
+        }
+        Ok(self.written)
+    }
+}
+
+/// One camera's video files, rolled between episodes at the size limit.
+struct VideoFiles {
+    base: PathBuf,
+    at: At,
+    width: u32,
+    height: u32,
+    limit: f64,
+    chunks_size: u64,
+    enc: Option<Encoder>,
+    written: Vec<Written>,
+    info: Option<Value>,
+}
+
+impl VideoFiles {
+    /// Where the episode starts: its file and the time of its first frame in it.
+    fn start_episode(&mut self, len: u64, o: &VideoOptions) -> Result<(At, f64)> {
+        if let Some(e) = &self.enc {
+            let per_frame = e.bytes_so_far() as f64 / e.frames.max(1) as f64;
+            if e.bytes_so_far() as f64 + per_frame * len as f64 >= self.limit {
+                self.close(o)?;
+                self.at = self.at.next(self.chunks_size);
+            }
+        }
+        if self.enc.is_none() {
+            let p = self.at.path(&self.base, "mp4");
+            let dir = p.parent().expect("chunk folder");
+            std::fs::create_dir_all(dir).at(dir)?;
+            self.enc = Some(Encoder::start(&p, self.width, self.height, FPS, o)?);
+        }
+        let frames = self.enc.as_ref().expect("open").frames;
+        Ok((self.at, frames as f64 / FPS as f64))
+    }
+
+    fn close(&mut self, o: &VideoOptions) -> Result<()> {
+        if let Some(e) = self.enc.take() {
+            let (path, frames) = (e.path().to_path_buf(), e.frames);
+            let bytes = e.finish()?;
+            if self.info.is_none() {
+                self.info = Some(video::probe(&path, o, self.width, self.height, FPS));
+            }
+            self.written.push(Written {
+                path: path.display().to_string(),
+                rows: frames,
+                bytes,
+            });
+        }
+        Ok(())
+    }
+}
+
+/// What one episode contributes to the episodes table.
+struct EpisodeRow {
+    length: u64,
+    tasks: Vec<String>,
+    data: At,
+    from: u64,
+    videos: Vec<(At, f64)>,
+    recording: usize,
+    scene: &'static str,
+    first_frame: u64,
+    last_frame: u64,
+    annotation: Option<usize>,
+    stats: Vec<Summary>,
+}
+
+/// `stat -> per-dimension values`, in [`stats::STATS`] order.
+type Summary = Vec<(&'static str, Vec<f64>)>;
+
+/// Columns (one per dimension) of a feature's values; videos have none.
+fn width(f: &Feature) -> usize {
+    match f.kind {
+        Kind::Vector(n) => n,
+        Kind::Int | Kind::Float => 1,
+        Kind::Video(_) => 0,
+    }
+}
+
+/// A chunk of one episode's frames as read: state, and the camera frames when videos are on.
+struct Chunk {
+    episode: usize,
+    frames: Vec<Frame>,
+    images: Vec<[Vec<u8>; 2]>,
+}
+
+/// Frames read per parallel batch (the camera frames of 128 frames are ~17 MB).
+const READ_CHUNK: u64 = 128;
+
+/// Read every episode's frames in order on a thread of its own (inflating in parallel on the
+/// rayon pool), handing chunks to `f` on this thread.
+fn read_episodes(
+    s: &Split,
+    plan: &Plan,
+    images: bool,
+    mut f: impl FnMut(Chunk) -> Result<()>,
+) -> Result<()> {
+    let stopped = || Error::msg("the writer stopped");
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Chunk>>(4);
+        scope.spawn(move || {
+            for (k, ep) in plan.episodes.iter().enumerate() {
+                let rec = &s.episodes[ep.recording];
+                let r = if images {
+                    let FrameStore::Npz(dir) = &s.store else {
+                        unreachable!("checked by write_split")
+                    };
+                    read_images(dir, ep.first, ep.last, |frames, images| {
+                        tx.send(Ok(Chunk {
+                            episode: k,
+                            frames,
+                            images,
+                        }))
+                        .map_err(|_| stopped())
+                    })
+                } else {
+                    s.for_each_chunk_in(rec, ep.first, ep.last, READ_CHUNK * 4, |c| {
+                        tx.send(Ok(Chunk {
+                            episode: k,
+                            frames: c.to_vec(),
+                            images: Vec::new(),
+                        }))
+                        .map_err(|_| stopped())
+                    })
+                };
+                if let Err(e) = r {
+                    let _ = tx.send(Err(e));
+                    return;
+                }
+            }
+        });
+        for c in rx {
+            f(c?)?;
+        }
+        Ok(())
+    })
+}
+
+/// Frames `first..=last` with both cameras, one open and one read of each npz.
+fn read_images(
+    dir: &Path,
+    first: u64,
+    last: u64,
+    mut f: impl FnMut(Vec<Frame>, Vec<[Vec<u8>; 2]>) -> Result<()>,
+) -> Result<()> {
+    let keys: Vec<Key> = npz::STATE
+        .iter()
+        .copied()
+        .chain(CAMERAS.iter().map(|c| c.1))
+        .collect();
+    let mut start = first;
+    while start <= last {
+        crate::cancel::check()?;
+        let end = (start + READ_CHUNK - 1).min(last);
+        let got: Vec<(Frame, [Vec<u8>; 2])> = (start..=end)
+            .into_par_iter()
+            .map(|i| {
+                let p = npz::frame_file(dir, i);
+                crate::error::catch(&p, || {
+                    let z = Npz::open(&p)?;
+                    let mut bufs = z.members(&keys)?;
+                    let fr = z.frame_from(i, &bufs[..4])?;
+                    let mut cams = [Vec::new(), Vec::new()];
+                    for (c, (_, key)) in CAMERAS.iter().enumerate() {
+                        let buf = std::mem::take(&mut bufs[4 + c]);
+                        let r = z.data_in(*key, &buf)?;
+                        cams[c] = buf[r].to_vec();
+                    }
+                    Ok((fr, cams))
+                })
+            })
+            .collect::<Result<_>>()?;
+        let (frames, images) = got.into_iter().unzip();
+        f(frames, images)?;
+        start = end + 1;
+    }
+    Ok(())
+}
+
+fn mib(mb: f64) -> f64 {
+    mb * (1u64 << 20) as f64
+}
+
+/// An integral size as LeRobot writes it (100, not 100.0).
+fn json_number(x: f64) -> Value {
+    if x.fract() == 0.0 && x.abs() < 1e15 {
+        json!(x as i64)
+    } else {
+        json!(x)
+    }
+}
+
+fn fixed_list(values: Vec<f32>, n: usize) -> ArrayRef {
+    Arc::new(FixedSizeListArray::new(
+        item(DataType::Float32),
+        n as i32,
+        Arc::new(Float32Array::from(values)),
+        None,
+    ))
+}
+
+/// Write one split as a LeRobot dataset into `root`; returns every file written.
+pub fn write_split(
+    s: &Split,
+    o: &Options,
+    root: &Path,
+    progress: &dyn Fn(u64),
+    warn: &dyn Fn(String),
+) -> Result<Vec<Written>> {
+    if o.video.is_some() && !matches!(s.store, FrameStore::Npz(_)) {
+        return Err(Error::new(
+            &s.dir,
+            "LeRobot videos are made from CALVIN's npz camera frames, which this source does not \
+             hold: convert the npz folder, or pass --images none for a state-only dataset",
+        ));
+    }
+    let plan = episodes::plan(s, &o.lang_folder, o.layout, o.task_text)?;
+    if !plan.unannotated.is_empty() {
+        let frames: u64 = plan.unannotated.iter().map(|&i| s.episodes[i].len()).sum();
+        warn(format!(
+            "{}: {} of {} recordings ({frames} frames) have no language annotation and are left \
+             out of the annotations layout (--lerobot-episodes recordings keeps every frame)",
+            s.name,
+            plan.unannotated.len(),
+            s.episodes.len()
+        ));
+    }
+    let feats = features(o);
+    let schema = data_schema(&feats);
+    // Uncompressed bytes of a data row: 4 per float32, 8 per int64.
+    let row_bytes: u64 = feats
+        .iter()
+        .map(|f| match f.kind {
+            Kind::Vector(n) => 4 * n as u64,
+            Kind::Float => 4,
+            Kind::Int => 8,
+            Kind::Video(_) => 0,
+        })
+        .sum();
+    let row_bytes = row_bytes as f64;
+    let mut data = DataFiles {
+        base: root.join("data"),
+        schema: schema.clone(),
+        at: At::default(),
+        rows: 0,
+        max_rows: ((mib(o.data_files_size_in_mb) / row_bytes) as u64).max(1),
+        chunks_size: o.chunks_size,
+        writer: None,
+        written: Vec::new(),
+    };
+    let mut videos: Vec<VideoFiles> = match &o.video {
+        None => Vec::new(),
+        Some(_) => CAMERAS
+            .iter()
+            .map(|(name, key)| VideoFiles {
+                base: root.join("videos").join(name),
+                at: At::default(),
+                width: key.shape[1] as u32,
+                height: key.shape[0] as u32,
+                limit: mib(o.video_files_size_in_mb),
+                chunks_size: o.chunks_size,
+                enc: None,
+                written: Vec::new(),
+                info: None,
+            })
+            .collect(),
+    };
+    let mut rows: Vec<EpisodeRow> = Vec::with_capacity(plan.episodes.len());
+    let mut index = 0u64;
+    // Every stored value of every non-video column in row order (exact quantiles need them
+    // all); the episodes' and the dataset's statistics are slices of it, computed at the end.
+    let mut values: Vec<Vec<f64>> = vec![Vec::new(); feats.iter().map(width).sum()];
+    // Per episode, per camera: pixel histograms.
+    let mut hists: Vec<Vec<stats::Image>> = Vec::new();
+
+    read_episodes(s, &plan, o.video.is_some(), |c| {
+        let ep = &plan.episodes[c.episode];
+        let rec = &s.episodes[ep.recording];
+        if rows.len() == c.episode {
+            let at = data.start_episode(ep.len())?;
+            let mut vids = Vec::new();
+            for v in &mut videos {
+                vids.push(v.start_episode(ep.len(), o.video.as_ref().expect("videos"))?);
+            }
+            rows.push(EpisodeRow {
+                length: ep.len(),
+                tasks: ep
+                    .tasks()
+                    .iter()
+                    .map(|&t| plan.tasks[t as usize].clone())
+                    .collect(),
+                data: at,
+                from: index,
+                videos: vids,
+                recording: ep.recording,
+                scene: rec.scene.letter(),
+                first_frame: ep.first,
+                last_frame: ep.last,
+                annotation: ep.annotation,
+                stats: Vec::new(),
+            });
+            hists.push(vec![stats::Image::default(); videos.len()]);
+        }
+        let n = c.frames.len();
+        let mut cols: [Vec<f32>; 3] = Default::default();
+        let mut ints: [Vec<i64>; 5] = Default::default();
+        let mut ts = Vec::with_capacity(n);
+        for fr in &c.frames {
+            let fi = fr.frame - ep.first;
+            let task = ep.frame_tasks[fi as usize];
+            let vals = frame_values(o, fr, rec.scene);
+            let t = (fi as f64 / FPS as f64) as f32;
+            ts.push(t);
+            let iv = [
+                fi as i64,
+                c.episode as i64,
+                index as i64,
+                task as i64,
+                fr.frame as i64,
+            ];
+            // The value columns in feature order: 3 vectors, timestamp, the 5 ints.
+            let mut k = values.iter_mut();
+            for (col, v) in cols.iter_mut().zip(&vals) {
+                col.extend_from_slice(v);
+                for (&y, dst) in v.iter().zip(&mut k) {
+                    dst.push(y as f64);
+                }
+            }
+            k.next().expect("timestamp").push(t as f64);
+            for ((col, &v), dst) in ints.iter_mut().zip(&iv).zip(k) {
+                col.push(v);
+                dst.push(v as f64);
+            }
+            index += 1;
+        }
+        let mut arrays: Vec<ArrayRef> = Vec::with_capacity(schema.fields().len());
+        for (col, w) in cols.into_iter().zip([15, 24, 7]) {
+            arrays.push(fixed_list(col, w));
+        }
+        arrays.push(Arc::new(Float32Array::from(ts)));
+        for col in ints {
+            arrays.push(Arc::new(Int64Array::from(col)));
+        }
+        let batch = RecordBatch::try_new(schema.clone(), arrays)
+            .map_err(|e| Error::msg(format!("internal error: data batch: {e}")))?;
+        data.writer.as_mut().expect("open").write(&batch)?;
+        for (cam, v) in videos.iter_mut().enumerate() {
+            let hist = c
+                .images
+                .par_iter()
+                .map(|im| {
+                    let mut h = stats::Image::default();
+                    h.add(&im[cam]);
+                    h
+                })
+                .reduce(stats::Image::default, |mut a, b| {
+                    a.absorb(&b);
+                    a
+                });
+            hists.last_mut().expect("started")[cam].absorb(&hist);
+            let enc = v.enc.as_mut().expect("open");
+            for im in &c.images {
+                enc.push(&im[cam])?;
+            }
+        }
+        progress(n as u64);
+        Ok(())
+    })?;
+    // Statistics of rows lo..hi of every feature, in feature order (cameras from `img`).
+    let starts: Vec<usize> = feats
+        .iter()
+        .scan(0, |acc, f| {
+            let s = *acc;
+            *acc += width(f);
+            Some(s)
+        })
+        .collect();
+    // Each episode's columns (sorted by its summary), then the dataset's: the episodes' exact
+    // sums merged and their sorted runs concatenated (the sort merges runs in linear time).
+    let mut per_episode: Vec<Vec<stats::Vector>> = rows
+        .par_iter()
+        .map(|r| {
+            let (lo, hi) = (r.from as usize, (r.from + r.length) as usize);
+            feats
+                .iter()
+                .zip(&starts)
+                .map(|(f, &at)| {
+                    stats::Vector::of(values[at..at + width(f)].iter().map(|v| &v[lo..hi]))
+                })
+                .collect()
+        })
+        .collect();
+    drop(values);
+    rows.par_iter_mut()
+        .zip(per_episode.par_iter_mut())
+        .zip(&hists)
+        .for_each(|((r, cols), h)| {
+            r.stats = feats
+                .iter()
+                .zip(cols.iter_mut())
+                .map(|(f, v)| match f.kind {
+                    Kind::Video(c) => h[c].summary(),
+                    _ => v.summary(),
+                })
+                .collect();
+        });
+    let mut all_images = vec![stats::Image::default(); videos.len()];
+    for h in &hists {
+        for (a, b) in all_images.iter_mut().zip(h) {
+            a.absorb(b);
+        }
+    }
+    let total: Vec<Summary> = feats
+        .par_iter()
+        .enumerate()
+        .map(|(i, f)| match f.kind {
+            Kind::Video(c) => all_images[c].summary(),
+            _ => {
+                let mut all = stats::Vector::new(width(f));
+                for ep in &per_episode {
+                    all.absorb(&ep[i]);
+                }
+                all.summary()
+            }
+        })
+        .collect();
+    drop(per_episode);
+    let mut written = data.finish()?;
+    let mut video_info = Vec::new();
+    for v in &mut videos {
+        v.close(o.video.as_ref().expect("videos"))?;
+        written.append(&mut v.written);
+        video_info.push(v.info.take().unwrap_or(Value::Null));
+    }
+    let meta = root.join("meta");
+    written.extend(write_episodes(&meta.join("episodes"), &feats, &rows, o)?);
+    std::fs::create_dir_all(&meta).at(&meta)?;
+    written.push(write_tasks(&meta.join("tasks.parquet"), &plan.tasks)?);
+    written.push(write_annotations(
+        &meta.join("calvin_annotations.parquet"),
+        s,
+        &plan,
+        &rows,
+    )?);
+
+    // stats.json and info.json
+    let mut st = serde_json::Map::new();
+    for (f, sum) in feats.iter().zip(&total) {
+        let image = matches!(f.kind, Kind::Video(_));
+        st.insert(f.name.to_string(), stats::to_json(sum, image));
+    }
+    write_json(&meta.join("stats.json"), &Value::Object(st))?;
+    let mut fj = serde_json::Map::new();
+    for f in &feats {
+        let (dtype, shape) = match f.kind {
+            Kind::Vector(n) => ("float32", json!([n])),
+            Kind::Float => ("float32", json!([1])),
+            Kind::Int => ("int64", json!([1])),
+            Kind::Video(c) => {
+                let k = CAMERAS[c].1;
+                ("video", json!([k.shape[0], k.shape[1], k.shape[2]]))
+            }
+        };
+        let mut d = json!({"dtype": dtype, "shape": shape, "names": f.names});
+        if let Kind::Video(c) = f.kind {
+            d["info"] = video_info[c].clone();
+        }
+        fj.insert(f.name.to_string(), d);
+    }
+    let split_key = if s.name == "training" {
+        "train"
+    } else {
+        s.name.as_str()
+    };
+    let info = json!({
+        "codebase_version": CODEBASE_VERSION,
+        "robot_type": ROBOT_TYPE,
+        "total_episodes": rows.len(),
+        "total_frames": index,
+        "total_tasks": plan.tasks.len(),
+        "chunks_size": o.chunks_size,
+        "data_files_size_in_mb": json_number(o.data_files_size_in_mb),
+        "video_files_size_in_mb": json_number(o.video_files_size_in_mb),
+        "fps": FPS,
+        "splits": {split_key: format!("0:{}", rows.len())},
+        "data_path": format!("data/{CHUNK_FILE}.parquet"),
+        "video_path": o.video.as_ref().map(|_| format!("videos/{{video_key}}/{CHUNK_FILE}.mp4")),
+        "features": fj,
+    });
+    write_json(&meta.join("info.json"), &info)?;
+    // What LeRobot has no place for: where the dataset came from and how it was cut.
+    let calvin = json!({
+        "tool": "calvin-tool",
+        "version": env!("CARGO_PKG_VERSION"),
+        "source": o.source,
+        "split": s.name,
+        "episodes": o.layout,
+        "task_text": o.task_text,
+        "action": o.action,
+        "lang_folder": o.lang_folder,
+        "video": o.video,
+        "block_order": "colour",
+        "play_task": episodes::PLAY_TASK,
+        "unannotated_recordings": plan.unannotated,
+        "conventions": crate::model::conventions(),
+    });
+    write_json(&meta.join("calvin.json"), &calvin)?;
+    for f in ["stats.json", "info.json", "calvin.json"] {
+        let p = meta.join(f);
+        let bytes = std::fs::metadata(&p).at(&p)?.len();
+        written.push(Written {
+            path: p.display().to_string(),
+            rows: 0,
+            bytes,
+        });
+    }
+    Ok(written)
+}
+
+/// A list-of-lists column of f64 whose inner shape is `[n]`, or `[n, 1, 1]` for images.
+fn stat_column(values: Vec<Vec<f64>>, image: bool) -> ArrayRef {
+    let lens: Vec<usize> = values.iter().map(|v| v.len()).collect();
+    let flat: Vec<f64> = values.into_iter().flatten().collect();
+    let mut inner: ArrayRef = Arc::new(Float64Array::from(flat));
+    if image {
+        // [[x]] per value: two list levels of one element each.
+        for _ in 0..2 {
+            let n = inner.len();
+            let dt = inner.data_type().clone();
+            inner = Arc::new(ListArray::new(
+                item(dt),
+                OffsetBuffer::from_lengths(std::iter::repeat_n(1, n)),
+                inner,
+                None,
+            ));
+        }
+    }
+    let dt = inner.data_type().clone();
+    Arc::new(ListArray::new(
+        item(dt),
+        OffsetBuffer::from_lengths(lens),
+        inner,
+        None,
+    ))
+}
+
+fn int_col(v: impl IntoIterator<Item = u64>) -> ArrayRef {
+    Arc::new(Int64Array::from_iter_values(
+        v.into_iter().map(|x| x as i64),
+    ))
+}
+
+/// meta/episodes/chunk-XXX/file-XXX.parquet: rolled at the data file size limit.
+fn write_episodes(
+    base: &Path,
+    feats: &[Feature],
+    rows: &[EpisodeRow],
+    o: &Options,
+) -> Result<Vec<Written>> {
+    // Uncompressed bytes per row: the stats dominate (10 values per dimension, 8 bytes each).
+    let dims: usize = feats
+        .iter()
+        .map(|f| match f.kind {
+            Kind::Vector(n) => n,
+            Kind::Video(_) => 3,
+            _ => 1,
+        })
+        .sum();
+    let per_file = ((mib(o.data_files_size_in_mb) / (dims as f64 * 80.0 + 400.0)) as usize).max(1);
+    let mut out = Vec::new();
+    let mut at = At::default();
+    for (n, part) in rows.chunks(per_file).enumerate() {
+        let first = n * per_file;
+        let mut fields: Vec<Field> = Vec::new();
+        let mut cols: Vec<ArrayRef> = Vec::new();
+        let mut push = |name: String, a: ArrayRef| {
+            fields.push(Field::new(name, a.data_type().clone(), true));
+            cols.push(a);
+        };
+        push(
+            "episode_index".into(),
+            int_col((first..first + part.len()).map(|i| i as u64)),
+        );
+        let tasks = part.iter().map(|r| r.tasks.clone());
+        let lens: Vec<usize> = part.iter().map(|r| r.tasks.len()).collect();
+        let flat: Vec<String> = tasks.flatten().collect();
+        push(
+            "tasks".into(),
+            Arc::new(ListArray::new(
+                item(DataType::Utf8),
+                OffsetBuffer::from_lengths(lens),
+                Arc::new(StringArray::from(flat)),
+                None,
+            )),
+        );
+        push("length".into(), int_col(part.iter().map(|r| r.length)));
+        push(
+            "data/chunk_index".into(),
+            int_col(part.iter().map(|r| r.data.chunk)),
+        );
+        push(
+            "data/file_index".into(),
+            int_col(part.iter().map(|r| r.data.file)),
+        );
+        push(
+            "dataset_from_index".into(),
+            int_col(part.iter().map(|r| r.from)),
+        );
+        push(
+            "dataset_to_index".into(),
+            int_col(part.iter().map(|r| r.from + r.length)),
+        );
+        for (c, (key, _)) in CAMERAS.iter().enumerate().take(part[0].videos.len()) {
+            push(
+                format!("videos/{key}/chunk_index"),
+                int_col(part.iter().map(|r| r.videos[c].0.chunk)),
+            );
+            push(
+                format!("videos/{key}/file_index"),
+                int_col(part.iter().map(|r| r.videos[c].0.file)),
+            );
+            push(
+                format!("videos/{key}/from_timestamp"),
+                Arc::new(Float64Array::from_iter_values(
+                    part.iter().map(|r| r.videos[c].1),
+                )),
+            );
+            push(
+                format!("videos/{key}/to_timestamp"),
+                Arc::new(Float64Array::from_iter_values(
+                    part.iter()
+                        .map(|r| r.videos[c].1 + r.length as f64 / FPS as f64),
+                )),
+            );
+        }
+        push(
+            "meta/episodes/chunk_index".into(),
+            int_col(part.iter().map(|_| at.chunk)),
+        );
+        push(
+            "meta/episodes/file_index".into(),
+            int_col(part.iter().map(|_| at.file)),
+        );
+        push(
+            "calvin/recording".into(),
+            int_col(part.iter().map(|r| r.recording as u64)),
+        );
+        push(
+            "calvin/scene".into(),
+            Arc::new(StringArray::from_iter_values(part.iter().map(|r| r.scene))),
+        );
+        push(
+            "calvin/first_frame".into(),
+            int_col(part.iter().map(|r| r.first_frame)),
+        );
+        push(
+            "calvin/last_frame".into(),
+            int_col(part.iter().map(|r| r.last_frame)),
+        );
+        push(
+            "calvin/annotation".into(),
+            Arc::new(Int64Array::from_iter(
+                part.iter().map(|r| r.annotation.map(|a| a as i64)),
+            )),
+        );
+        for (fi, f) in feats.iter().enumerate() {
+            let image = matches!(f.kind, Kind::Video(_));
+            for (si, stat) in stats::STATS.iter().enumerate() {
+                let name = format!("stats/{}/{stat}", f.name);
+                if *stat == "count" {
+                    let lens = vec![1usize; part.len()];
+                    let vals = part.iter().map(|r| r.stats[fi][si].1[0] as i64);
+                    push(
+                        name,
+                        Arc::new(ListArray::new(
+                            item(DataType::Int64),
+                            OffsetBuffer::from_lengths(lens),
+                            Arc::new(Int64Array::from_iter_values(vals)),
+                            None,
+                        )),
+                    );
+                } else {
+                    let vals = part.iter().map(|r| r.stats[fi][si].1.clone()).collect();
+                    push(name, stat_column(vals, image));
+                }
+            }
+        }
+        let schema = Arc::new(Schema::new(fields));
+        let batch = RecordBatch::try_new(schema, cols)
+            .map_err(|e| Error::msg(format!("internal error: episodes batch: {e}")))?;
+        let p = at.path(base, "parquet");
+        let dir = p.parent().expect("chunk folder");
+        std::fs::create_dir_all(dir).at(dir)?;
+        out.push(write_table(&p, batch)?);
+        at = at.next(o.chunks_size);
+    }
+    Ok(out)
+}
+
+/// meta/tasks.parquet as pandas writes a frame indexed by `task`: the text is the index.
+fn write_tasks(path: &Path, tasks: &[String]) -> Result<Written> {
+    let pandas = json!({
+        "index_columns": ["task"],
+        "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode",
+                            "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
+        "columns": [
+            {"name": "task_index", "field_name": "task_index", "pandas_type": "int64",
+             "numpy_type": "int64", "metadata": null},
+            {"name": "task", "field_name": "task", "pandas_type": "unicode",
+             "numpy_type": "object", "metadata": null},
+        ],
+        "creator": {"library": "calvin-tool", "version": env!("CARGO_PKG_VERSION")},
+        "pandas_version": "2.2.3",
+    });
+    let schema = Schema::new(vec![
+        Field::new("task_index", DataType::Int64, true),
+        Field::new("task", DataType::Utf8, true),
+    ])
+    .with_metadata(std::collections::HashMap::from([(
+        "pandas".to_string(),
+        pandas.to_string(),
+    )]));
+    let batch = RecordBatch::try_new(
+        Arc::new(schema),
+        vec![
+            int_col(0..tasks.len() as u64),
+            Arc::new(StringArray::from_iter_values(tasks)),
+        ],
+    )
+    .map_err(|e| Error::msg(format!("internal error: tasks batch: {e}")))?;
+    write_table(path, batch)
+}
+
+/// meta/calvin_annotations.parquet: every annotation window of the split and the rows it
+/// covers, in both layouts (the recordings layout keeps only one task per frame).
+fn write_annotations(path: &Path, s: &Split, plan: &Plan, rows: &[EpisodeRow]) -> Result<Written> {
+    // The episode holding each annotation's frames: its own (annotations layout) or its
+    // recording's.
+    let mut by_recording = vec![None; s.episodes.len()];
+    let mut by_annotation = std::collections::HashMap::new();
+    for (k, r) in rows.iter().enumerate() {
+        match r.annotation {
+            Some(i) => {
+                by_annotation.insert(i, k);
+            }
+            None => by_recording[r.recording] = Some(k),
+        }
+    }
+    let homes: Vec<Option<usize>> = plan
+        .annotations
+        .iter()
+        .map(|a| {
+            by_annotation
+                .get(&a.index)
+                .copied()
+                .or_else(|| a.episode.and_then(|e| by_recording[e]))
+        })
+        .collect();
+    let from = |a: &crate::model::Annotation, h: Option<usize>| {
+        h.map(|h| (rows[h].from + a.start - rows[h].first_frame) as i64)
+    };
+    let anns = &plan.annotations;
+    let schema = Schema::new(vec![
+        Field::new("annotation", DataType::Int64, false),
+        Field::new("task", DataType::Utf8, false),
+        Field::new("instruction", DataType::Utf8, false),
+        Field::new("start_frame", DataType::Int64, false),
+        Field::new("end_frame", DataType::Int64, false),
+        Field::new("recording", DataType::Int64, true),
+        Field::new("episode_index", DataType::Int64, true),
+        Field::new("dataset_from_index", DataType::Int64, true),
+        Field::new("dataset_to_index", DataType::Int64, true),
+    ]);
+    let batch = RecordBatch::try_new(
+        Arc::new(schema),
+        vec![
+            int_col(anns.iter().map(|a| a.index as u64)),
+            Arc::new(StringArray::from_iter_values(anns.iter().map(|a| &a.task))),
+            Arc::new(StringArray::from_iter_values(
+                anns.iter().map(|a| &a.instruction),
+            )),
+            int_col(anns.iter().map(|a| a.start)),
+            int_col(anns.iter().map(|a| a.end)),
+            Arc::new(Int64Array::from_iter(
+                anns.iter().map(|a| a.episode.map(|e| e as i64)),
+            )),
+            Arc::new(Int64Array::from_iter(
+                homes.iter().map(|h| h.map(|h| h as i64)),
+            )),
+            Arc::new(Int64Array::from_iter(
+                anns.iter().zip(&homes).map(|(a, &h)| from(a, h)),
+            )),
+            Arc::new(Int64Array::from_iter(
+                anns.iter()
+                    .zip(&homes)
+                    .map(|(a, &h)| from(a, h).map(|f| f + (a.end - a.start) as i64)),
+            )),
+        ],
+    )
+    .map_err(|e| Error::msg(format!("internal error: annotations batch: {e}")))?;
+    write_table(path, batch)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Files roll within a chunk folder until it holds `chunks_size`, then into the next folder.
+    #[test]
+    fn chunk_and_file_indices_roll_like_lerobots() {
+        let mut at = At::default();
+        let mut seen = Vec::new();
+        for _ in 0..5 {
+            seen.push((at.chunk, at.file));
+            at = at.next(2);
+        }
+        assert_eq!(seen, [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0)]);
+        assert_eq!(
+            At { chunk: 1, file: 7 }.path(Path::new("d"), "mp4"),
+            Path::new("d/chunk-001/file-007.mp4")
+        );
+    }
+
+    #[test]
+    fn sizes_are_written_as_lerobot_writes_them() {
+        assert_eq!(json_number(100.0), json!(100));
+        assert_eq!(json_number(0.05), json!(0.05));
+    }
+}

@@ -1,0 +1,235 @@
+//! LeRobot's statistics (`min, max, mean, std, count, q01..q99`), exact: of the values as stored
+//! (float32 state widened to float64), population std, numpy's linear quantiles of every value.
+//! Images per channel on value / 255, from 256-bin histograms (exact for uint8 pixels).
+
+use serde_json::{json, Value};
+
+use crate::derive::stats::{quantile, Column, QUANTILES};
+
+/// The stat names in the order LeRobot writes them.
+pub const STATS: [&str; 10] = [
+    "min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99",
+];
+
+/// One numeric feature's per-dimension columns.
+#[derive(Debug, Default)]
+pub struct Vector {
+    pub dims: Vec<Column>,
+}
+
+impl Vector {
+    pub fn new(n: usize) -> Vector {
+        Vector {
+            dims: (0..n).map(|_| Column::default()).collect(),
+        }
+    }
+
+    pub fn add(&mut self, row: &[f64]) {
+        for (c, &x) in self.dims.iter_mut().zip(row) {
+            c.add(x);
+        }
+    }
+
+    pub fn absorb(&mut self, o: &Vector) {
+        for (c, d) in self.dims.iter_mut().zip(&o.dims) {
+            c.partial.merge(&d.partial);
+            c.values.extend_from_slice(&d.values);
+        }
+    }
+
+    /// The statistics of columns of values.
+    pub fn of<'a>(cols: impl Iterator<Item = &'a [f64]>) -> Vector {
+        Vector {
+            dims: cols
+                .map(|v| {
+                    let mut c = Column::default();
+                    for &x in v {
+                        c.partial.add(x);
+                    }
+                    c.values = v.to_vec();
+                    c
+                })
+                .collect(),
+        }
+    }
+
+    /// `stat -> per-dimension values` (count: one value), in [`STATS`] order.
+    pub fn summary(&mut self) -> Vec<(&'static str, Vec<f64>)> {
+        for c in &mut self.dims {
+            c.values.sort_by(f64::total_cmp);
+        }
+        let per = |f: &dyn Fn(&Column) -> f64| self.dims.iter().map(f).collect::<Vec<f64>>();
+        let mut out = vec![
+            ("min", per(&|c| c.partial.min)),
+            ("max", per(&|c| c.partial.max)),
+            ("mean", per(&|c| c.partial.mean())),
+            ("std", per(&|c| c.partial.std())),
+            (
+                "count",
+                vec![self.dims.first().map_or(0, |c| c.partial.count) as f64],
+            ),
+        ];
+        for (k, q) in QUANTILES {
+            out.push((k, per(&|c| quantile(&c.values, q))));
+        }
+        out
+    }
+}
+
+/// Per-channel pixel histograms of one camera.
+#[derive(Debug, Clone)]
+pub struct Image {
+    pub hist: [[u64; 256]; 3],
+    pub frames: u64,
+}
+
+impl Default for Image {
+    fn default() -> Self {
+        Image {
+            hist: [[0; 256]; 3],
+            frames: 0,
+        }
+    }
+}
+
+impl Image {
+    /// One HxWx3 rgb8 frame.
+    pub fn add(&mut self, rgb: &[u8]) {
+        let [r, g, b] = &mut self.hist;
+        for px in rgb.chunks_exact(3) {
+            r[px[0] as usize] += 1;
+            g[px[1] as usize] += 1;
+            b[px[2] as usize] += 1;
+        }
+        self.frames += 1;
+    }
+
+    pub fn absorb(&mut self, o: &Image) {
+        for (h, oh) in self.hist.iter_mut().zip(&o.hist) {
+            for (x, y) in h.iter_mut().zip(oh) {
+                *x += y;
+            }
+        }
+        self.frames += o.frames;
+    }
+
+    /// Like [`Vector::summary`], one value per channel (LeRobot's shape `[3, 1, 1]`); count is frames.
+    pub fn summary(&self) -> Vec<(&'static str, Vec<f64>)> {
+        let per = |f: &dyn Fn(&[u64; 256]) -> f64| self.hist.iter().map(f).collect::<Vec<f64>>();
+        let n = |h: &[u64; 256]| h.iter().sum::<u64>();
+        // The value at sorted position i, from the cumulative counts.
+        let at = |h: &[u64; 256], i: u64| -> f64 {
+            let mut seen = 0;
+            for (v, &c) in h.iter().enumerate() {
+                seen += c;
+                if seen > i {
+                    return v as f64;
+                }
+            }
+            255.0
+        };
+        let mut out = vec![
+            (
+                "min",
+                per(&|h| h.iter().position(|&c| c > 0).unwrap_or(0) as f64 / 255.0),
+            ),
+            (
+                "max",
+                per(&|h| h.iter().rposition(|&c| c > 0).unwrap_or(0) as f64 / 255.0),
+            ),
+            (
+                "mean",
+                per(&|h| {
+                    let s: u128 = h
+                        .iter()
+                        .enumerate()
+                        .map(|(v, &c)| v as u128 * c as u128)
+                        .sum();
+                    s as f64 / n(h) as f64 / 255.0
+                }),
+            ),
+            (
+                "std",
+                // Population variance in exact integers: (n*sum(v^2) - sum(v)^2) / n^2.
+                per(&|h| {
+                    let (mut s, mut s2) = (0u128, 0u128);
+                    for (v, &c) in h.iter().enumerate() {
+                        s += v as u128 * c as u128;
+                        s2 += (v * v) as u128 * c as u128;
+                    }
+                    let nn = n(h) as u128;
+                    let var = (nn * s2 - s * s) as f64 / (nn * nn) as f64;
+                    var.sqrt() / 255.0
+                }),
+            ),
+            ("count", vec![self.frames as f64]),
+        ];
+        for (k, q) in QUANTILES {
+            out.push((
+                k,
+                per(&|h| {
+                    // numpy's linear quantile of the sorted values v / 255.
+                    let len = n(h);
+                    let virt = q * (len - 1) as f64;
+                    let lo = virt.floor() as u64;
+                    let pair = [at(h, lo) / 255.0, at(h, (lo + 1).min(len - 1)) / 255.0];
+                    let t = virt - virt.floor();
+                    quantile(&pair, t)
+                }),
+            ));
+        }
+        out
+    }
+}
+
+/// A summary as LeRobot's stats.json writes it: lists per stat; images `[[[v]], ...]`, counts
+/// as integers.
+pub fn to_json(summary: &[(&str, Vec<f64>)], image: bool) -> Value {
+    let mut m = serde_json::Map::new();
+    for (k, v) in summary {
+        let val = if *k == "count" {
+            json!([v[0] as u64])
+        } else if image {
+            json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>())
+        } else {
+            json!(v)
+        };
+        m.insert(k.to_string(), val);
+    }
+    Value::Object(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The histogram statistics equal the ones computed from the sorted values themselves.
+    #[test]
+    fn image_stats_equal_stats_of_the_pixels() {
+        let mut img = Image::default();
+        let frame: Vec<u8> = (0..300u32)
+            .map(|i| ((i * 37 + i / 3) % 251) as u8)
+            .collect();
+        img.add(&frame);
+        img.add(&frame[..150].repeat(2));
+        let s = img.summary();
+        for ch in 0..3 {
+            let mut v = Vector::new(1);
+            for f in [&frame[..], &frame[..150].repeat(2)[..]] {
+                for px in f.chunks_exact(3) {
+                    v.add(&[px[ch] as f64 / 255.0]);
+                }
+            }
+            let want = v.summary();
+            for ((k, got), (k2, w)) in s.iter().zip(&want) {
+                assert_eq!(k, k2);
+                if *k == "count" {
+                    assert_eq!(got[0], 2.0);
+                    continue;
+                }
+                let (g, w) = (got[ch], w[0]);
+                assert!((g - w).abs() <= 1e-15, "{k} ch {ch}: {g} vs {w}");
+            }
+        }
+    }
+}

@@ -1,0 +1,135 @@
+"""LeRobot's own loader on calvin-tool's export, offline (HF_HUB_OFFLINE=1): `LeRobotDataset(repo_id,
+root=...)` over numpy-written CALVIN data, both layouts, with and without videos. Every state and
+action value against numpy's float32 cast of the npz, the task text of every frame, delta_timestamps
+neighbours and their padding, decoded video frames against the npz pixels (exact with a lossless
+codec, within the stated bound with LeRobot's default AV1).
+
+Needs lerobot (and torch): run it through tests/lerobot/run.sh, which makes its own venv. Usage:
+    python tests/lerobot/check_lerobot.py CALVIN_TOOL [SIM_SAMPLE]
+"""
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ["HF_HUB_OFFLINE"] = "1"
+os.environ["HF_DATASETS_OFFLINE"] = "1"
+
+REPO = Path(__file__).resolve().parents[1].parent
+sys.path.insert(0, str(REPO / "tests" / "python"))
+
+import numpy as np  # noqa: E402
+import lerobot  # noqa: E402
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+import lerobot_ref as ref  # noqa: E402
+
+LOSSLESS = ["--video-codec", "libx264rgb", "--video-crf", "0", "--video-pix-fmt", "rgb24"]
+DELTAS = [-2, -1, 0, 1, 3]
+
+
+def check(root, folder, layout, videos, action="relative"):
+    exp = ref.expected_episodes(folder, layout)
+    st, env, act, ids = ref.expected_frames(folder, exp, action)
+    texts = [t for e in exp for t in e[4]]
+    ep_rows = []
+    for k, e in enumerate(exp):
+        ep_rows += [k] * (e[2] - e[1] + 1)
+    starts = np.concatenate([[0], np.cumsum([e[2] - e[1] + 1 for e in exp])])
+    t0 = time.time()
+    ds = LeRobotDataset("calvin/" + Path(folder).name, root=root)
+    assert len(ds) == len(ids) and ds.num_episodes == len(exp) and ds.fps == 30
+    stored = ds.hf_dataset.with_format("numpy")[:]
+    assert np.array_equal(stored["observation.state"], st)
+    assert np.array_equal(stored["observation.environment_state"], env)
+    assert np.array_equal(stored["action"], act)
+    assert np.array_equal(stored["calvin_frame"], ids)
+    video_keys = ds.meta.video_keys
+    assert video_keys == ([] if videos is None else [c for c, _ in ref.CAMERAS]), video_keys
+    pixels = {k: ref.npz_pixels(folder, npz, ids) for k, npz in ref.CAMERAS} if videos else {}
+    # every item through __getitem__: task text, values; videos decoded by LeRobot's backend
+    worst = {}
+    for i in range(len(ds)):
+        it = ds[i]
+        assert it["task"] == texts[i], (i, it["task"], texts[i])
+        assert np.array_equal(it["observation.state"].numpy(), st[i])
+        assert np.array_equal(it["action"].numpy(), act[i])
+        assert int(it["index"]) == i and int(it["episode_index"]) == ep_rows[i]
+        for k in video_keys:
+            got = np.round(it[k].numpy().transpose(1, 2, 0) * 255).astype(np.uint8)
+            d = np.abs(got.astype(np.int16) - pixels[k][i].astype(np.int16))
+            worst[k] = max(worst.get(k, 0.0), float(d.mean()))
+            if videos == "lossless":
+                assert d.max() == 0, (k, i)
+            else:
+                assert d.mean() <= ref.LOSSY_MEAN_ABS, (k, i, d.mean())
+    # delta_timestamps: neighbours inside the episode, clamped and flagged as padding outside it
+    fps = 30
+    dt = {"action": [d / fps for d in DELTAS], "observation.state": [d / fps for d in DELTAS]}
+    for k in video_keys:
+        dt[k] = [-1 / fps, 0.0]
+    dq = LeRobotDataset("calvin/" + Path(folder).name, root=root, delta_timestamps=dt)
+    for i in list(range(0, len(ds), max(1, len(ds) // 97))) + [len(ds) - 1]:
+        it = dq[i]
+        e = ep_rows[i]
+        lo, hi = starts[e], starts[e + 1]
+        want = [min(max(i + d, lo), hi - 1) for d in DELTAS]
+        pad = [not (lo <= i + d < hi) for d in DELTAS]
+        assert np.array_equal(it["action"].numpy(), act[want]), i
+        assert np.array_equal(it["observation.state"].numpy(), st[want]), i
+        assert it["action_is_pad"].tolist() == pad, i
+        for k in video_keys:
+            prev = [min(max(i - 1, lo), hi - 1), i]
+            got = np.round(it[k].numpy().transpose(0, 2, 3, 1) * 255).astype(np.uint8)
+            d = np.abs(got.astype(np.int16) - pixels[k][prev].astype(np.int16))
+            assert d.max() == 0 if videos == "lossless" else d.mean() <= ref.LOSSY_MEAN_ABS, (k, i)
+            assert it[f"{k}_is_pad"].tolist() == [i - 1 < lo, False]
+    s = ds.meta.stats
+    assert s["observation.state"]["min"].tolist() == st.astype(np.float64).min(0).tolist()
+    if videos:
+        assert s["observation.images.static"]["mean"].shape == (3, 1, 1)
+    tag = {None: "state only", "lossless": "videos libx264rgb crf 0", "lossy": "videos AV1 (default)"}[videos]
+    extra = "".join(f", {k.split('.')[-1]} mean |err| max {v:.2f}" for k, v in worst.items())
+    print(f"  ok {Path(folder).parent.name}/{Path(folder).name} {layout:11s} {tag:24s}: {len(ds)} frames, "
+          f"{ds.num_episodes} episodes, {len(ds.meta.tasks)} tasks, every item + delta_timestamps "
+          f"({time.time() - t0:.1f} s{extra})")
+
+
+def main():
+    tool = sys.argv[1]
+    sim = Path(sys.argv[2]) if len(sys.argv) > 2 else None
+    from lerobot.datasets.video_utils import get_safe_default_codec
+    print(f"lerobot {lerobot.__version__}, codebase v3.0, video backend {get_safe_default_codec()}")
+    cases = [(REPO / "fixtures" / "mini_D", s) for s in ("training", "validation")]
+    if sim and sim.is_dir():
+        cases.append((sim, "training"))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for n, (src, split) in enumerate(cases):
+            for layout in ("annotations", "recordings"):
+                for videos, flags in ((None, ["--images", "none"]), ("lossless", LOSSLESS), ("lossy", [])):
+                    if videos == "lossy" and src.name != "calvin_sim_sample" and split != "training":
+                        continue
+                    out = tmp / f"{n}-{layout}-{videos}"
+                    subprocess.run([tool, "convert", src, "--out", out, "--to", "lerobot", "--splits", split,
+                                    "--lerobot-episodes", layout, "--quiet", *flags], check=True)
+                    check(out / "lerobot" / split, src / split, layout, videos)
+        # files rolled small, two per chunk folder: LeRobot finds every episode's file and offset
+        out = tmp / "rolled"
+        subprocess.run([tool, "convert", cases[0][0], "--out", out, "--to", "lerobot", "--quiet", *LOSSLESS,
+                        "--lerobot-data-file-mb", "0.02", "--lerobot-video-file-mb", "0.3",
+                        "--lerobot-chunk-size", "2"], check=True)
+        root = out / "lerobot" / "training"
+        n_data = len(list((root / "data").glob("*/*.parquet")))
+        n_vid = len(list((root / "videos").glob("*/*/*.mp4")))
+        assert n_data >= 3 and n_vid >= 3, (n_data, n_vid)
+        print(f"  rolled: {n_data} data files, {n_vid} video files in chunk folders of 2")
+        check(root, cases[0][0] / "training", "annotations", "lossless")
+    print("LeRobot's loader read every export")
+
+
+if __name__ == "__main__":
+    main()

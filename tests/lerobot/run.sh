@@ -1,0 +1,15 @@
+#!/usr/bin/env bash
+# LeRobot's own loader on our export (tests/lerobot/check_lerobot.py). Not part of tests/run.sh:
+# lerobot needs torch (~1.5 GB of wheels), so it gets a venv of its own, .venv-lerobot, made on
+# first use. Needs ffmpeg (Debian's package) for the video cases.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+PY=.venv-lerobot/bin/python
+if [ ! -x "$PY" ] || ! "$PY" -c "import lerobot, yaml" 2>/dev/null; then
+  echo "tests/lerobot/run.sh: creating .venv-lerobot with lerobot 0.4.4 (torch included: several minutes)" >&2
+  python3 -m venv .venv-lerobot
+  "$PY" -m pip install --quiet --disable-pip-version-check "lerobot==0.4.4" pyyaml
+fi
+[ -x target/release/calvin-tool ] || cargo build --release --locked
+SAMPLE="${CALVIN_SIM_SAMPLE:-$(cd .. && pwd)/shared/data/calvin_sim_sample}"
+HF_HUB_OFFLINE=1 "$PY" tests/lerobot/check_lerobot.py "$PWD/target/release/calvin-tool" "$SAMPLE"

@@ -1,0 +1,364 @@
+"""convert --to lerobot: the LeRobot v3.0 invariants, read with pyarrow, pandas and `datasets`
+(LeRobot's own stack without torch), against numpy's reading of the npz. LeRobot's loader itself
+runs in tests/lerobot/check_lerobot.py (torch is too big for every run)."""
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+import calvin_numpy as cn
+import lerobot_ref as ref
+from conftest import FIXTURES, dataset_path
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+os.environ.setdefault("HF_DATASETS_OFFLINE", "1")
+import datasets  # noqa: E402
+
+needs_ffmpeg = pytest.mark.skipif(shutil.which("ffmpeg") is None,
+                                  reason="ffmpeg not on PATH (.ci/run installs Debian's ffmpeg)")
+LOSSLESS = ["--video-codec", "libx264rgb", "--video-crf", "0", "--video-pix-fmt", "rgb24"]
+
+
+def hf_features(features):
+    """LeRobot's get_hf_features_from_features: what its loader casts the data files to."""
+    out = {}
+    for k, ft in features.items():
+        if ft["dtype"] == "video":
+            continue
+        if ft["shape"] == [1]:
+            out[k] = datasets.Value(ft["dtype"])
+        else:
+            out[k] = datasets.Sequence(length=ft["shape"][0], feature=datasets.Value(ft["dtype"]))
+    return datasets.Features(out)
+
+
+def load_data(root, cache):
+    """The frames as LeRobot's load_nested_dataset loads them: every data file, sorted, cast."""
+    inf = ref.info(root)
+    paths = sorted((root / "data").glob("*/*.parquet"))
+    ds = datasets.Dataset.from_parquet([str(p) for p in paths], features=hf_features(inf["features"]),
+                                       cache_dir=str(cache))
+    return ds.with_format("numpy")[:], paths
+
+
+def load_episodes(root):
+    paths = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    return pd.concat([pd.read_parquet(p) for p in paths], ignore_index=True), paths
+
+
+def check_dataset(root, folder, layout, task_text="instruction", action="relative", videos=None,
+                  cache=None):
+    """Every invariant of one exported split. videos: None, "lossless" or "lossy"."""
+    exp = ref.expected_episodes(folder, layout, task_text)
+    inf = ref.info(root)
+    n = sum(e[2] - e[1] + 1 for e in exp)
+    assert inf["codebase_version"] == "v3.0" and inf["fps"] == 30 and inf["robot_type"] == "franka"
+    assert inf["total_episodes"] == len(exp) and inf["total_frames"] == n
+    assert set(inf["splits"]) <= {"train", "validation"} and list(inf["splits"].values()) == [f"0:{len(exp)}"]
+    assert (inf["video_path"] is None) == (videos is None)
+    video_keys = [k for k, ft in inf["features"].items() if ft["dtype"] == "video"]
+    assert video_keys == ([] if videos is None else [c for c, _ in ref.CAMERAS])
+
+    tab, data_paths = load_data(root, cache)
+    st, env, act, ids = ref.expected_frames(folder, exp, action)
+    assert np.array_equal(tab["index"], np.arange(n))
+    assert np.array_equal(tab["calvin_frame"], ids)
+    # float32 as LeRobot stores them: numpy's cast of the npz float64, bit for bit
+    assert tab["observation.state"].dtype == np.float32
+    assert np.array_equal(tab["observation.state"], st)
+    assert np.array_equal(tab["observation.environment_state"], env)
+    assert np.array_equal(tab["action"], act)
+    ep_of_row = np.concatenate([np.full(e[2] - e[1] + 1, k) for k, e in enumerate(exp)])
+    fi = np.concatenate([np.arange(e[2] - e[1] + 1) for e in exp])
+    assert np.array_equal(tab["episode_index"], ep_of_row) and np.array_equal(tab["frame_index"], fi)
+    assert np.array_equal(tab["timestamp"], (fi / 30).astype(np.float32))
+
+    # tasks: the text is the pandas index (LeRobot: tasks.iloc[task_index].name)
+    tasks = pd.read_parquet(root / "meta" / "tasks.parquet")
+    assert tasks.index.name == "task" and list(tasks.columns) == ["task_index"]
+    assert tasks["task_index"].tolist() == list(range(len(tasks))) == list(range(inf["total_tasks"]))
+    want_text = [t for e in exp for t in e[4]]
+    got_text = [tasks.iloc[i].name for i in tab["task_index"]]
+    assert got_text == want_text
+    assert list(tasks.index) == ref.first_appearance(want_text)
+
+    # episodes: exact ranges, the data file that holds them, tasks, the CALVIN provenance
+    eps, _ = load_episodes(root)
+    assert eps["episode_index"].tolist() == list(range(len(exp)))
+    lengths = [e[2] - e[1] + 1 for e in exp]
+    assert eps["length"].tolist() == lengths
+    assert eps["dataset_from_index"].tolist() == np.concatenate([[0], np.cumsum(lengths)[:-1]]).tolist()
+    assert (eps["dataset_to_index"] - eps["dataset_from_index"]).tolist() == lengths
+    file_rows, start = {}, 0
+    for p in data_paths:
+        k = pq.read_metadata(p).num_rows
+        file_rows[(int(p.parent.name[6:]), int(p.stem[5:]))] = (start, start + k)
+        start += k
+    for _, e in eps.iterrows():
+        lo, hi = file_rows[(e["data/chunk_index"], e["data/file_index"])]
+        assert lo <= e["dataset_from_index"] and e["dataset_to_index"] <= hi
+    assert [list(t) for t in eps["tasks"]] == [ref.first_appearance(e[4]) for e in exp]
+    assert eps["calvin/recording"].tolist() == [e[0] for e in exp]
+    assert eps["calvin/first_frame"].tolist() == [e[1] for e in exp]
+    assert eps["calvin/last_frame"].tolist() == [e[2] for e in exp]
+    assert eps["calvin/scene"].tolist() == [e[3] for e in exp]
+
+    # stats: exact, of the stored values; per episode too
+    sj = ref.stats(root)
+    assert set(sj) == set(inf["features"])
+    for k in ["observation.state", "observation.environment_state", "action", "timestamp", "frame_index",
+              "episode_index", "index", "task_index", "calvin_frame"]:
+        ref.check_vector_stats(sj[k], tab[k])
+    for _, row in eps.iterrows():
+        lo, hi = row["dataset_from_index"], row["dataset_to_index"]
+        for f in ["observation.state", "action"]:
+            x = tab[f][lo:hi].astype(np.float64)
+            assert row[f"stats/{f}/min"].tolist() == x.min(0).tolist()
+            assert row[f"stats/{f}/q50"].tolist() == np.quantile(x, 0.5, axis=0).tolist()
+            assert row[f"stats/{f}/count"].tolist() == [hi - lo]
+            np.testing.assert_allclose(row[f"stats/{f}/mean"], x.mean(0), rtol=1e-12, atol=1e-15)
+
+    # the annotation windows, kept whatever the layout
+    anns = pd.read_parquet(root / "meta" / "calvin_annotations.parquet")
+    ra = ref.annotations(folder)
+    assert anns["start_frame"].tolist() == [a[0] for a in ra] and anns["end_frame"].tolist() == [a[1] for a in ra]
+    assert anns["instruction"].tolist() == [a[3] for a in ra] and anns["task"].tolist() == [a[2] for a in ra]
+    for a in anns.itertuples():
+        if pd.isna(a.episode_index):
+            continue
+        rows = np.arange(int(a.dataset_from_index), int(a.dataset_to_index))
+        assert np.array_equal(tab["calvin_frame"][rows], np.arange(a.start_frame, a.end_frame))
+        assert (tab["episode_index"][rows] == a.episode_index).all()
+
+    if videos is None:
+        assert not (root / "videos").exists()
+        return
+    for (key, npz_key) in ref.CAMERAS:
+        ft = inf["features"][key]
+        assert ft["info"]["video.fps"] == 30 and ft["info"]["video.codec"] == ("h264" if videos == "lossless" else "av1")
+        px = ref.npz_pixels(folder, npz_key, ids)
+        ref.check_image_stats(sj[key], px)
+        by_file = {}
+        for _, e in eps.iterrows():
+            f = (e[f"videos/{key}/chunk_index"], e[f"videos/{key}/file_index"])
+            by_file.setdefault(f, []).append(e)
+        for (c, fidx), rows in by_file.items():
+            frames = ref.decode(root / "videos" / key / f"chunk-{c:03d}" / f"file-{fidx:03d}.mp4")
+            t = 0.0
+            for e in rows:
+                # episodes follow each other in the file, timestamps exact multiples of 1/30
+                assert e[f"videos/{key}/from_timestamp"] == pytest.approx(t, abs=1e-9)
+                assert e[f"videos/{key}/to_timestamp"] == pytest.approx(t + e["length"] / 30, abs=1e-9)
+                t = e[f"videos/{key}/to_timestamp"]
+            assert len(frames) == sum(e["length"] for e in rows)
+            lo = rows[0]["dataset_from_index"]
+            hi = rows[-1]["dataset_to_index"]
+            ref.compare_pixels(frames, px[lo:hi], videos == "lossless")
+
+
+def export(tool, src, out, *extra):
+    tool("convert", src, "--out", out, "--to", "lerobot", "--quiet", *extra)
+    return out / "lerobot"
+
+
+def split_folder(src, split):
+    return Path(src) / split
+
+
+def test_state_only_both_layouts_mini_d(tool, tmp_path):
+    src = FIXTURES / "mini_D"
+    for layout in ["annotations", "recordings"]:
+        out = export(tool, src, tmp_path / layout, "--images", "none", "--lerobot-episodes", layout)
+        for split in ["training", "validation"]:
+            check_dataset(out / split, src / split, layout, cache=tmp_path / "cache")
+    # task names and absolute actions by flag
+    out = export(tool, src, tmp_path / "names", "--images", "none", "--lerobot-task", "name",
+                 "--lerobot-action", "absolute")
+    check_dataset(out / "training", src / "training", "annotations", task_text="name", action="absolute",
+                  cache=tmp_path / "cache")
+
+
+def test_rolled_files_and_chunks_cluster(tool, tmp_path, cluster_data):
+    """~3,000 frames with gaps and overlapping windows; files rolled small and 2 per chunk folder."""
+    for layout in ["annotations", "recordings"]:
+        out = export(tool, cluster_data, tmp_path / layout, "--images", "none", "--lerobot-episodes", layout,
+                     "--lerobot-data-file-mb", "0.05", "--lerobot-chunk-size", "2")
+        for split in ["training", "validation"]:
+            if not (cluster_data / split).is_dir():
+                continue
+            root = out / split
+            files = sorted((root / "data").glob("*/*.parquet"))
+            if split == "training":
+                assert len(files) >= 3 and (root / "data" / "chunk-001").is_dir(), files
+            assert all(len(list(d.iterdir())) <= 2 for d in (root / "data").iterdir())
+            check_dataset(root, cluster_data / split, layout, cache=tmp_path / "cache")
+
+
+@needs_ffmpeg
+def test_videos_lossless_and_default_mini_d(tool, tmp_path):
+    src = FIXTURES / "mini_D"
+    out = export(tool, src, tmp_path / "lossless", *LOSSLESS, "--lerobot-video-file-mb", "0.3")
+    root = out / "training"
+    assert len(list((root / "videos" / "observation.images.static").glob("*/*.mp4"))) >= 2
+    check_dataset(root, src / "training", "annotations", videos="lossless", cache=tmp_path / "cache")
+    out = export(tool, src, tmp_path / "rec", *LOSSLESS, "--lerobot-episodes", "recordings")
+    check_dataset(out / "validation", src / "validation", "recordings", videos="lossless", cache=tmp_path / "cache")
+
+
+@needs_ffmpeg
+def test_videos_default_codec_sim_sample(tool, tmp_path):
+    """CALVIN's own renders with LeRobot's default encoding (AV1 crf 30): within the stated bound."""
+    src = dataset_path("sim_sample")
+    out = export(tool, src, tmp_path / "av1")
+    for split in ["training", "validation"]:
+        check_dataset(out / split, src / split, "annotations", videos="lossy", cache=tmp_path / "cache")
+    out = export(tool, src, tmp_path / "rec", *LOSSLESS, "--lerobot-episodes", "recordings")
+    check_dataset(out / "training", src / "training", "recordings", videos="lossless", cache=tmp_path / "cache")
+
+
+def copy_split(src, dst):
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_recording_without_annotations_is_left_out_and_said(tool, tmp_path):
+    root = tmp_path / "data"
+    copy_split(FIXTURES / "mini_D", root)
+    folder = root / "training"
+    p = folder / "lang_annotations" / "auto_lang_ann.npy"
+    a = cn.load_obj(p)
+    keep = [i for i, (s, e) in enumerate(a["info"]["indx"]) if not (150 <= s <= 189)]
+    a["info"]["indx"] = [a["info"]["indx"][i] for i in keep]
+    for k in a["language"]:
+        a["language"][k] = [a["language"][k][i] for i in keep] if k != "emb" else a["language"][k][keep]
+    np.save(p, a, allow_pickle=True)
+    out = tmp_path / "out"
+    r = tool("convert", folder, "--out", out, "--to", "lerobot", "--images", "none")
+    assert "1 of 3 recordings (40 frames) have no language annotation and are left out" in r.stderr
+    check_dataset(out / "lerobot" / "training", folder, "annotations", cache=tmp_path / "cache")
+    eps, _ = load_episodes(out / "lerobot" / "training")
+    assert 1 not in eps["calvin/recording"].tolist()
+    # ... and the recordings layout keeps it, as "play"
+    out2 = tmp_path / "out2"
+    tool("convert", folder, "--out", out2, "--to", "lerobot", "--images", "none", "--lerobot-episodes",
+         "recordings", "--quiet")
+    eps, _ = load_episodes(out2 / "lerobot" / "training")
+    assert eps["tasks"][1].tolist() == ["play"]
+
+
+def assert_untouched(out, before):
+    assert snapshot(out) == before
+    assert not [p for p in out.rglob("*") if ".staging" in p.name or p.name.endswith(".tmp")]
+
+
+def snapshot(out):
+    """Every file's bytes (the lock file holds the last run's PID, not output)."""
+    return {p.relative_to(out): p.read_bytes() for p in out.rglob("*")
+            if p.is_file() and p.name != ".calvin-tool.lock"}
+
+
+def test_bad_input_never_leaves_a_half_written_dataset(tool, tmp_path):
+    src = FIXTURES / "mini_D"
+    out = tmp_path / "out"
+    tool("convert", src, "--out", out, "--to", "lerobot", "--images", "none", "--quiet")
+    before = snapshot(out)
+    # a split without any annotation, in the annotations layout
+    bare = tmp_path / "bare"
+    copy_split(src / "training", bare)
+    shutil.rmtree(bare / "lang_annotations")
+    shutil.rmtree(bare / "lang_clip_ViTB32")
+    r = tool("convert", bare, "--out", out, "--to", "lerobot", "--images", "none", "--force", check=False)
+    assert r.returncode == 2 and "has no language annotations" in r.stderr and "recordings" in r.stderr
+    assert_untouched(out, before)
+    # an empty split
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    np.save(empty / "ep_start_end_ids.npy", np.zeros((0, 2), dtype=np.int64))
+    r = tool("convert", empty, "--out", out, "--to", "lerobot", "--images", "none", "--force", check=False)
+    assert r.returncode == 2 and ("empty" in r.stderr.lower() or "no frames" in r.stderr), r.stderr
+    assert_untouched(out, before)
+    # videos need the npz: our Parquet holds no camera frames
+    pq_out = tmp_path / "pq"
+    tool("convert", src, "--out", pq_out, "--to", "parquet", "--quiet")
+    r = tool("convert", pq_out, "--out", out, "--to", "lerobot", "--force", check=False)
+    assert r.returncode == 2 and "--images none" in r.stderr
+    assert_untouched(out, before)
+    # no sharding yet
+    r = tool("convert", src, "--out", tmp_path / "sh", "--to", "lerobot", "--num-shards", "2", "--shard-index", "0",
+             check=False)
+    assert r.returncode == 2 and "does not shard" in r.stderr and not (tmp_path / "sh" / "lerobot").exists()
+
+
+def run_with_path(tool, path_dirs, *args):
+    from conftest import tool_path
+    env = dict(os.environ, PATH=os.pathsep.join(map(str, path_dirs)))
+    return subprocess.run([str(tool_path()), *map(str, args)], capture_output=True, text=True, env=env)
+
+
+@needs_ffmpeg
+def test_ffmpeg_missing_or_failing(tool, tmp_path):
+    src = FIXTURES / "mini_D"
+    out = tmp_path / "out"
+    tool("convert", src, "--out", out, "--to", "lerobot", *LOSSLESS, "--quiet")
+    before = snapshot(out)
+    # missing: a PATH without ffmpeg fails before a frame is read
+    nobin = tmp_path / "nobin"
+    nobin.mkdir()
+    r = run_with_path(tool, [nobin], "convert", src, "--out", out, "--to", "lerobot", "--force")
+    assert r.returncode == 2 and "ffmpeg not found on PATH" in r.stderr and "--images none" in r.stderr, r.stderr
+    assert_untouched(out, before)
+    # failing mid-episode: an ffmpeg that takes ~40 frames, then dies with a message
+    fake = tmp_path / "fakebin"
+    fake.mkdir()
+    real = shutil.which("ffmpeg")
+    (fake / "ffmpeg").write_text(
+        "#!/bin/sh\n"
+        f'if [ "$1" = -version ]; then exec {real} "$@"; fi\n'
+        "head -c 1600000 >/dev/null\n"
+        "echo 'simulated encoder crash' >&2\n"
+        "exit 1\n")
+    (fake / "ffmpeg").chmod(0o755)
+    r = run_with_path(tool, [fake, "/usr/bin", "/bin"], "convert", src, "--out", out, "--to", "lerobot",
+                      "--force", *LOSSLESS)
+    assert r.returncode == 2, r.stderr
+    assert "simulated encoder crash" in r.stderr and ".mp4" in r.stderr and "panick" not in r.stderr
+    assert_untouched(out, before)
+
+
+def test_skip_bad_cuts_around_a_truncated_frame(tool, tmp_path):
+    """--skip-bad: the bad frame is in no episode, windows holding it are dropped (and listed), the rest
+    is exported as without the fault."""
+    root = tmp_path / "data"
+    copy_split(FIXTURES / "mini_D", root)
+    bad = root / "training" / "episode_0000120.npz"
+    bad.write_bytes(bad.read_bytes()[:2000])
+    out = tmp_path / "out"
+    r = tool("convert", root, "--out", out, "--to", "lerobot", "--images", "none", check=False)
+    assert r.returncode == 2 and "episode_0000120.npz" in r.stderr and not out.exists()
+    tool("convert", root, "--out", out, "--to", "lerobot", "--images", "none", "--skip-bad", "--quiet")
+    ds = out / "lerobot" / "training"
+    tab, _ = load_data(ds, tmp_path / "cache")
+    assert 120 not in tab["calvin_frame"].tolist()
+    kept = [i for i, a in enumerate(ref.annotations(root / "training")) if not a[0] <= 120 < a[1]]
+    eps, _ = load_episodes(ds)
+    assert eps["calvin/annotation"].tolist() == kept
+    dropped = [p for p in json.loads((out / "problems.json").read_text())["problems"]
+               if p["kind"] == "annotation" and "/lang_annotations/" in p["file"]]
+    assert len(dropped) == len(ref.annotations(root / "training")) - len(kept)
+    # every kept window is exported exactly as from the intact data
+    clean = export(tool, FIXTURES / "mini_D", tmp_path / "clean", "--images", "none") / "training"
+    ctab, _ = load_data(clean, tmp_path / "cache")
+    ceps, _ = load_episodes(clean)
+    for _, e in eps.iterrows():
+        c = ceps.iloc[int(e["calvin/annotation"])]
+        a, b = e["dataset_from_index"], e["dataset_to_index"]
+        ca, cb = c["dataset_from_index"], c["dataset_to_index"]
+        assert np.array_equal(tab["observation.state"][a:b], ctab["observation.state"][ca:cb])
+        assert np.array_equal(tab["calvin_frame"][a:b], ctab["calvin_frame"][ca:cb])
