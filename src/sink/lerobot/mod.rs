@@ -308,6 +308,9 @@ struct EpisodeRow {
     stats: Vec<Summary>,
 }
 
+/// One column's statistics in each episode, and in the dataset.
+type ColumnStats = (Vec<stats::Stats>, stats::Stats);
+
 /// `stat -> per-dimension values`, in [`stats::STATS`] order.
 type Summary = Vec<(&'static str, Vec<f64>)>;
 
@@ -609,7 +612,43 @@ pub fn write_split(
         progress(n as u64);
         Ok(())
     })?;
-    // Statistics of rows lo..hi of every feature, in feature order (cameras from `img`).
+    // Statistics without a copy of the values, one column per task: each episode's slice is
+    // summed, then sorted in place for its quantiles; the dataset's sum merges the episodes'
+    // exact sums, and the column, now sorted runs, is sorted whole (merging the runs).
+    let ranges: Vec<(usize, usize)> = rows
+        .iter()
+        .map(|r| (r.from as usize, (r.from + r.length) as usize))
+        .collect();
+    let columns: Vec<ColumnStats> = values
+        .par_iter_mut()
+        .map(|col| {
+            let mut all = crate::derive::stats::Partial::default();
+            let per = ranges
+                .iter()
+                .map(|&(lo, hi)| {
+                    let (p, st) = stats::of_slice(&mut col[lo..hi]);
+                    all.merge(&p);
+                    st
+                })
+                .collect();
+            col.sort_unstable_by(f64::total_cmp);
+            (per, stats::of_sorted(&all, col))
+        })
+        .collect();
+    drop(values);
+    // A feature's summary from its columns (first at `at`), or its camera's histograms.
+    let summary = |f: &Feature,
+                   at: usize,
+                   pick: &dyn Fn(&ColumnStats) -> stats::Stats,
+                   img: &[stats::Image]| match f.kind {
+        Kind::Video(c) => img[c].summary(),
+        _ => stats::summary(
+            &columns[at..at + width(f)]
+                .iter()
+                .map(pick)
+                .collect::<Vec<_>>(),
+        ),
+    };
     let starts: Vec<usize> = feats
         .iter()
         .scan(0, |acc, f| {
@@ -618,35 +657,13 @@ pub fn write_split(
             Some(s)
         })
         .collect();
-    // Each episode's columns (sorted by its summary), then the dataset's: the episodes' exact
-    // sums merged and their sorted runs concatenated (the sort merges runs in linear time).
-    let mut per_episode: Vec<Vec<stats::Vector>> = rows
-        .par_iter()
-        .map(|r| {
-            let (lo, hi) = (r.from as usize, (r.from + r.length) as usize);
-            feats
-                .iter()
-                .zip(&starts)
-                .map(|(f, &at)| {
-                    stats::Vector::of(values[at..at + width(f)].iter().map(|v| &v[lo..hi]))
-                })
-                .collect()
-        })
-        .collect();
-    drop(values);
-    rows.par_iter_mut()
-        .zip(per_episode.par_iter_mut())
-        .zip(&hists)
-        .for_each(|((r, cols), h)| {
-            r.stats = feats
-                .iter()
-                .zip(cols.iter_mut())
-                .map(|(f, v)| match f.kind {
-                    Kind::Video(c) => h[c].summary(),
-                    _ => v.summary(),
-                })
-                .collect();
-        });
+    for (e, (r, h)) in rows.iter_mut().zip(&hists).enumerate() {
+        r.stats = feats
+            .iter()
+            .zip(&starts)
+            .map(|(f, &at)| summary(f, at, &|c| c.0[e], h))
+            .collect();
+    }
     let mut all_images = vec![stats::Image::default(); videos.len()];
     for h in &hists {
         for (a, b) in all_images.iter_mut().zip(h) {
@@ -654,20 +671,11 @@ pub fn write_split(
         }
     }
     let total: Vec<Summary> = feats
-        .par_iter()
-        .enumerate()
-        .map(|(i, f)| match f.kind {
-            Kind::Video(c) => all_images[c].summary(),
-            _ => {
-                let mut all = stats::Vector::new(width(f));
-                for ep in &per_episode {
-                    all.absorb(&ep[i]);
-                }
-                all.summary()
-            }
-        })
+        .iter()
+        .zip(&starts)
+        .map(|(f, &at)| summary(f, at, &|c| c.1, &all_images))
         .collect();
-    drop(per_episode);
+    drop(columns);
     let mut written = data.finish()?;
     let mut video_info = Vec::new();
     for v in &mut videos {

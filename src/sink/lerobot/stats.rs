@@ -4,76 +4,49 @@
 
 use serde_json::{json, Value};
 
-use crate::derive::stats::{quantile, Column, QUANTILES};
+use crate::derive::stats::{quantile, Partial, QUANTILES};
 
 /// The stat names in the order LeRobot writes them.
 pub const STATS: [&str; 10] = [
     "min", "max", "mean", "std", "count", "q01", "q10", "q50", "q90", "q99",
 ];
 
-/// One numeric feature's per-dimension columns.
-#[derive(Debug, Default)]
-pub struct Vector {
-    pub dims: Vec<Column>,
+/// One column's statistics: count, then min, max, mean, std, q01..q99 ([`STATS`] without count).
+pub type Stats = (u64, [f64; 9]);
+
+/// The statistics of `sorted` (ascending) whose exact sums are `p`.
+pub fn of_sorted(p: &Partial, sorted: &[f64]) -> Stats {
+    let mut v = [p.min, p.max, p.mean(), p.std(), 0.0, 0.0, 0.0, 0.0, 0.0];
+    for (k, (_, q)) in QUANTILES.iter().enumerate() {
+        v[4 + k] = quantile(sorted, *q);
+    }
+    (p.count, v)
 }
 
-impl Vector {
-    pub fn new(n: usize) -> Vector {
-        Vector {
-            dims: (0..n).map(|_| Column::default()).collect(),
-        }
+/// The statistics of a slice, which is left sorted; and its exact sums (to merge).
+pub fn of_slice(values: &mut [f64]) -> (Partial, Stats) {
+    let mut p = Partial::default();
+    for &x in values.iter() {
+        p.add(x);
     }
+    values.sort_unstable_by(f64::total_cmp);
+    let st = of_sorted(&p, values);
+    (p, st)
+}
 
-    pub fn add(&mut self, row: &[f64]) {
-        for (c, &x) in self.dims.iter_mut().zip(row) {
-            c.add(x);
+/// A feature's summary from the statistics of its columns (one per dimension).
+pub fn summary(cols: &[Stats]) -> Vec<(&'static str, Vec<f64>)> {
+    let mut out = Vec::with_capacity(STATS.len());
+    let mut k = 0;
+    for name in STATS {
+        if name == "count" {
+            out.push((name, vec![cols.first().map_or(0, |c| c.0) as f64]));
+        } else {
+            out.push((name, cols.iter().map(|c| c.1[k]).collect()));
+            k += 1;
         }
     }
-
-    pub fn absorb(&mut self, o: &Vector) {
-        for (c, d) in self.dims.iter_mut().zip(&o.dims) {
-            c.partial.merge(&d.partial);
-            c.values.extend_from_slice(&d.values);
-        }
-    }
-
-    /// The statistics of columns of values.
-    pub fn of<'a>(cols: impl Iterator<Item = &'a [f64]>) -> Vector {
-        Vector {
-            dims: cols
-                .map(|v| {
-                    let mut c = Column::default();
-                    for &x in v {
-                        c.partial.add(x);
-                    }
-                    c.values = v.to_vec();
-                    c
-                })
-                .collect(),
-        }
-    }
-
-    /// `stat -> per-dimension values` (count: one value), in [`STATS`] order.
-    pub fn summary(&mut self) -> Vec<(&'static str, Vec<f64>)> {
-        for c in &mut self.dims {
-            c.values.sort_by(f64::total_cmp);
-        }
-        let per = |f: &dyn Fn(&Column) -> f64| self.dims.iter().map(f).collect::<Vec<f64>>();
-        let mut out = vec![
-            ("min", per(&|c| c.partial.min)),
-            ("max", per(&|c| c.partial.max)),
-            ("mean", per(&|c| c.partial.mean())),
-            ("std", per(&|c| c.partial.std())),
-            (
-                "count",
-                vec![self.dims.first().map_or(0, |c| c.partial.count) as f64],
-            ),
-        ];
-        for (k, q) in QUANTILES {
-            out.push((k, per(&|c| quantile(&c.values, q))));
-        }
-        out
-    }
+    out
 }
 
 /// Per-channel pixel histograms of one camera.
@@ -214,13 +187,13 @@ mod tests {
         img.add(&frame[..150].repeat(2));
         let s = img.summary();
         for ch in 0..3 {
-            let mut v = Vector::new(1);
+            let mut v: Vec<f64> = Vec::new();
             for f in [&frame[..], &frame[..150].repeat(2)[..]] {
                 for px in f.chunks_exact(3) {
-                    v.add(&[px[ch] as f64 / 255.0]);
+                    v.push(px[ch] as f64 / 255.0);
                 }
             }
-            let want = v.summary();
+            let want = summary(&[of_slice(&mut v).1]);
             for ((k, got), (k2, w)) in s.iter().zip(&want) {
                 assert_eq!(k, k2);
                 if *k == "count" {
