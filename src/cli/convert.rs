@@ -158,6 +158,11 @@ pub fn run(a: Args) -> Result<ExitCode> {
         a.to.contains(&Target::Lerobot),
     );
     let lerobot_videos = to_lerobot && a.images == mcap_sink::Images::Raw;
+    if a.tactile && !to_mcap {
+        return Err(Error::msg(
+            "--tactile is for MCAP: the LeRobot export leaves depth and tactile images out (docs/lerobot.md)",
+        ));
+    }
     if to_lerobot && a.num_shards.is_some() {
         return Err(Error::msg(
             "--to lerobot does not shard yet: run it without --num-shards (LeRobot's episode and \

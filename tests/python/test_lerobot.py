@@ -255,7 +255,8 @@ def test_recording_without_annotations_is_left_out_and_said(tool, tmp_path):
 
 def assert_untouched(out, before):
     assert snapshot(out) == before
-    assert not [p for p in out.rglob("*") if ".staging" in p.name or p.name.endswith(".tmp")]
+    assert not [p for p in out.rglob("*") if p.name.endswith(".tmp")]
+    assert not [p for p in out.parent.iterdir() if "calvin-tool-staging" in p.name]
 
 
 def snapshot(out):
@@ -289,6 +290,10 @@ def test_bad_input_never_leaves_a_half_written_dataset(tool, tmp_path):
     tool("convert", src, "--out", pq_out, "--to", "parquet", "--quiet")
     r = tool("convert", pq_out, "--out", out, "--to", "lerobot", "--force", check=False)
     assert r.returncode == 2 and "--images none" in r.stderr
+    assert_untouched(out, before)
+    # depth and tactile are not exported: asking for them is refused, not ignored
+    r = tool("convert", src, "--out", out, "--to", "lerobot", "--tactile", "--force", check=False)
+    assert r.returncode == 2 and "leaves depth and tactile images out" in r.stderr
     assert_untouched(out, before)
     # no sharding yet
     r = tool("convert", src, "--out", tmp_path / "sh", "--to", "lerobot", "--num-shards", "2", "--shard-index", "0",

@@ -260,6 +260,30 @@ def test_sigint_and_sigterm_clean_up_and_exit_128_plus_signal(tmp_path, sig, cod
     assert p.returncode == code and not fresh.exists() and not staging_left(fresh)
 
 
+def test_sigint_during_a_video_export_stops_ffmpeg_and_leaves_nothing(tmp_path):
+    if not shutil.which("ffmpeg"):
+        pytest.skip("ffmpeg not on PATH (.ci/run installs Debian's ffmpeg)")
+    out = tmp_path / "fresh"
+    # LeRobot's default AV1: seconds of encoding for mini_D, so the signal lands mid-episode
+    p = start("convert", MINI, "--out", out, "--to", "lerobot", "--quiet")
+    wait_for_lock(p, out)
+    time.sleep(1.0)
+    assert p.poll() is None, "finished before the signal"
+    p.send_signal(signal.SIGINT)
+    err = p.communicate(timeout=20)[1].decode()
+    assert p.returncode == 130 and "interrupted by SIGINT" in err, err
+    assert not out.exists() and not staging_left(out)
+    # no ffmpeg left behind writing into the staging folder
+    left = []
+    for c in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if str(tmp_path) in c.read_bytes().decode(errors="replace"):
+                left.append(c.parent.name)
+        except OSError:
+            pass
+    assert not left, f"processes still writing under {tmp_path}: {left}"
+
+
 def test_outputs_are_byte_identical_across_reruns_and_thread_counts(tmp_path):
     trees = {}
     for threads in ("1", "2", "3", "16", "2"):
@@ -294,10 +318,22 @@ def small_disk(tmp_path):
     subprocess.run(["umount", "-l", str(mnt)], check=False)
 
 
-@pytest.mark.parametrize("to", ["parquet", "mcap"])
+LEROBOT_LOSSLESS = ["--video-codec", "libx264rgb", "--video-crf", "0", "--video-pix-fmt", "rgb24"]
+FULL_DISK_RUNS = {
+    "parquet": ["--to", "parquet"],
+    "mcap": ["--to", "mcap"],
+    "lerobot": ["--to", "lerobot", "--images", "none"],
+    # ffmpeg itself meets the full disk: its failure is ours, naming the mp4
+    "lerobot-videos": ["--to", "lerobot", *LEROBOT_LOSSLESS],
+}
+
+
+@pytest.mark.parametrize("to", list(FULL_DISK_RUNS))
 def test_a_full_disk_says_no_space_and_leaves_nothing(small_disk, to):
+    if to == "lerobot-videos" and not shutil.which("ffmpeg"):
+        pytest.skip("ffmpeg not on PATH (.ci/run installs Debian's ffmpeg)")
     out = small_disk / "out"
-    r = run("convert", MINI, "--out", out, "--to", to, "--quiet", timeout=30)
+    r = run("convert", MINI, "--out", out, *FULL_DISK_RUNS[to], "--quiet", timeout=30)
     assert_clean_failure(r, out, None, f"ENOSPC {to}")
     assert "No space left on device" in r.err, r.err
     assert str(small_disk) in r.err, r.err  # names the file on the full disk

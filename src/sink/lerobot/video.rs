@@ -76,6 +76,9 @@ impl Encoder {
             _ => {}
         }
         cmd.args(["-f", "mp4"]).arg(&tmp);
+        // Its own process group: a Ctrl-C in the terminal reaches calvin-tool alone, which stops
+        // cleanly (src/cancel.rs) and then ends ffmpeg itself (Drop), instead of ffmpeg dying first.
+        std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
         let mut child = cmd
             .stdin(Stdio::piped())
             .stdout(Stdio::null())
