@@ -264,14 +264,16 @@ def test_sigint_during_a_video_export_stops_ffmpeg_and_leaves_nothing(tmp_path):
     if not shutil.which("ffmpeg"):
         pytest.skip("ffmpeg not on PATH (.ci/run installs Debian's ffmpeg)")
     out = tmp_path / "fresh"
-    # LeRobot's default AV1: seconds of encoding for mini_D, so the signal lands mid-episode
-    p = start("convert", MINI, "--out", out, "--to", "lerobot", "--quiet")
+    # AV1 at a slow preset: many seconds of encoding for mini_D, so the signal lands mid-episode
+    p = start("convert", MINI, "--out", out, "--to", "lerobot", "--video-preset", "6", "--quiet")
     wait_for_lock(p, out)
     time.sleep(1.0)
     assert p.poll() is None, "finished before the signal"
     p.send_signal(signal.SIGINT)
+    t0 = time.monotonic()
     err = p.communicate(timeout=20)[1].decode()
     assert p.returncode == 130 and "interrupted by SIGINT" in err, err
+    assert time.monotonic() - t0 < 4, "stopped by the 5 s fallback, not by the run itself"
     assert not out.exists() and not staging_left(out)
     # no ffmpeg left behind writing into the staging folder
     left = []

@@ -606,6 +606,8 @@ pub fn write_split(
             hists.last_mut().expect("started")[cam].absorb(&hist);
             let enc = v.enc.as_mut().expect("open");
             for im in &c.images {
+                // A signal stops the run within a frame's encoding, not after the queued chunks.
+                crate::cancel::check()?;
                 enc.push(&im[cam])?;
             }
         }
