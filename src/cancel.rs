@@ -4,19 +4,43 @@
 //! The handler only raises a flag; readers and writers poll it ([`check`]) and unwind through
 //! their normal error path, so every `Output` drops and cleans its own staging folder. If the
 //! run has not ended within [`GRACE`] (a write blocked on a dead NFS server, say), or a second
-//! signal arrives, the handler removes the registered staging folders itself and exits.
-//! A commit in progress (a few renames) is let finish: it is what makes the new output whole.
+//! signal arrives, the handler stops it by force: no new file can be created from then on
+//! ([`crate::fsx`]), child processes (ffmpeg) are killed, the staging folders are removed, an OUT
+//! the run created is removed again, and the process exits.
+//! A commit in progress (a few renames) is let finish: it is what makes the new output whole;
+//! the exit message then says that OUT holds the new output.
 
-use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, AtomicI32, Ordering::SeqCst};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicI32, Ordering::SeqCst};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
 use crate::error::{Error, Result};
 
 static SIGNAL: AtomicI32 = AtomicI32::new(0);
-static COMMITTING: AtomicBool = AtomicBool::new(false);
-static STAGING: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+static STATE: Mutex<State> = Mutex::new(State {
+    committing: false,
+    committed: false,
+    forced: false,
+    staging: Vec::new(),
+    children: Vec::new(),
+});
+
+struct State {
+    committing: bool,
+    /// An output of this run was committed: OUT holds the new output.
+    committed: bool,
+    /// The handler has begun a forced stop: no commit may begin.
+    forced: bool,
+    /// (staging folder, OUT when the run created it)
+    staging: Vec<(PathBuf, Option<PathBuf>)>,
+    /// Process groups of child processes (ffmpeg) to kill on a forced stop.
+    children: Vec<i32>,
+}
+
+fn state() -> std::sync::MutexGuard<'static, State> {
+    STATE.lock().unwrap_or_else(|e| e.into_inner())
+}
 
 const GRACE: Duration = Duration::from_secs(5);
 
@@ -32,23 +56,60 @@ pub fn install() {
         };
         SIGNAL.store(sig, SeqCst);
         let t0 = Instant::now();
+        let mut again = false;
         loop {
             std::thread::sleep(Duration::from_millis(20));
-            let again = signals.pending().next().is_some();
-            if COMMITTING.load(SeqCst) {
+            again |= signals.pending().next().is_some();
+            let mut st = state();
+            if st.committing {
                 continue;
             }
             if again || t0.elapsed() > GRACE {
+                // Under the lock: a commit that has not begun never will.
+                st.forced = true;
                 break;
             }
         }
-        remove_staging();
-        eprintln!(
-            "error: interrupted by {}; staging removed, OUT left as it was",
-            name(sig)
-        );
+        crate::fsx::stop_creating();
+        let (dirs, children) = {
+            let st = state();
+            (st.staging.clone(), st.children.clone())
+        };
+        for pgid in children {
+            // SAFETY: kill(2) of a process group we started.
+            unsafe {
+                libc::kill(-pgid, libc::SIGKILL);
+            }
+        }
+        for (d, created) in dirs {
+            for _ in 0..5 {
+                if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if let Some(out) = created {
+                remove_if_only_lock(&out);
+            }
+        }
+        eprintln!("error: {}", outcome(sig));
         std::process::exit(128 + sig);
     });
+}
+
+/// What an interrupted run did to OUT, for its last line.
+pub fn outcome(sig: i32) -> String {
+    if state().committed {
+        format!(
+            "interrupted by {} after the output was committed: OUT holds the new, complete output",
+            name(sig)
+        )
+    } else {
+        format!(
+            "interrupted by {}; staging removed, OUT left as it was",
+            name(sig)
+        )
+    }
 }
 
 /// The signal that interrupted the run, if any.
@@ -75,32 +136,53 @@ pub fn check() -> Result<()> {
     }
 }
 
-pub(crate) fn register(staging: PathBuf) {
-    STAGING
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .push(staging);
+pub(crate) fn register(staging: PathBuf, created_out: Option<PathBuf>) {
+    state().staging.push((staging, created_out));
 }
 
-pub(crate) fn unregister(staging: &std::path::Path) {
-    STAGING
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .retain(|p| p != staging);
+pub(crate) fn unregister(staging: &Path) {
+    state().staging.retain(|(p, _)| p != staging);
 }
 
-pub(crate) fn set_committing(on: bool) {
-    COMMITTING.store(on, SeqCst);
+/// A child process in its own process group (its pid), killed on a forced stop.
+pub(crate) fn register_child(pid: u32) {
+    state().children.push(pid as i32);
 }
 
-fn remove_staging() {
-    let dirs = STAGING.lock().unwrap_or_else(|e| e.into_inner()).clone();
-    for d in dirs {
-        // Writers may still add a file while this runs: retry a few times.
-        for _ in 0..5 {
-            if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
-                break;
-            }
-        }
+pub(crate) fn unregister_child(pid: u32) {
+    state().children.retain(|&p| p != pid as i32);
+}
+
+/// Enter the commit: refused once a signal has arrived (checked and set under one lock, so the
+/// handler either waits for the whole commit or the commit never starts).
+pub(crate) fn begin_commit() -> Result<()> {
+    let mut st = state();
+    if st.forced || signal().is_some() {
+        drop(st);
+        check()?;
+        return Err(Error::msg("interrupted"));
+    }
+    st.committing = true;
+    Ok(())
+}
+
+pub(crate) fn end_commit(committed: bool) {
+    let mut st = state();
+    st.committing = false;
+    st.committed |= committed;
+}
+
+/// An OUT this run created and that holds nothing but the lock file is removed (unlinking the
+/// lock while holding it: a waiting run sees the inode change and locks anew).
+pub(crate) fn remove_if_only_lock(out: &Path) {
+    let only_lock = std::fs::read_dir(out)
+        .map(|rd| {
+            rd.flatten()
+                .all(|e| e.file_name() == crate::sink::output::LOCK)
+        })
+        .unwrap_or(false);
+    if only_lock {
+        let _ = std::fs::remove_file(out.join(crate::sink::output::LOCK));
+        let _ = std::fs::remove_dir(out);
     }
 }

@@ -7,6 +7,7 @@ pub mod cancel;
 pub mod cli;
 pub mod derive;
 pub mod error;
+pub mod fsx;
 pub mod fuzzing;
 pub mod model;
 pub mod msg;

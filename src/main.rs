@@ -47,10 +47,7 @@ fn main() -> ExitCode {
     }));
     let r = std::panic::catch_unwind(|| run(cli.cmd)).unwrap_or_else(|_| Ok(ExitCode::from(2)));
     if let Some(sig) = calvin_tool::cancel::signal() {
-        eprintln!(
-            "error: interrupted by {}; staging removed, OUT left as it was",
-            calvin_tool::cancel::name(sig)
-        );
+        eprintln!("error: {}", calvin_tool::cancel::outcome(sig));
         return ExitCode::from(128 + sig as u8);
     }
     match r {

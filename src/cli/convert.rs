@@ -32,7 +32,7 @@ use crate::pipeline::CONVERT as SPEC;
 use crate::progress;
 use crate::schema::{DiffDirection, ObsSchema};
 use crate::sink::output::Output;
-use crate::sink::{lerobot, mcap as mcap_sink, parquet as pq, write_json, Written};
+use crate::sink::{lerobot, mcap as mcap_sink, parquet as pq, Written};
 use crate::source::calvin::npz;
 use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
@@ -295,7 +295,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         written.extend(w.finish()?);
     }
     if to_parquet {
-        std::fs::create_dir_all(&pq_dir).at(&pq_dir)?;
+        crate::fsx::create_dir_all(&pq_dir)?;
         let eps: Vec<_> = splits.iter().flat_map(|s| s.episodes.iter()).collect();
         written.push(pq::write_table(
             &pq_dir.join("episodes.parquet"),
@@ -359,7 +359,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     if let Some(doc) = shard_doc {
         manifest["shard"] = doc;
     }
-    write_json(&dir.join(SPEC.manifest), &manifest)?;
+    out.write_manifest(SPEC.manifest, manifest)?;
     out.commit()?;
     let frames: u64 = match &plan {
         Some(p) => p.range().1 - p.range().0,
@@ -497,7 +497,7 @@ fn write_lerobot(
     video: Option<lerobot::video::VideoOptions>,
 ) -> Result<Vec<Written>> {
     let root = out.dir().join("lerobot").join(&s.name);
-    std::fs::create_dir_all(&root).at(&root)?;
+    crate::fsx::create_dir_all(&root)?;
     let opts = lerobot::Options {
         layout: a.lerobot_episodes,
         task_text: a.lerobot_task,
@@ -544,7 +544,7 @@ fn write_mcap(
     out: &Output,
 ) -> Result<Vec<Written>> {
     let dir = out.dir().join("mcap").join(&s.name);
-    std::fs::create_dir_all(&dir).at(&dir)?;
+    crate::fsx::create_dir_all(&dir)?;
     let opts = mcap_sink::Options {
         images: a.images,
         compression: a.mcap_compression,
@@ -557,7 +557,7 @@ fn write_mcap(
     let lang = s.lang_folder(&a.lang_folder);
     let stats = match &s.store {
         FrameStore::Npz(d) if s.has_statistics => {
-            Some(std::fs::read(d.join("statistics.yaml")).at(&d.join("statistics.yaml"))?)
+            Some(crate::fsx::read_input(&d.join("statistics.yaml")).at(&d.join("statistics.yaml"))?)
         }
         _ => None,
     };

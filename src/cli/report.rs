@@ -54,7 +54,7 @@ fn json_in(dir: Option<&Path>, rel: &str) -> Result<Option<Value>> {
     if !p.is_file() {
         return Ok(None);
     }
-    let text = std::fs::read_to_string(&p).map_err(|e| Error::new(&p, e.to_string()))?;
+    let text = crate::fsx::read_input_text(&p).map_err(|e| Error::new(&p, e.to_string()))?;
     serde_json::from_str(&text)
         .map(Some)
         .map_err(|e| Error::new(&p, format!("is not valid JSON ({e})")))

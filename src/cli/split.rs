@@ -101,7 +101,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     }
     // Window ids are rows of `windows`' labeled.npy: say whether OUT holds that file.
     let feats = a.out.join("windows").join("features.json");
-    let windows_note = match std::fs::read_to_string(&feats)
+    let windows_note = match crate::fsx::read_input_text(&feats)
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
     {
@@ -123,7 +123,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     };
     let out = Output::begin(&a.out, SPEC, a.force)?;
     let dir = out.dir().join("splits");
-    std::fs::create_dir_all(&dir).map_err(|e| Error::new(&dir, e.to_string()))?;
+    crate::fsx::create_dir_all(&dir)?;
     let by_task: Vec<Vec<usize>> = (0..TASKS.len())
         .map(|t| {
             wins.iter()

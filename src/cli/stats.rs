@@ -29,7 +29,7 @@ use crate::progress;
 use crate::schema::DiffDirection;
 use crate::sink::npy::NpyWriter;
 use crate::sink::output::Output;
-use crate::sink::{write_json, write_text};
+use crate::sink::write_text;
 use crate::source::calvin::npz;
 use crate::source::Dataset;
 
@@ -179,7 +179,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         doc["raw_scene_partials"] =
             json!(raw_scene.iter().map(|p| p.to_json()).collect::<Vec<_>>());
     }
-    write_json(&out.dir().join(SPEC.manifest), &doc)?;
+    out.write_manifest(SPEC.manifest, doc)?;
     out.commit()?;
     crate::cli::report_skipped(&problems, &out_dir.join("stats_problems.json"));
     if !a.quiet {

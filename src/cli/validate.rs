@@ -36,7 +36,16 @@ fn check_frame(path: &std::path::Path, headers_only: bool) -> Vec<Error> {
         Err(e) => return vec![e],
     };
     let present = npz.keys();
-    let mut out = Vec::new();
+    let mut out: Vec<Error> = npz
+        .duplicate_members()
+        .into_iter()
+        .map(|m| {
+            Error::new(
+                path,
+                format!("member {m} is stored more than once (numpy reads the last copy, as calvin-tool does)"),
+            )
+        })
+        .collect();
     for key in KEYS {
         if !present.iter().any(|k| k == key.name) {
             out.push(Error::new(path, format!("missing member {}.npy", key.name)));

@@ -27,7 +27,6 @@ use crate::schema::DiffDirection;
 use crate::sink::npy::NpyWriter;
 use crate::sink::output::Output;
 use crate::sink::parquet::write_table;
-use crate::sink::write_json;
 use crate::source::calvin::npz;
 use crate::source::{Dataset, DEFAULT_LANG};
 
@@ -164,7 +163,7 @@ impl Index {
 }
 
 fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
-    let text = std::fs::read_to_string(path).map_err(|e| Error::new(path, e.to_string()))?;
+    let text = crate::fsx::read_input_text(path).map_err(|e| Error::new(path, e.to_string()))?;
     let doc: serde_json::Value =
         serde_json::from_str(&text).map_err(|e| Error::new(path, e.to_string()))?;
     let mut mean = Vec::new();
@@ -257,7 +256,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let owns = |ep: &crate::model::Episode, frame: u64| {
             plan.as_ref().is_none_or(|p| p.owns(k, ep, frame))
         };
-        std::fs::create_dir_all(&dir).map_err(|e| Error::new(&dir, e.to_string()))?;
+        crate::fsx::create_dir_all(&dir)?;
         let anns = s
             .lang_folder(&a.lang_folder)
             .map(|l| l.annotations.as_slice())
@@ -401,7 +400,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     if let Some(sd) = shard_doc {
         doc["shard"] = sd;
     }
-    write_json(&out.dir().join(SPEC.manifest), &doc)?;
+    out.write_manifest(SPEC.manifest, doc)?;
     out.commit()?;
     let root = out_dir.join("windows");
     crate::cli::report_skipped(&problems, &root.join("problems.json"));

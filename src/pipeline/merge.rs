@@ -156,19 +156,23 @@ struct Loaded {
 }
 
 fn read_json(p: &Path) -> Result<Value> {
-    let text = std::fs::read_to_string(p).at(p)?;
+    let text = crate::fsx::read_input_text(p).at(p)?;
     serde_json::from_str(&text).map_err(|e| Error::new(p, format!("not valid JSON: {e}")))
 }
 
-/// The manifest's file list as `(path, bytes)`.
-fn files(doc: &Value) -> Vec<(String, Option<u64>)> {
+/// The manifest's file list as `(path, bytes, xxh3)`.
+fn files(doc: &Value) -> Vec<(String, Option<u64>, Option<String>)> {
     doc["files"]
         .as_array()
         .into_iter()
         .flatten()
         .filter_map(|f| match f {
-            Value::String(s) => Some((s.clone(), None)),
-            _ => Some((f["path"].as_str()?.to_string(), f["bytes"].as_u64())),
+            Value::String(s) => Some((s.clone(), None, None)),
+            _ => Some((
+                f["path"].as_str()?.to_string(),
+                f["bytes"].as_u64(),
+                f["xxh3"].as_str().map(str::to_string),
+            )),
         })
         .collect()
 }
@@ -224,7 +228,60 @@ fn load(kind: Kind, shards: &[ShardDir]) -> Result<Vec<Loaded>> {
                 ),
             ));
         }
-        for (rel, bytes) in files(&doc) {
+        let listed = files(&doc);
+        // Every file a shard writes is listed: its manifest (`manifest.json` lists itself) and
+        // a hash for each data file, so that a dropped entry or an edited byte is refused.
+        let names: std::collections::BTreeSet<&str> =
+            listed.iter().map(|(r, ..)| r.as_str()).collect();
+        let mut present = Vec::new();
+        for name in kind.spec().owns {
+            present.extend(crate::sink::output::files_below(&s.dir, &s.dir.join(name))?);
+        }
+        for f in present {
+            let hidden = Path::new(&f)
+                .components()
+                .any(|c| c.as_os_str().to_string_lossy().starts_with('.'));
+            if !hidden && f != manifest && !names.contains(f.as_str()) {
+                return Err(Error::new(
+                    s.dir.join(&f),
+                    format!("is in the shard but its {manifest} does not list it (an entry dropped by hand, or a file of the wrong run): refusing to merge an output that would lack it; rerun that shard with --force"),
+                ));
+            }
+        }
+        for (rel, bytes, hash) in &listed {
+            if Path::new(rel)
+                .components()
+                .any(|c| !matches!(c, std::path::Component::Normal(_)))
+            {
+                return Err(Error::new(
+                    &p,
+                    format!("lists {rel:?}, which is not a path inside the shard"),
+                ));
+            }
+            if rel != manifest && hash.is_none() {
+                return Err(Error::new(&p, format!("has no content hash (xxh3) for {rel}: made by an older calvin-tool, or edited; rerun that shard with --force")));
+            }
+            let _ = bytes;
+        }
+        let hashes: Vec<Result<()>> = {
+            use rayon::prelude::*;
+            listed
+                .par_iter()
+                .filter(|(rel, ..)| rel != manifest)
+                .map(|(rel, _, hash)| {
+                    let f = s.dir.join(rel);
+                    if !f.is_file() {
+                        return Ok(());
+                    }
+                    let got = crate::sink::output::content_hash(&f)?;
+                    match hash {
+                        Some(h) if *h != got => Err(Error::new(&f, format!("its content differs from what its shard recorded (xxh3 {got}, manifest says {h}): the shard was changed or damaged after it was written; rerun it with --force"))),
+                        _ => Ok(()),
+                    }
+                })
+                .collect()
+        };
+        for (rel, bytes, _) in listed {
             let f = s.dir.join(&rel);
             let md = std::fs::metadata(&f).map_err(|_| {
                 Error::new(
@@ -241,6 +298,7 @@ fn load(kind: Kind, shards: &[ShardDir]) -> Result<Vec<Loaded>> {
                 }
             }
         }
+        hashes.into_iter().collect::<Result<Vec<()>>>()?;
         if let Some(first) = out.first() {
             let (a, b) = (&first.doc["shard"], sh);
             if a["run"] != b["run"] {
@@ -273,14 +331,60 @@ fn load(kind: Kind, shards: &[ShardDir]) -> Result<Vec<Loaded>> {
             doc,
         });
     }
+    check_source(kind, &out)?;
     Ok(out)
+}
+
+/// Every shard read the source as it is now: each shard's fingerprint of its own frames and the
+/// side files, computed again here. A source changed between array tasks (or after them) is
+/// refused; one no longer at its path cannot be checked, and the merge says so.
+fn check_source(kind: Kind, shards: &[Loaded]) -> Result<()> {
+    let Some(first) = shards.first() else {
+        return Ok(());
+    };
+    let Some(src) = first.doc["shard"]["run"]["source"].as_str() else {
+        return Ok(());
+    };
+    let ds = match crate::source::Dataset::open_lenient(Path::new(src)) {
+        Ok(ds) => ds,
+        Err(_) => {
+            eprintln!(
+                "warning: the {} shards' source {src} cannot be opened here: not checked against what the shards read",
+                kind.name()
+            );
+            return Ok(());
+        }
+    };
+    for l in shards {
+        let sh = &l.doc["shard"];
+        let Some(fps) = sh["fingerprints"].as_object() else {
+            return Err(Error::new(&l.shard.dir, "its manifest has no source fingerprints: made by an older calvin-tool; rerun that shard with --force"));
+        };
+        for (split, want) in fps {
+            let ranges: Vec<(u64, u64)> = sh["ranges"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter(|r| r["split"].as_str() == Some(split))
+                .filter_map(|r| Some((r["first_frame"].as_u64()?, r["last_frame"].as_u64()?)))
+                .collect();
+            let now = ds.split(split).map(|s| s.fingerprint(&ranges));
+            if now.as_deref() != want.as_str() {
+                return Err(Error::new(
+                    &l.shard.dir,
+                    format!("read split {split} of {src} as it no longer is (source fingerprint {} then, {} now): the source changed between or after the array tasks; rerun the shards whose frames or side files changed, with --force", want.as_str().unwrap_or("?"), now.as_deref().unwrap_or("missing")),
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Link `src` to `dst` (a new name for the same bytes: the shard keeps its file), or copy
 /// where a link cannot be made (another file system).
 fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
     if let Some(d) = dst.parent() {
-        std::fs::create_dir_all(d).at(d)?;
+        crate::fsx::create_dir_all(d)?;
     }
     if std::fs::hard_link(src, dst).is_ok() {
         return Ok(());
@@ -332,9 +436,9 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
         // In a single run's order: the split's MCAP files, then its Parquet parts.
         let mcap_prefix = format!("mcap/{split}/");
         for l in shards {
-            for (rel, _) in files(&l.doc)
+            for (rel, _, _) in files(&l.doc)
                 .iter()
-                .filter(|(r, _)| r.starts_with(&mcap_prefix))
+                .filter(|(r, _, _)| r.starts_with(&mcap_prefix))
             {
                 let dst = dir.join(rel);
                 if dst.exists() {
@@ -352,7 +456,7 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
         for l in shards {
             let mut parts: Vec<String> = files(&l.doc)
                 .into_iter()
-                .map(|(r, _)| r)
+                .map(|(r, _, _)| r)
                 .filter(|r| r.starts_with(&pq_prefix))
                 .collect();
             parts.sort();
@@ -377,7 +481,7 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
             format!("parquet/{name}")
         };
         let src = shards[0].shard.dir.join(&rel);
-        if !files(first).iter().any(|(r, _)| *r == rel) {
+        if !files(first).iter().any(|(r, _, _)| *r == rel) {
             continue;
         }
         let want = std::fs::read(&src).at(&src)?;
@@ -478,7 +582,7 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
     for split in &splits {
         crate::cancel::check()?;
         let sdir = dir.join("windows").join(split);
-        std::fs::create_dir_all(&sdir).at(&sdir)?;
+        crate::fsx::create_dir_all(&sdir)?;
         let mut n_kind = BTreeMap::new();
         for kind in ["labeled", "unlabeled"] {
             // (sort key, shard, row): labeled windows in the single run's (episode, annotation)

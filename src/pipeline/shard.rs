@@ -225,8 +225,21 @@ impl Plan {
                 })
             })
             .collect();
+        let fingerprints: serde_json::Map<String, Value> = splits
+            .iter()
+            .enumerate()
+            .map(|(k, s)| {
+                let r: Vec<(u64, u64)> = self
+                    .pieces(k, s)
+                    .iter()
+                    .map(|p| (p.first, p.last))
+                    .collect();
+                (s.name.clone(), Value::String(s.fingerprint(&r)))
+            })
+            .collect();
         json!({
             "index": self.shard.index,
+            "fingerprints": fingerprints,
             "count": self.shard.count,
             "bounds": self.bounds,
             "positions": [lo, hi],
@@ -298,7 +311,7 @@ fn already_done(dir: &Path, manifest: &str, shard: &Value, force: bool) -> bool 
     if force {
         return false;
     }
-    let Ok(text) = std::fs::read_to_string(dir.join(manifest)) else {
+    let Ok(text) = crate::fsx::read_input_text(&dir.join(manifest)) else {
         return false;
     };
     let Ok(doc) = serde_json::from_str::<Value>(&text) else {

@@ -457,6 +457,10 @@ fn scene_messages(ns: u64, scene: Scene, path: &[[f64; 3]]) -> Vec<(Ch, Vec<u8>)
     ]
 }
 
+/// Annotations per `calvin.annotations` Metadata record: one record for any real CALVIN file
+/// (a recording holds ~1,500 at most), several for a pathological side file.
+const ANNOTATIONS_PER_RECORD: usize = 1000;
+
 pub fn annotation_json(a: &Annotation) -> serde_json::Value {
     json!({
         "split": a.split, "lang_folder": a.lang_folder, "index": a.index, "task": a.task,
@@ -570,7 +574,7 @@ pub fn write_slice(
 fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Sync)) -> Result<()> {
     let mcap_err =
         |e: mcap::McapError| Error::new(tmp, format!("MCAP: {}", crate::error::chain(&e)));
-    let file = File::create(tmp).at(tmp)?;
+    let file = crate::fsx::create_new(tmp)?;
     let (compression, level) = match opts.compression {
         Compression::Zstd => (Some(mcap::Compression::Zstd), opts.zstd_level),
         Compression::Lz4 => (Some(mcap::Compression::Lz4), 0),
@@ -625,16 +629,27 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
         metadata: recording,
     })
     .map_err(mcap_err)?;
-    let anns: BTreeMap<String, String> = s
-        .annotations
-        .iter()
-        .map(|a| (format!("{:08}", a.index), annotation_json(a).to_string()))
-        .collect();
-    w.write_metadata(&mcap::records::Metadata {
-        name: topics::META_ANNOTATIONS.into(),
-        metadata: anns,
-    })
-    .map_err(mcap_err)?;
+    // In records of at most ANNOTATIONS_PER_RECORD (readers merge records of one name): the
+    // `mcap` crate copies a record's map twice while writing it, so one record of 40,000
+    // annotations with their embeddings took ~1 GB; a batch bounds that copy.
+    for batch in s.annotations.chunks(ANNOTATIONS_PER_RECORD) {
+        let anns: BTreeMap<String, String> = batch
+            .iter()
+            .map(|a| (format!("{:08}", a.index), annotation_json(a).to_string()))
+            .collect();
+        w.write_metadata(&mcap::records::Metadata {
+            name: topics::META_ANNOTATIONS.into(),
+            metadata: anns,
+        })
+        .map_err(mcap_err)?;
+    }
+    if s.annotations.is_empty() {
+        w.write_metadata(&mcap::records::Metadata {
+            name: topics::META_ANNOTATIONS.into(),
+            metadata: BTreeMap::new(),
+        })
+        .map_err(mcap_err)?;
+    }
     // Attachments stamped at the file's first frame.
     let attach =
         |w: &mut mcap::Writer<BufWriter<File>>, name: &str, media_type: &str, data: &[u8]| {

@@ -18,19 +18,21 @@ pub struct Written {
     pub bytes: u64,
 }
 
-/// `dir/.name.tmp`: hidden (pyarrow, polars and duckdb skip dot-files), renamed when done.
+/// `dir/.name.<random>.tmp`: hidden (pyarrow, polars and duckdb skip dot-files), renamed when done.
 /// Sinks write inside the run's staging folder ([`output::Output`]); durability (fsync of every
 /// file and folder) is the commit's job, done once for all files when the run has succeeded.
 pub fn temp_name(final_path: &Path) -> PathBuf {
-    let name = final_path.file_name().expect("file name").to_string_lossy();
-    final_path.with_file_name(format!(".{name}.tmp"))
+    crate::fsx::temp_name(final_path)
 }
 
 /// Write JSON under a temporary name, then rename.
 pub fn write_json(path: &Path, v: &serde_json::Value) -> crate::error::Result<()> {
     use crate::error::IoContext;
     let tmp = temp_name(path);
-    std::fs::write(&tmp, serde_json::to_string_pretty(v).expect("json") + "\n").at(&tmp)?;
+    crate::fsx::write_new(
+        &tmp,
+        (serde_json::to_string_pretty(v).expect("json") + "\n").as_bytes(),
+    )?;
     std::fs::rename(&tmp, path).at(path)
 }
 
@@ -38,6 +40,6 @@ pub fn write_json(path: &Path, v: &serde_json::Value) -> crate::error::Result<()
 pub fn write_text(path: &Path, text: &str) -> crate::error::Result<()> {
     use crate::error::IoContext;
     let tmp = temp_name(path);
-    std::fs::write(&tmp, text).at(&tmp)?;
+    crate::fsx::write_new(&tmp, text.as_bytes())?;
     std::fs::rename(&tmp, path).at(path)
 }

@@ -42,7 +42,7 @@ pub fn header(descr: &str, shape: &[u64]) -> Vec<u8> {
 impl NpyWriter {
     pub fn create(path: &Path, descr: &str, shape: &[u64]) -> Result<Self> {
         let tmp = temp_name(path);
-        let mut w = BufWriter::with_capacity(1 << 20, File::create(&tmp).at(&tmp)?);
+        let mut w = BufWriter::with_capacity(1 << 20, crate::fsx::create_new(&tmp)?);
         w.write_all(&header(descr, shape)).at(&tmp)?;
         let row_len = shape[1..].iter().product::<u64>();
         Ok(NpyWriter {

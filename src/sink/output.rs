@@ -1,17 +1,23 @@
 //! An output transaction: what one command writes into OUT appears whole or not at all.
 //!
 //! - [`Output::begin`] takes an exclusive lock on OUT (`OUT/.calvin-tool.lock`, `flock`), so a
-//!   second calvin-tool writing the same OUT stops at once with the first one's pid, and makes a
-//!   private staging folder beside OUT (`.<OUT>.calvin-tool-staging-<pid>-<nanos>`) that every
-//!   sink of the run writes into.
-//! - [`Output::commit`] runs only after everything succeeded: it fsyncs the new files, records
-//!   its intent (`OUT/.calvin-tool-commit.json`), moves each file into OUT, removes the files of
-//!   the previous run that the new one does not replace (only files that the old manifest lists:
-//!   a user's own files are never touched), renames the command's manifest into place last and
-//!   fsyncs the folders. Outputs without their manifest are incomplete by definition.
+//!   second calvin-tool writing the same OUT stops at once with the first one's pid, finishes a
+//!   commit that a killed run left half done (from its intent record), and makes a private
+//!   staging folder that every sink of the run writes into: beside OUT
+//!   (`.<OUT>.calvin-tool-staging-<pid>-<random>`), or inside OUT when OUT is a mount point of
+//!   its own (a rename cannot cross file systems).
+//! - [`Output::commit`] runs only after everything succeeded: it checks every path it will touch
+//!   (no symlink or file where a folder of OUT goes), fsyncs the new files, records its intent
+//!   (`OUT/.calvin-tool-commit.json`, written whole under a temporary name and renamed), moves
+//!   each file into OUT, removes the files of the previous run that the new one does not replace
+//!   (only files that the old manifest or intent record lists: a user's own files are never
+//!   touched), renames the command's manifest over the old one last, fsyncs the folders and
+//!   removes the intent record. An output is complete when its manifest is there and no intent
+//!   record is.
 //! - Dropping an uncommitted `Output` (an error, a panic, a signal) removes the staging folder;
-//!   OUT is then as it was. A SIGKILLed run leaves only its staging folder, which the next run on
-//!   the same OUT removes (it holds the lock, so no live run owns it).
+//!   OUT is then as it was. A SIGKILLed run leaves only its staging folder (and, killed inside
+//!   the commit, its intent record): the next run on the same OUT holds the lock, so no live run
+//!   owns them; it finishes the commit from the record, then removes the folder.
 //!
 //! docs/reliability.md states the promises and how they are tested.
 
@@ -150,15 +156,19 @@ fn owned_files(out: &Path, specs: &[Spec]) -> Result<BTreeSet<String>> {
 
 fn owned_by(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
     let mut owned = BTreeSet::new();
-    for (doc, key) in [(spec.manifest, "files"), (INTENT, "files")] {
+    for doc in [spec.manifest, INTENT] {
         let p = out.join(doc);
         if !p.is_file() {
             continue;
         }
         owned.insert(doc.to_string());
-        let text = std::fs::read_to_string(&p).at(&p)?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::new(&p, format!("not a calvin-tool manifest: {e}")))?;
+        let v = match read_doc(&p) {
+            Ok(v) => v,
+            // An intent record is only ever renamed into place whole: an unreadable one is from
+            // an older calvin-tool that died writing it, before it moved anything.
+            Err(_) if doc == INTENT => continue,
+            Err(e) => return Err(e),
+        };
         // An unfinished commit of another command (they share OUT) owns nothing of this one's.
         let mine = |m: &serde_json::Value| m.as_str() == Some(spec.manifest);
         let of_spec = v.get("manifest").is_some_and(mine)
@@ -168,35 +178,99 @@ fn owned_by(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
         if doc == INTENT && !of_spec {
             continue;
         }
-        match v.get(key).and_then(|f| f.as_array()) {
-            Some(files) => {
-                for f in files {
-                    let Some(rel) = f.get("path").and_then(|x| x.as_str()).or(f.as_str()) else {
-                        continue;
-                    };
-                    // Never a path outside OUT, whatever a hand-edited manifest says.
-                    let inside = Path::new(rel)
-                        .components()
-                        .all(|c| matches!(c, std::path::Component::Normal(_)));
-                    if !inside {
-                        return Err(Error::new(
-                            &p,
-                            format!("lists {rel:?}, which is not a path inside OUT"),
-                        ));
-                    }
-                    owned.insert(rel.to_string());
-                }
-            }
+        // An intent record owns what it was moving in and what it was replacing: a kill in
+        // between leaves both kinds in OUT.
+        let keys: &[&str] = if doc == INTENT {
+            &["files", "replacing"]
+        } else {
+            &["files"]
+        };
+        if v.get("files").and_then(|f| f.as_array()).is_none() {
             // A manifest from before manifests listed their files: everything under the
             // command's own names is its output.
-            None => {
-                for name in spec.owns {
-                    owned.extend(walk(out, &out.join(name))?);
-                }
+            for name in spec.owns {
+                owned.extend(walk(out, &out.join(name))?);
+            }
+            continue;
+        }
+        for key in keys {
+            for rel in listed(&v, key) {
+                inside(&p, &rel)?;
+                owned.insert(rel);
             }
         }
     }
     Ok(owned)
+}
+
+fn read_doc(p: &Path) -> Result<serde_json::Value> {
+    let text = crate::fsx::read_input_text(p).at(p)?;
+    serde_json::from_str(&text)
+        .map_err(|e| Error::new(p, format!("not a calvin-tool manifest: {e}")))
+}
+
+/// The paths a manifest or intent record lists under `key` (`{"path": ..}` objects or strings).
+fn listed(v: &serde_json::Value, key: &str) -> Vec<String> {
+    v.get(key)
+        .and_then(|f| f.as_array())
+        .map(|a| {
+            a.iter()
+                .filter_map(|f| f.get("path").and_then(|x| x.as_str()).or(f.as_str()))
+                .map(str::to_string)
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+/// Never a path outside OUT, whatever a hand-edited manifest says.
+fn inside(doc: &Path, rel: &str) -> Result<()> {
+    let ok = !rel.is_empty()
+        && Path::new(rel)
+            .components()
+            .all(|c| matches!(c, std::path::Component::Normal(_)));
+    if ok {
+        Ok(())
+    } else {
+        Err(Error::new(
+            doc,
+            format!("lists {rel:?}, which is not a path inside OUT"),
+        ))
+    }
+}
+
+/// `OUT/rel` may be written or removed: every folder between OUT and it is a real folder (or
+/// not there yet), never a symlink, which would take the write or the removal outside OUT.
+/// Checked for every path before a commit touches anything.
+fn check_path(out: &Path, rel: &str) -> Result<()> {
+    let mut p = out.to_path_buf();
+    let comps: Vec<_> = Path::new(rel).components().collect();
+    for (i, c) in comps.iter().enumerate() {
+        p.push(c);
+        let last = i + 1 == comps.len();
+        match std::fs::symlink_metadata(&p) {
+            Err(_) => return Ok(()),
+            Ok(m) if m.file_type().is_symlink() && !last => {
+                return Err(Error::new(
+                    &p,
+                    format!("is a symbolic link inside OUT, and calvin-tool would write or remove {rel} through it: calvin-tool never follows links inside OUT; remove the link"),
+                ))
+            }
+            Ok(m) if !last && !m.is_dir() => {
+                return Err(Error::new(
+                    &p,
+                    format!("is a file where calvin-tool needs a folder (for {rel}): move it away"),
+                ))
+            }
+            Ok(m) if last && m.is_dir() => {
+                return Err(Error::new(
+                    &p,
+                    "is a folder where calvin-tool writes a file: move it away",
+                ))
+            }
+            Ok(_) => {}
+        }
+    }
+    Ok(())
 }
 
 /// Regular files below `dir` (or `dir` itself), relative to `base`, sorted.
@@ -222,6 +296,22 @@ fn walk(base: &Path, dir: &Path) -> Result<Vec<String>> {
     Ok(out)
 }
 
+/// xxh3-64 of a file's bytes, as 16 hex digits (shard manifests; `merge` checks them).
+pub fn content_hash(p: &Path) -> Result<String> {
+    use std::hash::Hasher;
+    let mut f = crate::fsx::open_input(p).at(p)?;
+    let mut h = twox_hash::XxHash3_64::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f.read(&mut buf).at(p)?;
+        if n == 0 {
+            break;
+        }
+        h.write(&buf[..n]);
+    }
+    Ok(format!("{:016x}", h.finish()))
+}
+
 /// Files below `dir`, relative to `base` (a manifest's list).
 pub fn files_below(base: &Path, dir: &Path) -> Result<Vec<String>> {
     walk(base, dir)
@@ -233,6 +323,126 @@ pub(crate) fn fsync_on() -> bool {
 
 pub(crate) fn sync_dir(d: &Path) -> Result<()> {
     File::open(d).and_then(|f| f.sync_all()).at(d)
+}
+
+/// The staging folder's name prefix inside OUT (when OUT is a mount point of its own).
+const INNER_STAGING: &str = ".calvin-tool-staging-";
+
+/// Remove the staging folders of dead runs in `dir`: real folders with our prefix only (a
+/// symlink of that name is left alone, and nothing is followed).
+fn remove_dead_staging(dir: &Path, prefix: &str) {
+    let Ok(rd) = std::fs::read_dir(dir) else {
+        return;
+    };
+    for e in rd.flatten() {
+        let ours = e.file_name().to_string_lossy().starts_with(prefix);
+        if ours && e.file_type().is_ok_and(|t| t.is_dir()) {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+/// A commit that a killed run left half done (its intent record is in OUT): finish it from the
+/// record while its staging folder still holds the files (they were fsynced before the record
+/// was written), so OUT becomes exactly what the killed run would have committed. Without its
+/// staging folder the record stays, and the next `--force` replaces every file it lists
+/// (moved in or being replaced).
+fn recover(out: &Path) -> Result<()> {
+    let intent = out.join(INTENT);
+    if std::fs::symlink_metadata(&intent).is_err() {
+        return Ok(());
+    }
+    let Ok(v) = read_doc(&intent) else {
+        // Only an older calvin-tool, dying while writing it, leaves an unreadable one; it had
+        // moved nothing yet. It is ours by name: remove it, and say so.
+        eprintln!(
+            "warning: {}: an unreadable commit record (a run died writing it, before it moved anything): removed",
+            intent.display()
+        );
+        return std::fs::remove_file(&intent).at(&intent);
+    };
+    let Some(staging) = v.get("staging").and_then(|s| s.as_str()).map(PathBuf::from) else {
+        return Ok(());
+    };
+    // Only a staging folder of ours: a real folder named as we name them.
+    let ours = staging.file_name().is_some_and(|n| {
+        let n = n.to_string_lossy();
+        n.starts_with('.') && n.contains(".calvin-tool-staging-")
+    }) && std::fs::symlink_metadata(&staging).is_ok_and(|m| m.is_dir());
+    if !ours {
+        return Ok(());
+    }
+    let manifests: Vec<String> = listed(&v, "manifests");
+    let files = listed(&v, "files");
+    let replacing = listed(&v, "replacing");
+    for f in files.iter().chain(&replacing) {
+        inside(&intent, f)?;
+        check_path(out, f)?;
+    }
+    let keep: BTreeSet<&String> = files.iter().collect();
+    for f in files.iter().filter(|f| !manifests.contains(f)) {
+        let src = staging.join(f);
+        if std::fs::symlink_metadata(&src).is_ok() {
+            let dst = out.join(f);
+            std::fs::create_dir_all(dst.parent().unwrap_or(out)).at(out)?;
+            std::fs::rename(&src, &dst).at(&dst)?;
+        }
+    }
+    for f in replacing
+        .iter()
+        .filter(|f| !keep.contains(f) && *f != INTENT)
+    {
+        remove_owned(out, f, &mut BTreeSet::new())?;
+    }
+    for m in &manifests {
+        let src = staging.join(m);
+        if std::fs::symlink_metadata(&src).is_ok() {
+            std::fs::rename(&src, out.join(m)).at(&out.join(m))?;
+        }
+    }
+    if fsync_on() {
+        sync_dir(out)?;
+    }
+    std::fs::remove_file(&intent).at(&intent)?;
+    let _ = std::fs::remove_dir_all(&staging);
+    eprintln!(
+        "note: {}: finished the commit of a run that was killed while committing ({})",
+        out.display(),
+        manifests.join(", ")
+    );
+    Ok(())
+}
+
+/// Remove an earlier run's file and the folders it leaves empty (up to OUT).
+fn remove_owned(out: &Path, f: &str, dirs: &mut BTreeSet<PathBuf>) -> Result<()> {
+    let p = out.join(f);
+    if std::fs::symlink_metadata(&p).is_ok() {
+        std::fs::remove_file(&p).at(&p)?;
+    }
+    let mut d = p.parent();
+    while let Some(dir) = d {
+        if dir == out || std::fs::remove_dir(dir).is_err() {
+            break;
+        }
+        dirs.insert(dir.parent().unwrap_or(out).to_path_buf());
+        d = dir.parent();
+    }
+    Ok(())
+}
+
+/// Test hook (docs/reliability.md): `CALVIN_TOOL_FAULT=commit:N` SIGKILLs the process at the
+/// N-th step of a commit (1: intent record written, then after each file moved or removed), so
+/// that tests can kill inside every point of the commit window, not only by timing.
+fn fault_point(step: &mut u32) {
+    *step += 1;
+    if let Ok(v) = std::env::var("CALVIN_TOOL_FAULT") {
+        if v.strip_prefix("commit:").and_then(|n| n.parse().ok()) == Some(*step) {
+            // SAFETY: kill(2) on our own pid.
+            unsafe {
+                libc::kill(libc::getpid(), libc::SIGKILL);
+            }
+        }
+    }
 }
 
 impl Output {
@@ -247,7 +457,7 @@ impl Output {
         if out.exists() && !out.is_dir() {
             return Err(Error::new(out, "exists and is not a folder"));
         }
-        let created_out = !out.exists();
+        let created_out = std::fs::symlink_metadata(out).is_err();
         std::fs::create_dir_all(out).at(out)?;
         let lock = lock(out)?;
         let mut o = Output {
@@ -274,24 +484,29 @@ impl Output {
                 ));
             }
         }
+        recover(out)?;
         // Staging folders of runs that died (this run holds the lock, so none is alive).
-        // Beside the canonical OUT, so that `--out .` stages in the parent too.
+        // Beside the canonical OUT, so that `--out .` stages in the parent too; inside OUT when
+        // OUT is a mount point (a Docker volume, a tmpfs): the final renames must not cross file
+        // systems (EXDEV), which is known here, before anything is touched.
         let abs = out.canonicalize().at(out)?;
         let parent = abs.parent().unwrap_or(&abs).to_path_buf();
         let prefix = staging_prefix(&abs);
-        if let Ok(rd) = std::fs::read_dir(&parent) {
-            for e in rd.flatten() {
-                if e.file_name().to_string_lossy().starts_with(&prefix) {
-                    let _ = std::fs::remove_dir_all(e.path());
-                }
-            }
-        }
-        let nanos = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map_or(0, |d| d.as_nanos());
-        let staging = parent.join(format!("{prefix}{}-{nanos}", std::process::id()));
+        remove_dead_staging(&parent, &prefix);
+        remove_dead_staging(&abs, INNER_STAGING);
+        let dev = |p: &Path| std::fs::metadata(p).map(|m| m.dev()).at(p);
+        let (base, prefix) = if dev(&abs)? == dev(&parent)? {
+            (parent, prefix)
+        } else {
+            (abs.clone(), INNER_STAGING.to_string())
+        };
+        let staging = base.join(format!(
+            "{prefix}{}-{}",
+            std::process::id(),
+            crate::fsx::random_hex()
+        ));
         std::fs::create_dir(&staging).at(&staging)?;
-        cancel::register(staging.clone());
+        cancel::register(staging.clone(), created_out.then(|| out.to_path_buf()));
         o.staging = staging;
         Ok(o)
     }
@@ -309,6 +524,36 @@ impl Output {
                 let _ = tx.send(path.to_path_buf());
             }
         }
+    }
+
+    /// Write the command's manifest into the staging folder. A shard's manifest (one with a
+    /// `shard` record) also gets each listed file's content hash (`xxh3`), which `merge`
+    /// verifies: a shard edited or damaged after it was written is refused, not merged.
+    pub fn write_manifest(&self, name: &str, mut doc: serde_json::Value) -> Result<()> {
+        if !doc["shard"].is_null() {
+            if let Some(files) = doc["files"].as_array_mut() {
+                let hashes: Vec<Option<String>> = files
+                    .par_iter()
+                    .map(|f| {
+                        let rel = f["path"].as_str().or(f.as_str())?;
+                        let p = self.staging.join(rel);
+                        p.is_file().then(|| content_hash(&p))
+                    })
+                    .collect::<Vec<_>>()
+                    .into_iter()
+                    .map(|r| r.transpose())
+                    .collect::<Result<_>>()?;
+                for (f, h) in files.iter_mut().zip(hashes) {
+                    if let Some(h) = h {
+                        if let Some(rel) = f.as_str() {
+                            *f = json!({"path": rel});
+                        }
+                        f["xxh3"] = serde_json::Value::String(h);
+                    }
+                }
+            }
+        }
+        crate::sink::write_json(&self.staging.join(name), &doc)
     }
 
     /// The final OUT.
@@ -348,6 +593,10 @@ impl Output {
                 return Err(Error::new(dst, why));
             }
         }
+        // Every path the commit will write or remove, checked before the first is touched.
+        for f in new.iter().chain(&owned) {
+            check_path(&self.out, f)?;
+        }
         // Data first, durably: a run that reports success survives a power loss.
         // (CALVIN_TOOL_FSYNC=0 skips every fsync, for scratch disks; docs/reliability.md.)
         let fsync = fsync_on();
@@ -361,10 +610,25 @@ impl Output {
                 File::open(&p).and_then(|h| h.sync_all()).at(&p)
             })?;
         }
-        cancel::set_committing(true);
+        // From here a signal waits for the commit (or, arrived just before, stops it here).
+        cancel::begin_commit()?;
         let r = self.swap(&new, &owned);
-        cancel::set_committing(false);
-        r?;
+        cancel::end_commit(r.is_ok());
+        if let Err(e) = r {
+            if std::fs::symlink_metadata(self.out.join(INTENT)).is_ok() {
+                // Half moved: the staging folder and the record are what finishes it.
+                self.committed = true;
+                cancel::unregister(&self.staging);
+                return Err(Error {
+                    path: e.path,
+                    detail: format!(
+                        "{}; the commit stopped half way: the next calvin-tool run on OUT finishes it from {INTENT}",
+                        e.detail
+                    ),
+                });
+            }
+            return Err(e);
+        }
         self.committed = true;
         cancel::unregister(&self.staging);
         let _ = std::fs::remove_dir_all(&self.staging);
@@ -375,20 +639,33 @@ impl Output {
         let out = &self.out;
         let intent = out.join(INTENT);
         let manifests: Vec<&str> = self.specs.iter().map(|sp| sp.manifest).collect();
-        let doc = json!({"manifest": manifests[0], "manifests": manifests, "files": new, "replacing": owned});
+        let doc = json!({
+            "manifest": manifests[0], "manifests": manifests, "files": new, "replacing": owned,
+            "staging": self.staging,
+        });
         let fsync = fsync_on();
-        let mut f = File::create(&intent).at(&intent)?;
-        f.write_all(doc.to_string().as_bytes()).at(&intent)?;
+        // The record is written whole under a temporary name and renamed: a full disk fails
+        // here with OUT untouched, never leaves an empty record.
+        let tmp = crate::fsx::temp_name(&intent);
+        let written = (|| {
+            let mut f = crate::fsx::create_new(&tmp)?;
+            f.write_all(doc.to_string().as_bytes()).at(&tmp)?;
+            if fsync {
+                f.sync_all().at(&tmp)?;
+            }
+            std::fs::rename(&tmp, &intent).at(&intent)
+        })();
+        if written.is_err() {
+            let _ = std::fs::remove_file(&tmp);
+        }
+        written?;
         if fsync {
-            f.sync_all().at(&intent)?;
             sync_dir(out)?;
         }
-        for m in &manifests {
-            let manifest = out.join(m);
-            if manifest.exists() {
-                std::fs::remove_file(&manifest).at(&manifest)?;
-            }
-        }
+        let mut step = 0;
+        fault_point(&mut step);
+        // The old manifest stays until the new files are in place; the intent record marks OUT
+        // incomplete meanwhile, and the next run finishes the commit from it.
         let mut dirs = BTreeSet::new();
         let keep: BTreeSet<&String> = new.iter().collect();
         for f in new.iter().filter(|f| !manifests.contains(&f.as_str())) {
@@ -397,27 +674,19 @@ impl Output {
             std::fs::create_dir_all(&parent).at(&parent)?;
             std::fs::rename(&src, &dst).at(&dst)?;
             dirs.insert(parent);
+            fault_point(&mut step);
         }
         // The previous run's files that the new output does not replace.
         for f in owned.iter().filter(|f| !keep.contains(f) && *f != INTENT) {
-            let p = out.join(f);
-            if std::fs::symlink_metadata(&p).is_ok() {
-                std::fs::remove_file(&p).at(&p)?;
-            }
-            let mut d = p.parent();
-            while let Some(dir) = d {
-                if dir == out.as_path() || std::fs::remove_dir(dir).is_err() {
-                    break;
-                }
-                dirs.insert(dir.parent().unwrap_or(out).to_path_buf());
-                d = dir.parent();
-            }
+            remove_owned(out, f, &mut dirs)?;
+            fault_point(&mut step);
         }
         for m in &manifests {
             let (src, manifest) = (self.staging.join(m), out.join(m));
             std::fs::create_dir_all(manifest.parent().unwrap_or(out)).at(out)?;
             std::fs::rename(&src, &manifest).at(&manifest)?;
             dirs.insert(manifest.parent().unwrap_or(out).to_path_buf());
+            fault_point(&mut step);
         }
         if fsync {
             for d in dirs.iter().filter(|d| d.exists()) {
@@ -445,13 +714,7 @@ impl Drop for Output {
         // A run that created OUT and failed leaves nothing: not even the folder. (Unlink the
         // lock while holding it; a waiting run sees the inode change and locks anew.)
         if self.created_out {
-            let only_lock = std::fs::read_dir(&self.out)
-                .map(|rd| rd.flatten().all(|e| e.file_name() == LOCK))
-                .unwrap_or(false);
-            if only_lock {
-                let _ = std::fs::remove_file(self.out.join(LOCK));
-                let _ = std::fs::remove_dir(&self.out);
-            }
+            cancel::remove_if_only_lock(&self.out);
         }
     }
 }

@@ -322,7 +322,7 @@ impl Drop for TableWriter {
 impl TableWriter {
     pub fn create(path: &Path, schema: SchemaRef, row_group_rows: usize) -> Result<Self> {
         let tmp = temp_name(path);
-        let file = File::create(&tmp).at(&tmp)?;
+        let file = crate::fsx::create_new(&tmp)?;
         let p = props(&schema, row_group_rows);
         // parquet's own 8 KiB buffer would make ~1,300 write calls per 10 MB file.
         let file = BufWriter::with_capacity(1 << 20, file);
@@ -400,7 +400,7 @@ impl FramesWriter {
         row_group_rows: usize,
         rows_per_file: u64,
     ) -> Result<Self> {
-        std::fs::create_dir_all(dir).at(dir)?;
+        crate::fsx::create_dir_all(dir)?;
         let schema = frames_schema(layout);
         let n = schema.fields().len() - 5;
         let batch_rows = row_group_rows.min(8192);

@@ -7,7 +7,6 @@
 //! one chunk. Any robot log with these channels and records can stand in for CALVIN.
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
 use std::io::{BufReader, Read};
 use std::path::{Path, PathBuf};
 
@@ -61,7 +60,7 @@ fn mcap_files(path: &Path) -> Vec<PathBuf> {
 
 /// Stream every record of a file to `f`; `f` returns false to stop early.
 fn records(path: &Path, heads_only: bool, mut f: impl FnMut(Record) -> Result<bool>) -> Result<()> {
-    let file = File::open(path).at(path)?;
+    let file = crate::fsx::open_input(path).at(path)?;
     let mut src = BufReader::with_capacity(1 << 20, file);
     let opts = LinearReaderOptions::default()
         .with_emit_chunks(heads_only)

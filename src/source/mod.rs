@@ -241,7 +241,7 @@ impl Dataset {
         let calvin_marker = std::iter::once(path.to_path_buf())
             .chain(SPLITS.iter().map(|s| path.join(s)))
             .any(|d| d.join("ep_start_end_ids.npy").is_file());
-        if calvin_marker {
+        let ds = if calvin_marker {
             calvin::open(path)
         } else if parquet::is_parquet_output(path) {
             parquet::open(path)
@@ -249,7 +249,23 @@ impl Dataset {
             mcap::open(path)
         } else {
             calvin::open(path)
+        }?;
+        ds.check_names()?;
+        Ok(ds)
+    }
+
+    /// Split and language-folder names become folders of OUT (`frames/split=NAME`,
+    /// `windows/NAME`, `lerobot/NAME`, ...). Our MCAP and Parquet carry them as data, so a
+    /// hostile file could name `../../x` or `/etc`: every source's names are checked here, once.
+    fn check_names(&self) -> Result<()> {
+        for s in &self.splits {
+            crate::fsx::check_name("split", &s.name).map_err(|e| Error::new(&self.root, e))?;
+            for l in &s.lang {
+                crate::fsx::check_name("language folder", &l.name)
+                    .map_err(|e| Error::new(&self.root, e))?;
+            }
         }
+        Ok(())
     }
 
     pub fn split(&self, name: &str) -> Option<&Split> {
@@ -375,5 +391,82 @@ impl Split {
                 Ok(())
             }
         }
+    }
+}
+
+impl Split {
+    /// A fingerprint of what a run reads of the split: the bytes of its side files and of the
+    /// language folders' files, and the name, size and modification time of each frame file in
+    /// `ranges` (inclusive frame ids; every file of an MCAP/Parquet store). A shard records it for
+    /// its own frames; `merge` computes it again from the source as it is then and requires it
+    /// equal, so a source changed between array tasks is refused, while a frame repaired before
+    /// its failed shard is rerun is not. One `stat` per frame file (in parallel), no frame read.
+    pub fn fingerprint(&self, ranges: &[(u64, u64)]) -> String {
+        use std::hash::Hasher;
+        use std::os::unix::fs::MetadataExt;
+        let meta = |p: &Path| -> (u64, i64, i64) {
+            std::fs::metadata(p).map_or((u64::MAX, 0, 0), |m| (m.len(), m.mtime(), m.mtime_nsec()))
+        };
+        let mut h = twox_hash::XxHash3_64::new();
+        let mut item = |name: &str, a: u64, b: i64, c: i64| {
+            h.write(name.as_bytes());
+            h.write(&[0]);
+            h.write(&a.to_le_bytes());
+            h.write(&b.to_le_bytes());
+            h.write(&c.to_le_bytes());
+        };
+        let files: Vec<PathBuf> = match &self.store {
+            FrameStore::Npz(dir) => {
+                let mut side: Vec<PathBuf> = std::fs::read_dir(dir)
+                    .into_iter()
+                    .flatten()
+                    .flatten()
+                    .map(|e| e.path())
+                    .filter(|p| p.extension().is_some_and(|x| x == "npy" || x == "yaml"))
+                    .collect();
+                for l in &self.lang {
+                    side.extend(
+                        std::fs::read_dir(dir.join(&l.name))
+                            .into_iter()
+                            .flatten()
+                            .flatten()
+                            .map(|e| e.path()),
+                    );
+                }
+                side.sort();
+                for p in &side {
+                    let bytes = crate::fsx::read_input(p).unwrap_or_default();
+                    let (len, ..) = meta(p);
+                    item(
+                        &p.to_string_lossy(),
+                        len,
+                        0,
+                        twox_hash::XxHash3_64::oneshot(&bytes) as i64,
+                    );
+                }
+                self.frame_files
+                    .iter()
+                    .filter(|&&f| ranges.iter().any(|&(a, b)| a <= f && f <= b))
+                    .map(|&f| calvin::npz::frame_file(dir, f))
+                    .collect()
+            }
+            FrameStore::Mcap(eps) => {
+                let mut v: Vec<PathBuf> = eps.iter().flatten().map(|(_, _, p)| p.clone()).collect();
+                v.sort();
+                v.dedup();
+                v
+            }
+            FrameStore::Parquet(parts) => parts.clone(),
+        };
+        let metas: Vec<(u64, i64, i64)> = files.par_iter().map(|p| meta(p)).collect();
+        for (p, (a, b, c)) in files.iter().zip(metas) {
+            item(
+                &p.file_name().unwrap_or_default().to_string_lossy(),
+                a,
+                b,
+                c,
+            );
+        }
+        format!("{:016x}", h.finish())
     }
 }

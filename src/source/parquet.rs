@@ -4,7 +4,6 @@
 //! row groups' `episode` statistics, so reading one episode does not scan the whole split.
 
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::path::{Path, PathBuf};
 
 use arrow::array::{Array, AsArray, RecordBatch};
@@ -29,7 +28,7 @@ fn root(path: &Path) -> Option<PathBuf> {
 }
 
 pub(crate) fn read_schema(path: &Path) -> Result<arrow::datatypes::SchemaRef> {
-    let f = File::open(path).at(path)?;
+    let f = crate::fsx::open_input(path).at(path)?;
     Ok(ParquetRecordBatchReaderBuilder::try_new(f)
         .at(path)?
         .schema()
@@ -37,7 +36,7 @@ pub(crate) fn read_schema(path: &Path) -> Result<arrow::datatypes::SchemaRef> {
 }
 
 pub(crate) fn read_all(path: &Path) -> Result<Vec<RecordBatch>> {
-    let f = File::open(path).at(path)?;
+    let f = crate::fsx::open_input(path).at(path)?;
     let b = ParquetRecordBatchReaderBuilder::try_new(f).at(path)?;
     b.build().at(path)?.map(|r| r.at(path)).collect()
 }
@@ -195,6 +194,8 @@ pub fn open(path: &Path) -> Result<Dataset> {
     let mut names: Vec<String> = eps.keys().cloned().collect();
     names.sort_by_key(|n| (SPLITS.iter().position(|s| s == n).unwrap_or(9), n.clone()));
     for name in names {
+        // Checked before it becomes a path we read (Dataset::check_names checks every source).
+        crate::fsx::check_name("split", &name).map_err(|e| Error::new(&ep_path, e))?;
         let mut episodes = eps.remove(&name).unwrap_or_default();
         episodes.sort_by_key(|e| e.index);
         for (i, w) in episodes.iter().enumerate() {
@@ -220,7 +221,7 @@ pub fn open(path: &Path) -> Result<Dataset> {
         // how many): every later allocation is then bounded by real data.
         let mut rows = 0u64;
         for p in &parts {
-            let f = File::open(p).at(p)?;
+            let f = crate::fsx::open_input(p).at(p)?;
             let b = ParquetRecordBatchReaderBuilder::try_new(f).at(p)?;
             rows = rows.saturating_add(b.metadata().file_metadata().num_rows().max(0) as u64);
         }
@@ -280,7 +281,7 @@ pub fn read_episode(parts: &[PathBuf], ep: &Episode) -> Result<Vec<Frame>> {
     let rel: Vec<String> = schema::rel_action().into_iter().map(|f| f.name).collect();
     let mut out = Vec::with_capacity(ep.len() as usize);
     for path in parts {
-        let f = File::open(path).at(path)?;
+        let f = crate::fsx::open_input(path).at(path)?;
         let b = ParquetRecordBatchReaderBuilder::try_new(f).at(path)?;
         let meta = b.metadata().clone();
         let schema = b.schema().clone();

@@ -624,3 +624,121 @@ def test_mutation_fuzz_of_the_whole_binary(tmp_path):
     # The mutations must mostly break something, or the test proves little.
     assert stats["failed"] >= FUZZ_RUNS // 3, stats
     print(f"mutation fuzz: {FUZZ_RUNS} runs, {stats}, worst RSS {worst_rss // 1024} MiB")
+
+
+# --- hostile inputs: names, JSON side outputs, shard manifests, symlinks, FIFOs, duplicates -------
+
+HOSTILE_NAMES = ["../../sentinel", "/SENTINEL", "a/../../b", "..", ".", "", "x\x00y", "s<script>x</script>",
+                 "../sentinel/meta"]
+
+
+def hostile_one(rng, tmp_path, sentinel, mcap_src, conv):
+    """One hostile case: returns (dataset or OUT to run on, commands, what)."""
+    import test_security as ts
+    kind = rng.choice(["mcap-name", "json", "shard", "symlink-ds", "fifo-ds", "symlink-out", "dup"])
+    name = rng.choice(HOSTILE_NAMES).replace("/SENTINEL", str(sentinel)).replace("SENTINEL", str(sentinel))
+    work = tmp_path / f"case{rng.random():.12f}"
+    work.mkdir()
+    out = work / "out"
+    if kind == "mcap-name":
+        mc = work / "mc"
+        mc.mkdir()
+        key = rng.choice(["split", "lang_folder"])
+
+        def edit(n, md):
+            if n == "calvin.recording" and key in md:
+                md[key] = name
+            if n == "calvin.annotations":
+                md = {k: json.dumps({**json.loads(v), key: name}) for k, v in md.items()}
+            return md
+        for f in sorted(mcap_src.rglob("*.mcap")):
+            ts.rewrite_mcap(f, mc / f.name, edit)
+        return [["convert", mc, "--out", out, "--to", "parquet,mcap"], ["windows", mc, "--out", out],
+                ["convert", mc, "--out", out, "--to", "lerobot", "--images", "none"], ["report", mc, "--out", work / "r.html"]], \
+            f"MCAP {key} {name!r}"
+    if kind == "json":
+        c = work / "conv"
+        shutil.copytree(conv, c)
+        f = rng.choice([c / "windows" / "features.json", c / "splits" / "fewshot_n1_seed0.json", c / "manifest.json"])
+        doc = json.loads(f.read_text())
+        k = rng.choice(list(doc))
+        doc[k] = rng.choice([name, {"x": name}, [name], 2 ** 70, -1, None])
+        f.write_text(json.dumps(doc))
+        return [["report", c, "--out", work / "r.html"], ["split", c, "--out", c, "--n", 1, "--allow-short", "--force"],
+                ["convert", MINI, "--out", c, "--force"]], f"JSON {f.name}[{k}]"
+    if kind == "shard":
+        sh = work / "sh"
+        for i in range(2):
+            assert run("convert", MINI, "--out", sh, "--num-shards", 2, "--shard-index", i, "--quiet").rc == 0
+        m = sh / "shard-0001-of-0002" / "manifest.json"
+        doc = json.loads(m.read_text())
+        f = rng.choice(doc["files"])
+        f[rng.choice(["path", "bytes", "xxh3"])] = rng.choice([name, "../../precious", 0, "0" * 16])
+        m.write_text(json.dumps(doc))
+        return [["merge", sh, "--out", out]], f"shard manifest entry -> {name!r}"
+    ds = work / "ds"
+    shutil.copytree(MINI, ds)
+    if kind in ("symlink-ds", "fifo-ds"):
+        victim = ds / "training" / f"episode_{rng.randint(70, 149):07d}.npz"
+        victim.unlink()
+        if kind == "fifo-ds":
+            os.mkfifo(victim)
+        else:
+            victim.symlink_to(rng.choice([sentinel / "precious", sentinel, "/dev/zero", work / "nowhere"]))
+        return [["convert", ds, "--out", out], ["convert", ds, "--out", out, "--skip-bad"], ["validate", ds]], kind
+    if kind == "symlink-out":
+        assert run("convert", ds, "--out", out, "--quiet").rc == 0
+        target = rng.choice(["parquet", "parquet/frames", "mcap", "manifest.json"])
+        p = out / target
+        shutil.rmtree(p) if p.is_dir() else p.unlink()
+        p.symlink_to(sentinel)
+        return [["convert", ds, "--out", out, "--force"]], f"symlink OUT/{target}"
+    victim = ds / "training" / f"episode_{rng.randint(70, 149):07d}.npz"
+    import io
+    import warnings
+    b = io.BytesIO()
+    np.lib.format.write_array(b, np.zeros(rng.choice([15, 3, 24])))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with zipfile.ZipFile(victim, "a") as z:
+            z.writestr(rng.choice(["robot_obs.npy", "scene_obs.npy", "rel_actions.npy"]), b.getvalue())
+    return [["convert", ds, "--out", out], ["validate", ds]], "duplicated npz member"
+
+
+HOSTILE_RUNS = int(os.environ.get("CALVIN_HOSTILE_RUNS", "40"))
+
+
+def test_hostile_mutation_fuzz_never_touches_anything_outside_out(tmp_path):
+    """Seeded: hostile names in MCAP metadata, JSON side outputs and shard manifests, symlinks and
+    FIFOs in DATASET and OUT, duplicated npz members. After every run: no hang, no panic, a clean
+    exit, and the sentinel tree beside the cases (which the hostile names aim at) unchanged."""
+    rng = random.Random(int(os.environ.get("CALVIN_FUZZ_SEED", "20261215")))
+    sentinel = tmp_path / "sentinel"
+    (sentinel / "meta").mkdir(parents=True)
+    (sentinel / "precious").write_text("keep")
+    (sentinel / "meta" / "info.json").write_text("{}")
+    want = tree(sentinel)
+    base = tmp_path / "base"
+    assert run("convert", MINI, "--out", base, "--quiet").rc == 0
+    conv = tmp_path / "conv"
+    assert run("convert", MINI, "--out", conv, "--quiet").rc == 0
+    assert run("windows", conv, "--out", conv, "--unlabeled-len", 32, "--stride", 32, "--quiet").rc == 0
+    assert run("split", conv, "--out", conv, "--n", 1, "--allow-short", "--quiet").rc == 0
+    outcomes = {}
+    for k in range(HOSTILE_RUNS):
+        cmds, what = hostile_one(rng, tmp_path, sentinel, base / "mcap", conv)
+        for cmd in cmds:
+            if cmd[0] in ("windows",):
+                cmd = [*cmd, "--unlabeled-len", 32, "--stride", 32]
+            r = run(*cmd, "--quiet", timeout=30)
+            label = f"run {k}: {what}: {cmd[0]}"
+            assert not r.timed_out, f"{label}: hang"
+            assert "panicked" not in r.err and "internal error" not in r.err, f"{label}: {r.err}"
+            assert r.rc in (0, 1, 2), f"{label}: exit {r.rc}\n{r.err}"
+            assert r.rc != 2 or "error:" in r.err, f"{label}: {r.err}"  # validate's 1: problems listed
+            assert tree(sentinel) == want, f"{label}: wrote outside OUT"
+            outcomes[r.rc] = outcomes.get(r.rc, 0) + 1
+    leftovers = [n for n in os.listdir(tmp_path) if "staging" in n]
+    assert not leftovers, leftovers
+    assert outcomes.get(2, 0) >= HOSTILE_RUNS // 4, outcomes
+    print(f"hostile fuzz: {HOSTILE_RUNS} cases, exit codes {outcomes}")

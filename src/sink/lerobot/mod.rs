@@ -225,7 +225,7 @@ impl DataFiles {
         if self.writer.is_none() {
             let p = self.at.path(&self.base, "parquet");
             let dir = p.parent().expect("chunk folder");
-            std::fs::create_dir_all(dir).at(dir)?;
+            crate::fsx::create_dir_all(dir)?;
             self.writer = Some(TableWriter::create(&p, self.schema.clone(), 1 << 16)?);
         }
         self.rows += len;
@@ -266,7 +266,7 @@ impl VideoFiles {
         if self.enc.is_none() {
             let p = self.at.path(&self.base, "mp4");
             let dir = p.parent().expect("chunk folder");
-            std::fs::create_dir_all(dir).at(dir)?;
+            crate::fsx::create_dir_all(dir)?;
             self.enc = Some(Encoder::start(&p, self.width, self.height, FPS, o)?);
         }
         let frames = self.enc.as_ref().expect("open").frames;
@@ -689,7 +689,7 @@ pub fn write_split(
         &rows,
         o,
     )?);
-    std::fs::create_dir_all(&meta).at(&meta)?;
+    crate::fsx::create_dir_all(&meta)?;
     written.push(tables::write_tasks(
         &meta.join("tasks.parquet"),
         &plan.tasks,

@@ -13,7 +13,7 @@ use serde_json::json;
 
 use super::episodes::Plan;
 use super::{item, mib, stats, At, EpisodeRow, Feature, Kind, Options, CAMERAS, FPS};
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::sink::parquet::write_table;
 use crate::sink::Written;
 use crate::source::Split;
@@ -191,7 +191,7 @@ pub(super) fn write_episodes(
             .map_err(|e| Error::msg(format!("internal error: episodes batch: {e}")))?;
         let p = at.path(base, "parquet");
         let dir = p.parent().expect("chunk folder");
-        std::fs::create_dir_all(dir).at(dir)?;
+        crate::fsx::create_dir_all(dir)?;
         out.push(write_table(&p, batch)?);
         at = at.next(o.chunks_size);
     }

@@ -85,6 +85,8 @@ impl Encoder {
             .stderr(Stdio::piped())
             .spawn()
             .map_err(|_| Error::new(path, MISSING))?;
+        // A forced stop (a second Ctrl-C) kills its group before removing the staging folder.
+        crate::cancel::register_child(child.id());
         let stdin = child.stdin.take();
         let mut err = child.stderr.take().expect("piped");
         // Drained all along so that a chatty ffmpeg never blocks on a full pipe.
@@ -127,7 +129,8 @@ impl Encoder {
     /// Close the input, wait for ffmpeg, and move the file into place.
     pub fn finish(mut self) -> Result<u64> {
         drop(self.stdin.take());
-        let status = self.child.take().expect("running").wait().at(&self.tmp)?;
+        let child = self.child.take().expect("running");
+        let status = wait(child).at(&self.tmp)?;
         if !status.success() {
             let e = self.failure(&format!("exited with {status}"));
             return Err(e);
@@ -138,7 +141,7 @@ impl Encoder {
 
     fn failure(&mut self, what: &str) -> Error {
         drop(self.stdin.take());
-        let status = self.child.take().map(|mut c| c.wait());
+        let status = self.child.take().map(wait);
         let text = self
             .stderr
             .take()
@@ -160,13 +163,20 @@ impl Encoder {
     }
 }
 
+/// Reap a child and forget its process group.
+fn wait(mut c: Child) -> std::io::Result<std::process::ExitStatus> {
+    let r = c.wait();
+    crate::cancel::unregister_child(c.id());
+    r
+}
+
 /// An encoder dropped before `finish` (an error elsewhere) is stopped and its file removed.
 impl Drop for Encoder {
     fn drop(&mut self) {
         drop(self.stdin.take());
         if let Some(mut c) = self.child.take() {
             let _ = c.kill();
-            let _ = c.wait();
+            let _ = wait(c);
         }
         let _ = std::fs::remove_file(&self.tmp);
     }

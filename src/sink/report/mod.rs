@@ -37,7 +37,7 @@ pub fn check_target(path: &Path, force: bool) -> Result<()> {
 }
 
 /// Write `text` to `path` so that readers see the old file or the whole new one, never a part:
-/// a temporary file beside it (unique per process, so two runs do not share one), fsynced,
+/// a temporary file beside it (created exclusively under a random name), fsynced,
 /// renamed over `path`, and the folder fsynced. Without `force` an existing file is refused.
 pub fn write_atomic(path: &Path, text: &str, force: bool) -> Result<()> {
     check_target(path, force)?;
@@ -46,12 +46,10 @@ pub fn write_atomic(path: &Path, text: &str, force: bool) -> Result<()> {
         _ => std::path::PathBuf::from("."),
     };
     std::fs::create_dir_all(&dir).at(&dir)?;
-    let name = path
-        .file_name()
-        .map_or("report.html".into(), |n| n.to_string_lossy());
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    // Exclusive, no symlink followed, a random name: nothing planted beside the page is written.
+    let tmp = crate::fsx::temp_name(path);
+    let mut f = crate::fsx::create_new(&tmp)?;
     let written = (|| -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
         f.write_all(text.as_bytes())?;
         if fsync_on() {
             f.sync_all()?;

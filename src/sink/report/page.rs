@@ -73,7 +73,14 @@ fn fcell(key: &str, v: f64) -> String {
 }
 
 fn icell(key: &str, v: impl std::fmt::Display) -> String {
-    format!("<td data-k=\"{}\">{v}</td>", esc(key))
+    format!("<td data-k=\"{}\">{}</td>", esc(key), esc(&v.to_string()))
+}
+
+/// A value from one of our JSON outputs (features.json, fewshot_*.json), escaped: these are
+/// inputs too (a DATASET may be anybody's folder), and serde_json's Display escapes quotes for
+/// JSON, not `<` for HTML.
+fn jv(v: &Value) -> String {
+    esc(&v.as_str().map_or_else(|| v.to_string(), str::to_string))
 }
 
 /// One split's figure under its heading (id `{kind}-{split}`).
@@ -464,7 +471,8 @@ fn hist_table(split: &str, cols: &[&ColumnReport]) -> String {
             show(h.edges[0]),
             show(*h.edges.last().unwrap()),
             counts.join(" "),
-            n = esc(&c.field.name)
+            n = esc(&c.field.name),
+            split = esc(split)
         );
     }
     t += "</table></details>";
@@ -601,7 +609,9 @@ fn windows(o: &mut String, i: &Inputs) {
             let _ = write!(
                 o,
                 "<table><tr><th>split</th><th>labeled windows ({} frames)</th><th>unlabeled windows ({} frames, stride {})</th></tr>",
-                w["labeled"]["length"], w["unlabeled"]["length"], w["unlabeled"]["stride"]
+                jv(&w["labeled"]["length"]),
+                jv(&w["unlabeled"]["length"]),
+                jv(&w["unlabeled"]["stride"])
             );
             if let Some(c) = w["counts"].as_object() {
                 for (split, n) in c {
@@ -622,13 +632,13 @@ fn windows(o: &mut String, i: &Inputs) {
     } else {
         o.push_str("<table><tr><th>file</th><th>split</th><th>N per task</th><th>seed</th><th>windows</th><th>tasks with fewer than N</th></tr>");
         for f in &i.fewshot {
-            let name = format!("fewshot_n{}_seed{}", f["n"], f["seed"]);
+            let name = esc(&format!("fewshot_n{}_seed{}", f["n"], f["seed"]));
             let _ = write!(
                 o,
                 "<tr><td>{name}.json</td><td>{}</td><td>{}</td><td>{}</td>{}{}</tr>",
                 esc(f["split"].as_str().unwrap_or("")),
-                f["n"],
-                f["seed"],
+                jv(&f["n"]),
+                jv(&f["seed"]),
                 icell(
                     &format!("splits.{name}.windows"),
                     f["window_ids"].as_array().map_or(0, |a| a.len())

@@ -64,7 +64,7 @@ type ZResult<T> = std::result::Result<T, String>;
 impl Archive {
     /// Open and read the central directory. Errors name `path`.
     pub fn open(path: &Path) -> Result<Archive> {
-        let file = File::open(path).map_err(|e| match e.kind() {
+        let file = crate::fsx::open_input(path).map_err(|e| match e.kind() {
             std::io::ErrorKind::NotFound => Error::new(path, "missing frame file"),
             _ => Error::new(path, format!("cannot open: {e}")),
         })?;
@@ -183,11 +183,25 @@ impl Archive {
         Ok(entries)
     }
 
-    /// The member `<key>.npy`, found without building its name.
+    /// The member `<key>.npy`, found without building its name. Of two members with one name
+    /// the last in the central directory, as numpy (Python's `zipfile`) reads it.
     pub fn npy_entry(&self, key: &str) -> Option<&Entry> {
-        self.entries.iter().find(|e| {
+        self.entries.iter().rev().find(|e| {
             e.name.len() == key.len() + 4 && e.name.starts_with(key) && e.name.ends_with(".npy")
         })
+    }
+
+    /// Names that appear more than once in the central directory (a zip made by appending, or a
+    /// hostile one): numpy reads the last copy, and so do we; `validate` reports them.
+    pub fn duplicate_names(&self) -> Vec<&str> {
+        let mut seen = std::collections::HashSet::new();
+        let mut dups = Vec::new();
+        for e in &self.entries {
+            if !seen.insert(e.name.as_str()) && !dups.contains(&e.name.as_str()) {
+                dups.push(e.name.as_str());
+            }
+        }
+        dups
     }
 
     /// Inflate the named members, each refused above its `limit` (before allocating). Members

@@ -176,7 +176,7 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
     if stats_path.is_file() {
         let r = match std::fs::metadata(&stats_path) {
             Ok(m) if m.len() > 64 << 20 => Err(format!("{} bytes: not a statistics file", m.len())),
-            _ => std::fs::read(&stats_path)
+            _ => crate::fsx::read_input(&stats_path)
                 .map_err(|e| e.to_string())
                 .and_then(|b| side::statistics_yaml(&b)),
         };

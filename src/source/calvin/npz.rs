@@ -168,6 +168,15 @@ impl Npz {
             .collect()
     }
 
+    /// Member names stored more than once (numpy reads the last; so do we).
+    pub fn duplicate_members(&self) -> Vec<String> {
+        self.zip
+            .duplicate_names()
+            .into_iter()
+            .map(str::to_string)
+            .collect()
+    }
+
     fn err(&self, detail: impl Into<String>) -> Error {
         Error::new(&self.path, detail)
     }

@@ -9,7 +9,7 @@ use crate::error::{Error, IoContext, Result};
 use crate::model::Scene;
 
 fn read(path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).at(path)
+    crate::fsx::read_input(path).at(path)
 }
 
 fn npy<'a>(path: &Path, buf: &'a [u8]) -> Result<Npy<'a>> {
