@@ -364,11 +364,18 @@ fn recover(out: &Path) -> Result<()> {
     let Some(staging) = v.get("staging").and_then(|s| s.as_str()).map(PathBuf::from) else {
         return Ok(());
     };
-    // Only a staging folder of ours: a real folder named as we name them.
-    let ours = staging.file_name().is_some_and(|n| {
-        let n = n.to_string_lossy();
-        n.starts_with('.') && n.contains(".calvin-tool-staging-")
-    }) && std::fs::symlink_metadata(&staging).is_ok_and(|m| m.is_dir());
+    // Only a staging folder of ours: beside OUT or inside it (the record is an input too: it
+    // must not make us move or remove anything elsewhere), a real folder named as we name them.
+    let abs = out.canonicalize().at(out)?;
+    let beside = staging
+        .parent()
+        .is_some_and(|p| Some(p) == abs.parent() || p == abs);
+    let ours = beside
+        && staging.file_name().is_some_and(|n| {
+            let n = n.to_string_lossy();
+            n.starts_with('.') && n.contains(".calvin-tool-staging-")
+        })
+        && std::fs::symlink_metadata(&staging).is_ok_and(|m| m.is_dir());
     if !ours {
         return Ok(());
     }
