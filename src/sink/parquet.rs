@@ -367,10 +367,17 @@ impl TableWriter {
     }
 }
 
-/// Write one small table in one go.
+/// Write one table: in slices of 8,192 rows (zero-copy), as the writer's per-value level
+/// buffers for a whole batch were 123 MB for 40,000 annotations' 384-d embeddings.
 pub fn write_table(path: &Path, batch: RecordBatch) -> Result<Written> {
+    const SLICE: usize = 8192;
     let mut w = TableWriter::create(path, batch.schema(), 1 << 20)?;
-    w.write(&batch)?;
+    let mut at = 0;
+    while at < batch.num_rows() {
+        let n = SLICE.min(batch.num_rows() - at);
+        w.write(&batch.slice(at, n))?;
+        at += n;
+    }
     w.finish()
 }
 

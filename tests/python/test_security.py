@@ -103,8 +103,9 @@ def test_hostile_split_names_in_an_mcap_never_write_outside_out(tmp_path, sentin
     if name == "ABS":
         name = str(sentinel.path / "meta")  # holds info.json: the reproduced overwrite
     mc = hostile_mcap(tmp_path, name)
-    for cmd in (["convert", mc, "--to", "parquet,mcap"], ["convert", mc, "--to", "lerobot", "--images", "none"],
-                ["windows", mc]):
+    # --images none: an MCAP source holds no npz camera frames to convert
+    for cmd in (["convert", mc, "--to", "parquet,mcap", "--images", "none"],
+                ["convert", mc, "--to", "lerobot", "--images", "none"], ["windows", mc]):
         out = tmp_path / "out"
         r = run(*cmd, "--out", out, "--quiet", timeout=60)
         assert r.rc == 2, f"{cmd}: {r.rc}\n{r.err}"
@@ -512,9 +513,13 @@ def test_many_annotations_stay_within_a_memory_bound_of_the_side_file(tmp_path):
     for cmd in (["info", ds], ["convert", ds, "--out", tmp_path / "a", "--to", "parquet,mcap"],
                 ["windows", ds, "--out", tmp_path / "b", "--unlabeled-len", 32, "--stride", 32],
                 ["convert", ds, "--out", tmp_path / "c", "--to", "lerobot", "--images", "none",
-                 "--lerobot-episodes", "recordings"]):
-        r = run(*cmd, "--quiet" if cmd[0] != "info" else "--json", timeout=120)
+                 "--lerobot-episodes", "recordings"],
+                # 40,000 episodes of 64 frames: 2.56 M rows over 86 distinct frames
+                ["convert", ds, "--out", tmp_path / "d", "--to", "lerobot", "--images", "none",
+                 "--lerobot-episodes", "annotations"]):
+        r = run(*cmd, "--quiet" if cmd[0] != "info" else "--json", timeout=300)
         assert r.rc == 0, r.err
+        print(cmd[0], cmd[-1], r.rss_kb // 1024, "MiB")
         assert r.rss_kb < bound_kb, f"{cmd[0]}: {r.rss_kb // 1024} MiB for a {size_kb // 1024} MiB side file"
     # and nothing was dropped: every annotation reaches the MCAP
     anns = 0

@@ -38,8 +38,9 @@ pub struct Episode {
     pub last: u64,
     /// Position in `auto_lang_ann.npy` (annotations layout).
     pub annotation: Option<usize>,
-    /// Task index of each frame (into [`Plan::tasks`]).
-    pub frame_tasks: Vec<u32>,
+    /// Task index (into [`Plan::tasks`]) of the frames from each offset on: runs, as an
+    /// annotation's episode has one task (4 bytes a frame would be 10 MB for 40,000 windows).
+    pub task_runs: Vec<(u64, u32)>,
 }
 
 impl Episode {
@@ -52,13 +53,30 @@ impl Episode {
     /// Distinct task indices in order of first appearance (LeRobot's `tasks` column).
     pub fn tasks(&self) -> Vec<u32> {
         let mut out: Vec<u32> = Vec::new();
-        for &t in &self.frame_tasks {
+        for &(_, t) in &self.task_runs {
             if !out.contains(&t) {
                 out.push(t);
             }
         }
         out
     }
+
+    /// The task index of frame `first + offset`.
+    pub fn task_at(&self, offset: u64) -> u32 {
+        let k = self.task_runs.partition_point(|r| r.0 <= offset);
+        self.task_runs[k.max(1) - 1].1
+    }
+}
+
+/// Runs of equal tasks from one task per frame.
+fn runs(per_frame: impl IntoIterator<Item = u32>) -> Vec<(u64, u32)> {
+    let mut out: Vec<(u64, u32)> = Vec::new();
+    for (i, t) in per_frame.into_iter().enumerate() {
+        if out.last().is_none_or(|r| r.1 != t) {
+            out.push((i as u64, t));
+        }
+    }
+    out
 }
 
 #[derive(Debug)]
@@ -153,7 +171,7 @@ pub fn plan(s: &Split, lang_folder: &str, layout: Layout, task_text: TaskText) -
                     first: a.start,
                     last: a.end - 1,
                     annotation: Some(a.index),
-                    frame_tasks: vec![t; (a.end - a.start) as usize],
+                    task_runs: vec![(0, t)],
                 });
             }
             let used: std::collections::BTreeSet<usize> =
@@ -178,16 +196,17 @@ pub fn plan(s: &Split, lang_folder: &str, layout: Layout, task_text: TaskText) -
                         by_frame[(f - ep.start) as usize] = Some(a);
                     }
                 }
-                let frame_tasks = by_frame
-                    .iter()
-                    .map(|a| tasks.id(a.map_or(PLAY_TASK, |a| text(a, task_text))))
-                    .collect();
+                let task_runs = runs(
+                    by_frame
+                        .iter()
+                        .map(|a| tasks.id(a.map_or(PLAY_TASK, |a| text(a, task_text)))),
+                );
                 episodes.push(Episode {
                     recording: ep.index,
                     first: ep.start,
                     last: ep.end,
                     annotation: None,
-                    frame_tasks,
+                    task_runs,
                 });
             }
         }
@@ -260,10 +279,8 @@ mod tests {
         let p = plan(s, &name, Layout::Recordings, TaskText::Instruction).unwrap();
         let e = &p.episodes[0];
         assert_eq!((e.first, e.last), (rec.start, rec.end));
-        let text: Vec<&str> = e
-            .frame_tasks
-            .iter()
-            .map(|&t| p.tasks[t as usize].as_str())
+        let text: Vec<&str> = (0..e.len())
+            .map(|i| p.tasks[e.task_at(i) as usize].as_str())
             .collect();
         let mut want = vec![PLAY_TASK; rec.len() as usize];
         want[2..5].fill("a");

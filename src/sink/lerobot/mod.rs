@@ -302,14 +302,117 @@ struct EpisodeRow {
     first_frame: u64,
     last_frame: u64,
     annotation: Option<usize>,
-    stats: Vec<Summary>,
+    /// Per feature, this episode's statistics.
+    stats: Vec<stats::Flat>,
 }
-
-/// One column's statistics in each episode, and in the dataset.
-type ColumnStats = (Vec<stats::Stats>, stats::Stats);
 
 /// `stat -> per-dimension values`, in [`stats::STATS`] order.
 type Summary = Vec<(&'static str, Vec<f64>)>;
+
+/// A feature's summary from its columns' statistics (first at `at`), or its camera's histograms.
+fn feature_summary(f: &Feature, cols: &[stats::Stats], img: &[stats::Image]) -> Summary {
+    match f.kind {
+        Kind::Video(c) => img[c].summary(),
+        _ => stats::summary(cols),
+    }
+}
+
+/// The statistics of every column in the dataset, built an episode at a time: the exact sums
+/// and the values as a multiset (bounded by the distinct values, not the rows).
+struct Totals {
+    columns: Vec<(crate::derive::stats::Partial, stats::Multiset)>,
+    /// The `index` column: 0..N-1 by construction, so its quantiles need no values kept (it
+    /// is the one column whose values never repeat, one per output row).
+    index: usize,
+}
+
+impl Totals {
+    fn new(feats: &[Feature]) -> Totals {
+        let mut at = 0;
+        let mut index = usize::MAX;
+        for f in feats {
+            if f.name == "index" {
+                index = at;
+            }
+            at += width(f);
+        }
+        Totals {
+            columns: (0..at).map(|_| Default::default()).collect(),
+            index,
+        }
+    }
+
+    /// One finished episode: its values per column (left sorted), to its own statistics and
+    /// into the totals; returns its features' summaries.
+    fn episode(
+        &mut self,
+        feats: &[Feature],
+        values: &mut [Vec<f64>],
+        img: &[stats::Image],
+    ) -> Vec<stats::Flat> {
+        let index = self.index;
+        let one = |(k, (col, (all, set))): (usize, (&mut Vec<f64>, &mut (_, stats::Multiset)))| {
+            let (p, st) = stats::of_slice(col);
+            crate::derive::stats::Partial::merge(all, &p);
+            if k != index {
+                set.extend(col);
+            }
+            col.clear();
+            st
+        };
+        // Parallel over columns only where an episode is long enough to pay for it.
+        let per: Vec<stats::Stats> = if values.first().map_or(0, Vec::len) > 4096 {
+            values
+                .par_iter_mut()
+                .zip(self.columns.par_iter_mut())
+                .enumerate()
+                .map(one)
+                .collect()
+        } else {
+            values
+                .iter_mut()
+                .zip(self.columns.iter_mut())
+                .enumerate()
+                .map(one)
+                .collect()
+        };
+        let mut at = 0;
+        feats
+            .iter()
+            .map(|f| {
+                let s = feature_summary(f, &per[at..at + width(f)], img);
+                at += width(f);
+                stats::Flat::new(&s)
+            })
+            .collect()
+    }
+
+    /// The dataset's summary per feature.
+    fn finish(mut self, feats: &[Feature], img: &[stats::Image]) -> Vec<Summary> {
+        let cols: Vec<stats::Stats> = self
+            .columns
+            .par_iter_mut()
+            .enumerate()
+            .map(|(k, (p, set))| {
+                if k == self.index {
+                    // numpy's sorted 0..N-1, position i holding i
+                    stats::of_positions(p, &|i| i as f64)
+                } else {
+                    stats::of_multiset(p, set)
+                }
+            })
+            .collect();
+        let mut at = 0;
+        feats
+            .iter()
+            .map(|f| {
+                let s = feature_summary(f, &cols[at..at + width(f)], img);
+                at += width(f);
+                s
+            })
+            .collect()
+    }
+}
 
 /// Columns (one per dimension) of a feature's values; videos have none.
 fn width(f: &Feature) -> usize {
@@ -341,6 +444,10 @@ fn read_episodes(
     let stopped = || Error::msg("the writer stopped");
     std::thread::scope(|scope| {
         let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Chunk>>(4);
+        // Annotation windows overlap (CALVIN's do, and 40,000 windows over 70 frames would
+        // read each frame ~36,000 times): their state frames are read once per recording.
+        let overlapping = plan.episodes.iter().any(|e| e.annotation.is_some());
+        let mut cache = FrameCache::default();
         scope.spawn(move || {
             for (k, ep) in plan.episodes.iter().enumerate() {
                 let rec = &s.episodes[ep.recording];
@@ -355,6 +462,18 @@ fn read_episodes(
                             images,
                         }))
                         .map_err(|_| stopped())
+                    })
+                } else if overlapping {
+                    cache.frames(s, ep).and_then(|frames| {
+                        for c in frames.chunks((READ_CHUNK * 4) as usize) {
+                            tx.send(Ok(Chunk {
+                                episode: k,
+                                frames: c.to_vec(),
+                                images: Vec::new(),
+                            }))
+                            .map_err(|_| stopped())?;
+                        }
+                        Ok(())
                     })
                 } else {
                     s.for_each_chunk_in(rec, ep.first, ep.last, READ_CHUNK * 4, |c| {
@@ -377,6 +496,59 @@ fn read_episodes(
         }
         Ok(())
     })
+}
+
+/// The state frames of one recording read so far (at most the recording: 360 bytes a frame).
+#[derive(Default)]
+struct FrameCache {
+    recording: Option<usize>,
+    frames: std::collections::BTreeMap<u64, Frame>,
+}
+
+impl FrameCache {
+    /// The episode's frames, reading only those not read before in this recording.
+    fn frames(&mut self, s: &Split, ep: &episodes::Episode) -> Result<Vec<Frame>> {
+        if self.recording != Some(ep.recording) {
+            self.frames.clear();
+            self.recording = Some(ep.recording);
+        }
+        let rec = &s.episodes[ep.recording];
+        let mut i = ep.first;
+        while i <= ep.last {
+            if self.frames.contains_key(&i) {
+                i += 1;
+                continue;
+            }
+            // the run of frames not yet read, from i on; a Parquet or MCAP source reads a
+            // whole recording for any of its frames, so it is read whole, once
+            let (i0, end) = match s.store {
+                FrameStore::Npz(_) => (
+                    i,
+                    self.frames
+                        .range(i..=ep.last)
+                        .next()
+                        .map_or(ep.last, |(&f, _)| f - 1),
+                ),
+                _ => (rec.start, rec.end),
+            };
+            let frames = &mut self.frames;
+            s.for_each_chunk_in(rec, i0, end, READ_CHUNK * 4, |c| {
+                frames.extend(c.iter().map(|f| (f.frame, f.clone())));
+                Ok(())
+            })?;
+            i = end.max(i) + 1;
+        }
+        (ep.first..=ep.last)
+            .map(|f| {
+                self.frames.get(&f).cloned().ok_or_else(|| {
+                    Error::msg(format!(
+                        "internal error: frame {f} of recording {} was not read",
+                        rec.index
+                    ))
+                })
+            })
+            .collect()
+    }
 }
 
 /// Frames `first..=last` with both cameras, one open and one read of each npz.
@@ -510,16 +682,37 @@ pub fn write_split(
     };
     let mut rows: Vec<EpisodeRow> = Vec::with_capacity(plan.episodes.len());
     let mut index = 0u64;
-    // Every stored value of every non-video column in row order (exact quantiles need them
-    // all); the episodes' and the dataset's statistics are slices of it, computed at the end.
-    let mut values: Vec<Vec<f64>> = vec![Vec::new(); feats.iter().map(width).sum()];
-    // Per episode, per camera: pixel histograms.
-    let mut hists: Vec<Vec<stats::Image>> = Vec::new();
+    // The current episode's stored values per non-video column, in row order; at its end they
+    // become its statistics and join the dataset's totals.
+    let ncols = feats.iter().map(width).sum();
+    let mut values: Vec<Vec<f64>> = vec![Vec::new(); ncols];
+    let mut totals = Totals::new(&feats);
+    // The current episode's pixel histograms per camera, and the dataset's.
+    let mut hist = vec![stats::Image::default(); videos.len()];
+    let mut all_images = vec![stats::Image::default(); videos.len()];
+    let meta = root.join("meta");
+    let mut table = tables::EpisodesTable::new(&meta.join("episodes"), &feats, o);
+    // The last episode of `rows` is complete: its statistics, then the episodes table.
+    let mut finish = |rows: &mut [EpisodeRow],
+                      values: &mut [Vec<f64>],
+                      hist: &mut Vec<stats::Image>|
+     -> Result<()> {
+        if let Some(r) = rows.last_mut() {
+            r.stats = totals.episode(&feats, values, hist);
+            for (a, b) in all_images.iter_mut().zip(hist.iter()) {
+                a.absorb(b);
+            }
+            hist.iter_mut().for_each(|h| *h = stats::Image::default());
+            table.add(&feats, rows, o)?;
+        }
+        Ok(())
+    };
 
     read_episodes(s, &plan, o.video.is_some(), |c| {
         let ep = &plan.episodes[c.episode];
         let rec = &s.episodes[ep.recording];
         if rows.len() == c.episode {
+            finish(&mut rows, &mut values, &mut hist)?;
             let at = data.start_episode(ep.len())?;
             let mut vids = Vec::new();
             for v in &mut videos {
@@ -542,7 +735,6 @@ pub fn write_split(
                 annotation: ep.annotation,
                 stats: Vec::new(),
             });
-            hists.push(vec![stats::Image::default(); videos.len()]);
         }
         let n = c.frames.len();
         let mut cols: [Vec<f32>; 3] = Default::default();
@@ -550,7 +742,7 @@ pub fn write_split(
         let mut ts = Vec::with_capacity(n);
         for fr in &c.frames {
             let fi = fr.frame - ep.first;
-            let task = ep.frame_tasks[fi as usize];
+            let task = ep.task_at(fi);
             let vals = frame_values(o, fr, rec.scene);
             let t = (fi as f64 / FPS as f64) as f32;
             ts.push(t);
@@ -588,7 +780,7 @@ pub fn write_split(
             .map_err(|e| Error::msg(format!("internal error: data batch: {e}")))?;
         data.writer.as_mut().expect("open").write(&batch)?;
         for (cam, v) in videos.iter_mut().enumerate() {
-            let hist = c
+            let h = c
                 .images
                 .par_iter()
                 .map(|im| {
@@ -600,7 +792,7 @@ pub fn write_split(
                     a.absorb(&b);
                     a
                 });
-            hists.last_mut().expect("started")[cam].absorb(&hist);
+            hist[cam].absorb(&h);
             let enc = v.enc.as_mut().expect("open");
             for im in &c.images {
                 // A signal stops the run within a frame's encoding, not after the queued chunks.
@@ -611,70 +803,9 @@ pub fn write_split(
         progress(n as u64);
         Ok(())
     })?;
-    // Statistics without a copy of the values, one column per task: each episode's slice is
-    // summed, then sorted in place for its quantiles; the dataset's sum merges the episodes'
-    // exact sums, and the column, now sorted runs, is sorted whole (merging the runs).
-    let ranges: Vec<(usize, usize)> = rows
-        .iter()
-        .map(|r| (r.from as usize, (r.from + r.length) as usize))
-        .collect();
-    let columns: Vec<ColumnStats> = values
-        .par_iter_mut()
-        .map(|col| {
-            let mut all = crate::derive::stats::Partial::default();
-            let per = ranges
-                .iter()
-                .map(|&(lo, hi)| {
-                    let (p, st) = stats::of_slice(&mut col[lo..hi]);
-                    all.merge(&p);
-                    st
-                })
-                .collect();
-            col.sort_unstable_by(f64::total_cmp);
-            (per, stats::of_sorted(&all, col))
-        })
-        .collect();
+    finish(&mut rows, &mut values, &mut hist)?;
     drop(values);
-    // A feature's summary from its columns (first at `at`), or its camera's histograms.
-    let summary = |f: &Feature,
-                   at: usize,
-                   pick: &dyn Fn(&ColumnStats) -> stats::Stats,
-                   img: &[stats::Image]| match f.kind {
-        Kind::Video(c) => img[c].summary(),
-        _ => stats::summary(
-            &columns[at..at + width(f)]
-                .iter()
-                .map(pick)
-                .collect::<Vec<_>>(),
-        ),
-    };
-    let starts: Vec<usize> = feats
-        .iter()
-        .scan(0, |acc, f| {
-            let s = *acc;
-            *acc += width(f);
-            Some(s)
-        })
-        .collect();
-    for (e, (r, h)) in rows.iter_mut().zip(&hists).enumerate() {
-        r.stats = feats
-            .iter()
-            .zip(&starts)
-            .map(|(f, &at)| summary(f, at, &|c| c.0[e], h))
-            .collect();
-    }
-    let mut all_images = vec![stats::Image::default(); videos.len()];
-    for h in &hists {
-        for (a, b) in all_images.iter_mut().zip(h) {
-            a.absorb(b);
-        }
-    }
-    let total: Vec<Summary> = feats
-        .iter()
-        .zip(&starts)
-        .map(|(f, &at)| summary(f, at, &|c| c.1, &all_images))
-        .collect();
-    drop(columns);
+    let total = totals.finish(&feats, &all_images);
     let mut written = data.finish()?;
     let mut video_info = Vec::new();
     for v in &mut videos {
@@ -682,13 +813,7 @@ pub fn write_split(
         written.append(&mut v.written);
         video_info.push(v.info.take().unwrap_or(Value::Null));
     }
-    let meta = root.join("meta");
-    written.extend(tables::write_episodes(
-        &meta.join("episodes"),
-        &feats,
-        &rows,
-        o,
-    )?);
+    written.extend(table.finish(&feats, &mut rows, o)?);
     crate::fsx::create_dir_all(&meta)?;
     written.push(tables::write_tasks(
         &meta.join("tasks.parquet"),

@@ -1,6 +1,11 @@
 //! LeRobot's statistics (`min, max, mean, std, count, q01..q99`), exact: of the values as stored
 //! (float32 state widened to float64), population std, numpy's linear quantiles of every value.
 //! Images per channel on value / 255, from 256-bin histograms (exact for uint8 pixels).
+//!
+//! The dataset's quantiles need every value of a column, so a column is kept as a [`Multiset`]:
+//! each distinct value once, a repeated one as a (value, count) run. The annotations layout
+//! repeats a frame in every window that covers it (40,000 windows over 70 frames are 2.56 M rows
+//! of 70 distinct states), so its memory follows the distinct values, not the rows.
 
 use serde_json::{json, Value};
 
@@ -32,6 +37,190 @@ pub fn of_slice(values: &mut [f64]) -> (Partial, Stats) {
     values.sort_unstable_by(f64::total_cmp);
     let st = of_sorted(&p, values);
     (p, st)
+}
+
+/// The values of one column for exact quantiles: sorted distinct values once (8 bytes each, as a
+/// plain sorted column), values seen more than once as sorted (value, count) runs, and a
+/// pending batch merged in when it grows. Values are equal when their bits are (total order).
+#[derive(Debug, Default)]
+pub struct Multiset {
+    singles: Vec<f64>,
+    runs: Vec<(f64, u64)>,
+    pending: Vec<f64>,
+}
+
+/// Two ascending (value, count) streams as one, equal values summed.
+fn merged(
+    a: impl Iterator<Item = (f64, u64)>,
+    b: impl Iterator<Item = (f64, u64)>,
+) -> impl Iterator<Item = (f64, u64)> {
+    let (mut a, mut b) = (a.peekable(), b.peekable());
+    std::iter::from_fn(move || {
+        let next = match (a.peek(), b.peek()) {
+            (Some(x), Some(y)) => match x.0.total_cmp(&y.0) {
+                std::cmp::Ordering::Less => a.next(),
+                std::cmp::Ordering::Greater => b.next(),
+                std::cmp::Ordering::Equal => {
+                    let (x, y) = (a.next()?, b.next()?);
+                    Some((x.0, x.1 + y.1))
+                }
+            },
+            (Some(_), None) => a.next(),
+            (None, _) => b.next(),
+        };
+        next
+    })
+}
+
+impl Multiset {
+    pub fn extend(&mut self, values: &[f64]) {
+        self.pending.extend_from_slice(values);
+        if self.pending.len() >= (1 << 16).max((self.singles.len() + self.runs.len()) / 2) {
+            self.compact();
+        }
+    }
+
+    fn compact(&mut self) {
+        if self.pending.is_empty() {
+            return;
+        }
+        let mut pending = std::mem::take(&mut self.pending);
+        pending.sort_unstable_by(f64::total_cmp);
+        let (singles, runs) = (
+            std::mem::take(&mut self.singles),
+            std::mem::take(&mut self.runs),
+        );
+        let old = merged(singles.into_iter().map(|x| (x, 1)), runs.into_iter());
+        // pending as runs: ascending, equal neighbours grouped by the merge itself
+        let new = pending.into_iter().map(|x| (x, 1));
+        let mut group: Option<(f64, u64)> = None;
+        for (x, c) in merged(old, new) {
+            match &mut group {
+                Some(g) if g.0.total_cmp(&x).is_eq() => g.1 += c,
+                _ => {
+                    if let Some(g) = group.replace((x, c)) {
+                        self.push(g);
+                    }
+                }
+            }
+        }
+        if let Some(g) = group {
+            self.push(g);
+        }
+        self.singles.shrink_to_fit();
+        self.runs.shrink_to_fit();
+    }
+
+    fn push(&mut self, (x, c): (f64, u64)) {
+        if c == 1 {
+            self.singles.push(x);
+        } else {
+            self.runs.push((x, c));
+        }
+    }
+
+    pub fn count(&mut self) -> u64 {
+        self.compact();
+        self.singles.len() as u64 + self.runs.iter().map(|r| r.1).sum::<u64>()
+    }
+
+    /// numpy's linear quantiles at `qs` of every value added, in one walk of the sorted values.
+    pub fn quantiles(&mut self, qs: &[f64]) -> Vec<f64> {
+        let n = self.count();
+        if n == 0 {
+            return vec![f64::NAN; qs.len()];
+        }
+        // The sorted positions each quantile reads, and their values.
+        let at: Vec<(u64, u64, f64)> = qs
+            .iter()
+            .map(|q| {
+                let virt = q * (n - 1) as f64;
+                let lo = virt.floor() as u64;
+                (lo, (lo + 1).min(n - 1), virt - virt.floor())
+            })
+            .collect();
+        let mut wanted: Vec<u64> = at.iter().flat_map(|a| [a.0, a.1]).collect();
+        wanted.sort_unstable();
+        wanted.dedup();
+        let mut found = std::collections::HashMap::new();
+        let mut seen = 0u64;
+        let mut w = wanted.iter().peekable();
+        let all = merged(
+            self.singles.iter().map(|&x| (x, 1)),
+            self.runs.iter().copied(),
+        );
+        for (x, c) in all {
+            while let Some(&&i) = w.peek() {
+                if i >= seen + c {
+                    break;
+                }
+                found.insert(i, x);
+                w.next();
+            }
+            seen += c;
+            if w.peek().is_none() {
+                break;
+            }
+        }
+        at.iter()
+            .map(|(lo, hi, t)| quantile(&[found[lo], found[hi]], *t))
+            .collect()
+    }
+}
+
+/// The statistics of `p.count` sorted values given by position (`at(i)` the i-th smallest).
+pub fn of_positions(p: &Partial, at: &dyn Fn(u64) -> f64) -> Stats {
+    let mut v = [p.min, p.max, p.mean(), p.std(), 0.0, 0.0, 0.0, 0.0, 0.0];
+    let n = p.count;
+    for (k, (_, q)) in QUANTILES.iter().enumerate() {
+        v[4 + k] = if n == 0 {
+            f64::NAN
+        } else {
+            let virt = q * (n - 1) as f64;
+            let lo = virt.floor() as u64;
+            quantile(&[at(lo), at((lo + 1).min(n - 1))], virt - virt.floor())
+        };
+    }
+    (p.count, v)
+}
+
+/// The statistics of a column kept as a [`Multiset`] whose exact sums are `p`.
+pub fn of_multiset(p: &Partial, m: &mut Multiset) -> Stats {
+    let mut v = [p.min, p.max, p.mean(), p.std(), 0.0, 0.0, 0.0, 0.0, 0.0];
+    let qs: Vec<f64> = QUANTILES.iter().map(|(_, q)| *q).collect();
+    v[4..].copy_from_slice(&m.quantiles(&qs));
+    (p.count, v)
+}
+
+/// A feature's summary in one allocation (an episode's row of the episodes table; 40,000
+/// episodes are 40,000 of these): [`STATS`] order, count one value, the others one per dimension.
+#[derive(Debug, Clone)]
+pub struct Flat {
+    dims: usize,
+    values: Box<[f64]>,
+}
+
+impl Flat {
+    pub fn new(summary: &[(&'static str, Vec<f64>)]) -> Flat {
+        Flat {
+            dims: summary.first().map_or(0, |s| s.1.len()),
+            values: summary.iter().flat_map(|s| s.1.iter().copied()).collect(),
+        }
+    }
+
+    /// The values of stat `si` ([`STATS`] index).
+    pub fn get(&self, si: usize) -> &[f64] {
+        let count = STATS.iter().position(|&s| s == "count").expect("count");
+        let start = |k: usize| {
+            if k <= count {
+                k * self.dims
+            } else {
+                (k - 1) * self.dims + 1
+            }
+        };
+        let len = if si == count { 1 } else { self.dims };
+        &self.values[start(si)..start(si) + len]
+    }
 }
 
 /// A feature's summary from the statistics of its columns (one per dimension).
@@ -175,6 +364,59 @@ pub fn to_json(summary: &[(&str, Vec<f64>)], image: bool) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A multiset's quantiles equal the sorted column's, whatever the repeats and batches.
+    #[test]
+    fn multiset_quantiles_equal_the_sorted_values() {
+        let qs = [0.0, 0.01, 0.1, 0.5, 0.9, 0.99, 1.0];
+        let mut x: u64 = 7;
+        for (n, distinct) in [
+            (1usize, 1u64),
+            (2, 2),
+            (1000, 7),
+            (200_000, 150_000),
+            (70_000, 3),
+        ] {
+            let mut all = Vec::new();
+            let mut m = Multiset::default();
+            let mut batch = Vec::new();
+            for i in 0..n {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                let v = ((x >> 33) % distinct) as f64 * 0.25 - 3.0;
+                let v = if i % 97 == 0 { -0.0 } else { v };
+                all.push(v);
+                batch.push(v);
+                if batch.len() == 333 {
+                    m.extend(&batch);
+                    batch.clear();
+                }
+            }
+            m.extend(&batch);
+            all.sort_unstable_by(f64::total_cmp);
+            let want: Vec<f64> = qs.iter().map(|&q| quantile(&all, q)).collect();
+            assert_eq!(m.count(), n as u64);
+            let got = m.quantiles(&qs);
+            assert_eq!(
+                got.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                want.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                "n {n} distinct {distinct}: {got:?} vs {want:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn flat_keeps_every_stat_in_place() {
+        let s = summary(&[
+            (3, [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0]),
+            (3, [10.0; 9]),
+        ]);
+        let f = Flat::new(&s);
+        for (si, (_, v)) in s.iter().enumerate() {
+            assert_eq!(f.get(si), &v[..], "stat {si}");
+        }
+    }
 
     /// The histogram statistics equal the ones computed from the sorted values themselves.
     #[test]

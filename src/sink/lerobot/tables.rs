@@ -1,7 +1,7 @@
 //! The metadata tables of a LeRobot dataset: `meta/episodes/`, `meta/tasks.parquet`, and our
 //! `meta/calvin_annotations.parquet`.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{
@@ -51,27 +51,88 @@ fn int_col(v: impl IntoIterator<Item = u64>) -> ArrayRef {
     ))
 }
 
-/// meta/episodes/chunk-XXX/file-XXX.parquet: rolled at the data file size limit.
-pub(super) fn write_episodes(
-    base: &Path,
-    feats: &[Feature],
-    rows: &[EpisodeRow],
-    o: &Options,
-) -> Result<Vec<Written>> {
-    // Uncompressed bytes per row: the stats dominate (10 values per dimension, 8 bytes each).
-    let dims: usize = feats
-        .iter()
-        .map(|f| match f.kind {
-            Kind::Vector(n) => n,
-            Kind::Video(_) => 3,
-            _ => 1,
-        })
-        .sum();
-    let per_file = ((mib(o.data_files_size_in_mb) / (dims as f64 * 80.0 + 400.0)) as usize).max(1);
-    let mut out = Vec::new();
-    let mut at = At::default();
-    for (n, part) in rows.chunks(per_file).enumerate() {
-        let first = n * per_file;
+/// meta/episodes/chunk-XXX/file-XXX.parquet: rolled at the data file size limit. Finished
+/// episodes are written in row groups of [`EPISODE_BATCH`] and their statistics then dropped,
+/// so memory holds one batch of them, not every episode's (40,000 annotation episodes held
+/// 180 MB of statistics, and one 100 MB file's worth as one row group took 220 MB to write).
+pub(super) struct EpisodesTable {
+    base: PathBuf,
+    per_file: usize,
+    at: At,
+    /// Rows before this one are written.
+    first: usize,
+    /// Rows in the open file.
+    in_file: usize,
+    writer: Option<crate::sink::parquet::TableWriter>,
+    written: Vec<Written>,
+}
+
+/// Episode rows per row group of the episodes table.
+const EPISODE_BATCH: usize = 1024;
+
+impl EpisodesTable {
+    pub fn new(base: &Path, feats: &[Feature], o: &Options) -> EpisodesTable {
+        // Uncompressed bytes per row: the stats dominate (10 values per dimension, 8 bytes each).
+        let dims: usize = feats
+            .iter()
+            .map(|f| match f.kind {
+                Kind::Vector(n) => n,
+                Kind::Video(_) => 3,
+                _ => 1,
+            })
+            .sum();
+        EpisodesTable {
+            base: base.to_path_buf(),
+            per_file: ((mib(o.data_files_size_in_mb) / (dims as f64 * 80.0 + 400.0)) as usize)
+                .max(1),
+            at: At::default(),
+            first: 0,
+            in_file: 0,
+            writer: None,
+            written: Vec::new(),
+        }
+    }
+
+    /// `rows` are every episode so far, all finished: write each complete batch.
+    pub fn add(&mut self, feats: &[Feature], rows: &mut [EpisodeRow], o: &Options) -> Result<()> {
+        self.write_while(feats, rows, o, EPISODE_BATCH)
+    }
+
+    pub fn finish(
+        mut self,
+        feats: &[Feature],
+        rows: &mut [EpisodeRow],
+        o: &Options,
+    ) -> Result<Vec<Written>> {
+        self.write_while(feats, rows, o, 1)?;
+        if let Some(w) = self.writer.take() {
+            self.written.push(w.finish()?);
+        }
+        Ok(self.written)
+    }
+
+    /// Write batches (up to the batch size and the file's end) while `min` rows are waiting.
+    fn write_while(
+        &mut self,
+        feats: &[Feature],
+        rows: &mut [EpisodeRow],
+        o: &Options,
+        min: usize,
+    ) -> Result<()> {
+        loop {
+            let waiting = rows.len() - self.first;
+            let room = self.per_file - self.in_file;
+            if waiting < min.min(room) || waiting == 0 {
+                return Ok(());
+            }
+            let n = waiting.min(EPISODE_BATCH).min(room);
+            let (a, b) = (self.first, self.first + n);
+            self.write(feats, &mut rows[a..b], o)?;
+        }
+    }
+
+    fn write(&mut self, feats: &[Feature], part: &mut [EpisodeRow], o: &Options) -> Result<()> {
+        let (first, at, base) = (self.first, self.at, &self.base);
         let mut fields: Vec<Field> = Vec::new();
         let mut cols: Vec<ArrayRef> = Vec::new();
         let mut push = |name: String, a: ArrayRef| {
@@ -170,7 +231,7 @@ pub(super) fn write_episodes(
                 let name = format!("stats/{}/{stat}", f.name);
                 if *stat == "count" {
                     let lens = vec![1usize; part.len()];
-                    let vals = part.iter().map(|r| r.stats[fi][si].1[0] as i64);
+                    let vals = part.iter().map(|r| r.stats[fi].get(si)[0] as i64);
                     push(
                         name,
                         Arc::new(ListArray::new(
@@ -181,7 +242,7 @@ pub(super) fn write_episodes(
                         )),
                     );
                 } else {
-                    let vals = part.iter().map(|r| r.stats[fi][si].1.clone()).collect();
+                    let vals = part.iter().map(|r| r.stats[fi].get(si).to_vec()).collect();
                     push(name, stat_column(vals, image));
                 }
             }
@@ -189,13 +250,30 @@ pub(super) fn write_episodes(
         let schema = Arc::new(Schema::new(fields));
         let batch = RecordBatch::try_new(schema, cols)
             .map_err(|e| Error::msg(format!("internal error: episodes batch: {e}")))?;
-        let p = at.path(base, "parquet");
-        let dir = p.parent().expect("chunk folder");
-        crate::fsx::create_dir_all(dir)?;
-        out.push(write_table(&p, batch)?);
-        at = at.next(o.chunks_size);
+        if self.writer.is_none() {
+            let p = at.path(base, "parquet");
+            let dir = p.parent().expect("chunk folder");
+            crate::fsx::create_dir_all(dir)?;
+            self.writer = Some(crate::sink::parquet::TableWriter::create(
+                &p,
+                batch.schema(),
+                EPISODE_BATCH,
+            )?);
+        }
+        self.writer.as_mut().expect("open").write(&batch)?;
+        for r in part.iter_mut() {
+            r.stats = Vec::new();
+        }
+        self.first += part.len();
+        self.in_file += part.len();
+        if self.in_file == self.per_file {
+            self.written
+                .push(self.writer.take().expect("open").finish()?);
+            self.at = at.next(o.chunks_size);
+            self.in_file = 0;
+        }
+        Ok(())
     }
-    Ok(out)
 }
 
 /// meta/tasks.parquet as pandas writes a frame indexed by `task`: the text is the index.

@@ -18,7 +18,9 @@ enum Node {
     Int(i64),
     Float(f64),
     Str(String),
-    Bytes(Vec<u8>),
+    /// Taken (not copied) into the value when only one node refers to it: an array's data
+    /// is the bulk of a side file (a 60 MB `auto_lang_ann.npy` is 59 MB of embeddings).
+    Bytes(std::cell::RefCell<Vec<u8>>),
     List(Vec<Id>),
     Tuple(Vec<Id>),
     Dict(Vec<(Id, Id)>),
@@ -33,6 +35,34 @@ enum Node {
         items: Vec<Id>,
         pairs: Vec<(Id, Id)>,
     },
+}
+
+impl Node {
+    /// Every node this one refers to (once per reference).
+    fn for_each_child(&self, mut f: impl FnMut(Id)) {
+        match self {
+            Node::List(v) | Node::Tuple(v) | Node::Set(v) => v.iter().for_each(|&c| f(c)),
+            Node::Dict(kv) => kv.iter().for_each(|&(k, v)| {
+                f(k);
+                f(v)
+            }),
+            Node::Object {
+                class,
+                args,
+                state,
+                items,
+                pairs,
+            } => {
+                [*class, *args].into_iter().chain(*state).for_each(&mut f);
+                items.iter().for_each(|&c| f(c));
+                pairs.iter().for_each(|&(k, v)| {
+                    f(k);
+                    f(v)
+                });
+            }
+            _ => {}
+        }
+    }
 }
 
 /// The decoded value, in plain terms.
@@ -273,15 +303,15 @@ pub fn unpickle(bytes: &[u8]) -> Result<Unpickled> {
             }
             b'B' => {
                 let n = r.u32()?;
-                push!(Node::Bytes(r.take(n)?.to_vec()))
+                push!(Node::Bytes(r.take(n)?.to_vec().into()))
             }
             b'C' => {
                 let n = r.u8()? as u64;
-                push!(Node::Bytes(r.take(n)?.to_vec()))
+                push!(Node::Bytes(r.take(n)?.to_vec().into()))
             }
             0x8e | 0x96 => {
                 let n = r.u64()?;
-                push!(Node::Bytes(r.take(n)?.to_vec()))
+                push!(Node::Bytes(r.take(n)?.to_vec().into()))
             }
             b')' => push!(Node::Tuple(vec![])),
             b']' => push!(Node::List(vec![])),
@@ -481,6 +511,8 @@ const BYTE_FACTOR: u64 = 16;
 /// already converted.
 struct Interp<'a> {
     nodes: &'a [Node],
+    /// How many nodes (and the root) refer to each node.
+    uses: Vec<u32>,
     budget_nodes: u64,
     budget_bytes: u64,
     dtypes: std::collections::HashMap<Id, Py>,
@@ -489,8 +521,15 @@ struct Interp<'a> {
 impl Unpickled {
     /// Map to plain values. Shared subtrees are copied, within a budget tied to the input size.
     pub fn to_py(&self, input_len: usize) -> Result<Py> {
+        let mut uses = vec![0u32; self.nodes.len()];
+        let mut refer = |id: Id| uses[id] = uses[id].saturating_add(1);
+        refer(self.root);
+        for n in &self.nodes {
+            n.for_each_child(&mut refer);
+        }
         let mut it = Interp {
             nodes: &self.nodes,
+            uses,
             budget_nodes: NODE_FACTOR * self.nodes.len() as u64 + NODE_BASE,
             budget_bytes: BYTE_FACTOR * input_len as u64 + (16 << 20),
             dtypes: Default::default(),
@@ -536,8 +575,12 @@ impl Interp<'_> {
                 Py::Str(s.clone())
             }
             Node::Bytes(b) => {
-                self.spend(0, b.len() as u64)?;
-                Py::Bytes(b.clone())
+                self.spend(0, b.borrow().len() as u64)?;
+                if self.uses[id] <= 1 {
+                    Py::Bytes(b.take())
+                } else {
+                    Py::Bytes(b.borrow().clone())
+                }
             }
             Node::List(v) | Node::Tuple(v) | Node::Set(v) => Py::List(self.list(v, d)?),
             Node::Dict(kv) => Py::Dict(self.pairs(kv, d)?),
@@ -687,11 +730,15 @@ fn dtype_descr(base: &str, order: &str) -> String {
 
 fn ndarray(state: Option<Py>) -> Result<Py> {
     // ndarray.__setstate__((version, shape, dtype, is_fortran, data)).
-    let st = match state {
+    let mut st = match state {
         Some(Py::List(v)) => v,
         _ => return Err(Error::msg("numpy array without state")),
     };
-    let st = if st.len() == 5 { &st[1..] } else { &st[..] };
+    let st = if st.len() == 5 {
+        &mut st[1..]
+    } else {
+        &mut st[..]
+    };
     if st.len() != 4 {
         return Err(Error::msg("numpy array state has an unexpected form"));
     }
@@ -721,7 +768,7 @@ fn ndarray(state: Option<Py>) -> Result<Py> {
         data: vec![],
         objects: vec![],
     };
-    match &st[3] {
+    match std::mem::replace(&mut st[3], Py::None) {
         Py::Bytes(b) => {
             let item = arr
                 .descr
@@ -737,7 +784,7 @@ fn ndarray(state: Option<Py>) -> Result<Py> {
                     count.saturating_mul(item)
                 )));
             }
-            arr.data = b.clone()
+            arr.data = b
         }
         Py::List(v) => {
             if v.len() as u64 != count {
@@ -745,7 +792,7 @@ fn ndarray(state: Option<Py>) -> Result<Py> {
                     "numpy object array: element count differs from shape",
                 ));
             }
-            arr.objects = v.clone()
+            arr.objects = v
         }
         _ => return Err(Error::msg("numpy array data is neither bytes nor a list")),
     }

@@ -60,7 +60,13 @@ pub fn object_npy(path: &Path) -> Result<Py> {
     let buf = read(path)?;
     let n = npy(path, &buf)?;
     let body = n.pickle_body().map_err(|e| e.in_file(path))?;
-    let v = pickle::loads(body).map_err(|e| e.in_file(path))?;
+    let (u, len) = (
+        pickle::unpickle(body).map_err(|e| e.in_file(path))?,
+        body.len(),
+    );
+    // The file's bytes are copied into the parse; free them before it becomes values.
+    drop(buf);
+    let v = u.to_py(len).map_err(|e| e.in_file(path))?;
     Ok(match v {
         Py::Array(NdArray {
             descr, mut objects, ..
