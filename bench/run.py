@@ -8,6 +8,8 @@ warm-up run (which also warms the page cache), with its peak RSS from GNU time.
     .venv/bin/python bench/run.py --smoke      # tiny: checks every command runs and agrees, times nothing
 
 Data is made by bench/make_data.py under --data-root (default /tmp/calvin-bench-<frames>) if absent.
+Disk: the default run writes about 5 GB (20,000 frames of npz with real renders, kept for the next
+run, and every command's output in a temporary folder, removed at the end); it scales with --frames.
 Binaries: target/release (built here, or by `cargo test --release` for --smoke).
 """
 import argparse
@@ -171,6 +173,16 @@ def main():
             print("bench smoke: skipped, no calvin_sim_sample beside the checkout (set CALVIN_SIM_SAMPLE)")
             return
     else:
+        # ~250 KB a frame: the npz data set (~200 KB, kept for the next run) plus the outputs
+        have_data = os.path.isdir(os.path.join(a.data_root, f"calvin-bench-{a.frames}"))
+        need = a.frames * (50_000 if have_data else 250_000)
+        free = shutil.disk_usage(a.data_root).free
+        print(f"bench: writes about {need / 1e9:.1f} GB ({a.frames} frames) under {a.data_root} and "
+              f"{tempfile.gettempdir()}; {free / 1e9:.1f} GB free", file=sys.stderr)
+        if free < need:
+            raise SystemExit(f"bench: {a.data_root} has {free / 1e9:.1f} GB free, the run needs about "
+                             f"{need / 1e9:.1f} GB: pass --frames N (e.g. {a.frames * free // need // 1000 * 1000}) "
+                             "or --data-root on a bigger disk")
         subprocess.run(["cargo", "build", "--release", "--locked", "--quiet", "--bin", "calvin-tool",
                         "--example", "npz_floor", "--features", "zip-bound"], cwd=ROOT, check=True)
     work = tempfile.mkdtemp(prefix="calvin-bench-out-")

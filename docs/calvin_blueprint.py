@@ -1,13 +1,19 @@
-"""A Rerun blueprint for calvin-tool MCAP recordings: cameras, state plots, language, the 3D scene.
+"""Open calvin-tool MCAP recordings in Rerun with our layout: cameras, state plots, language, the 3D
+scene (a `.mcap` opened bare shows a small 3D view and an empty plot first).
 
-    python docs/calvin_blueprint.py calvin.rbl      # then: rerun episode.rrd calvin.rbl
+    python docs/calvin_blueprint.py OUT/mcap/training/episode_0000070_0000149.mcap   # the viewer, laid out
+    python docs/calvin_blueprint.py EPISODE.mcap [MORE.mcap ...] --rrd episode.rrd   # one file to open or share
+    python docs/calvin_blueprint.py calvin.rbl      # the blueprint alone: rerun episode.rrd calvin.rbl
 
-Uses rerun-sdk's blueprint API only (no recording is logged). The application id must match the one
-given to `rerun mcap convert --application-id calvin`.
+Needs rerun-sdk (`pip install rerun-sdk`; tests/run.sh puts it in .venv). The MCAP is read by
+Rerun's own MCAP importer (`rr.log_file_from_path`), as `rerun FILE.mcap` reads it; the blueprint
+is sent for the application id `calvin`, the one `rerun mcap convert --application-id calvin` gives.
 """
 
+import argparse
 import sys
 
+import rerun as rr
 import rerun.blueprint as rrb
 
 
@@ -43,5 +49,27 @@ def blueprint():
     )
 
 
+def main(argv):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("files", nargs="*", help="our .mcap files (one recording), or one .rbl to write the blueprint to")
+    ap.add_argument("--rrd", help="write the recording and the layout into this .rrd instead of opening the viewer")
+    a = ap.parse_args(argv)
+    if len(a.files) <= 1 and (not a.files or a.files[0].endswith(".rbl")):
+        blueprint().save("calvin", a.files[0] if a.files else "calvin.rbl")
+        return 0
+    if not all(f.endswith(".mcap") for f in a.files):
+        ap.error("give .mcap files (calvin-tool convert --to mcap writes them), or one .rbl")
+    rr.init("calvin")
+    if a.rrd:
+        rr.save(a.rrd, default_blueprint=blueprint())
+    else:
+        rr.spawn(default_blueprint=blueprint())
+    rr.log_file_from_path(a.files)
+    rr.disconnect()
+    if a.rrd:
+        print(f"wrote {a.rrd}: open it with `rerun {a.rrd}`")
+    return 0
+
+
 if __name__ == "__main__":
-    blueprint().save("calvin", sys.argv[1] if len(sys.argv) > 1 else "calvin.rbl")
+    sys.exit(main(sys.argv[1:]))

@@ -3,8 +3,16 @@
 # headless (CPU Vulkan under Xvfb), for docs/mcap.md: the .mcap opened as it is (no blueprint),
 # and the .rrd with docs/calvin_blueprint.py's layout. Not part of CI. Needs: apt-get install xvfb
 # mesa-vulkan-drivers, and rerun-sdk (tests/run.sh puts it in .venv).
+#
+#   bash docs/make_screenshot.sh              # writes the two screenshots into a new temp folder
+#   bash docs/make_screenshot.sh --update     # replaces the tracked docs/img/rerun_*.png
 set -euo pipefail
 cd "$(dirname "$0")/.."
+case "${1:-}" in
+  --update) IMG=docs/img ;;
+  "") IMG=$(mktemp -d /tmp/calvin-screenshots-XXXXXX) ;;
+  *) echo "usage: docs/make_screenshot.sh [--update]" >&2; exit 2 ;;
+esac
 RERUN=${RERUN:-.venv/bin/rerun}
 SAMPLE=${CALVIN_SIM_SAMPLE:-../shared/data/calvin_sim_sample}
 work=$(mktemp -d)
@@ -23,7 +31,7 @@ xvfb=$!
 sleep 2
 # --bind 127.0.0.1 keeps the viewer's gRPC port on loopback; it exits after the screenshot.
 DISPLAY=:77 timeout 120 "$RERUN" --bind 127.0.0.1 --port 9878 --window-size 1400x900 \
-  --screenshot-to docs/img/rerun_3d_no_blueprint.png "$mcap"
+  --screenshot-to "$IMG/rerun_3d_no_blueprint.png" "$mcap"
 DISPLAY=:77 timeout 120 "$RERUN" --bind 127.0.0.1 --port 9879 --window-size 1400x900 \
-  --screenshot-to docs/img/rerun_episode.png "$work/ep.rrd" "$work/calvin.rbl"
-echo "wrote docs/img/rerun_3d_no_blueprint.png and docs/img/rerun_episode.png"
+  --screenshot-to "$IMG/rerun_episode.png" "$work/ep.rrd" "$work/calvin.rbl"
+echo "wrote $IMG/rerun_3d_no_blueprint.png and $IMG/rerun_episode.png"

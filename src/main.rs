@@ -1,6 +1,7 @@
 //! The `calvin-tool` binary: parses the command line and runs one subcommand (see `cli/`).
 
 use std::process::ExitCode;
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use calvin_tool::cli;
 use clap::{Parser, Subcommand};
@@ -30,32 +31,80 @@ enum Cmd {
     Schema(cli::schema::Args),
 }
 
+/// Set when printing failed because the reader of stdout (or stderr) went away.
+static CLOSED_PIPE: AtomicBool = AtomicBool::new(false);
+
+/// How a shell reports a process that SIGPIPE ended (128 + 13), as `cat` and `grep` end.
+const CLOSED_PIPE_EXIT: u8 = 141;
+
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    // `info ... | head`: a command that only reads and prints ends as Unix tools do, by
+    // SIGPIPE, silently. Commands that write OUT keep ignoring it (Rust's default), so a closed
+    // pipe can never stop them inside a commit; their final print then ends them quietly below.
+    if matches!(
+        cli.cmd,
+        Cmd::Info(_) | Cmd::Validate(_) | Cmd::Dump(_) | Cmd::Schema(_)
+    ) {
+        // SAFETY: restoring the default disposition of one signal, before any thread exists.
+        unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
+    }
+    let way_forward = way_forward(&cli.cmd);
     calvin_tool::cancel::install();
     // A panic anywhere is a bug: say so in one line, let the run unwind (its staging folder is
-    // removed on the way) and exit 2 like any other error.
+    // removed on the way) and exit 2 like any other error. Printing to a closed pipe is not.
     std::panic::set_hook(Box::new(|info| {
+        let text = calvin_tool::error::panic_text(info.payload());
+        if text.starts_with("failed printing to std") && text.contains("Broken pipe") {
+            CLOSED_PIPE.store(true, Ordering::SeqCst);
+            return;
+        }
         let at = info
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))
             .unwrap_or_default();
-        eprintln!(
-            "error: internal error: {}{at} (a bug; please report it)",
-            calvin_tool::error::panic_text(info.payload())
-        );
+        eprintln!("error: internal error: {text}{at} (a bug; please report it)");
     }));
     let r = std::panic::catch_unwind(|| run(cli.cmd)).unwrap_or_else(|_| Ok(ExitCode::from(2)));
+    if CLOSED_PIPE.load(Ordering::SeqCst) {
+        return ExitCode::from(CLOSED_PIPE_EXIT);
+    }
     if let Some(sig) = calvin_tool::cancel::signal() {
         eprintln!("error: {}", calvin_tool::cancel::outcome(sig));
         return ExitCode::from(128 + sig as u8);
     }
     match r {
         Ok(code) => code,
-        Err(e) => {
+        Err(mut e) => {
+            let frame = e
+                .path
+                .as_ref()
+                .and_then(|p| p.file_name())
+                .is_some_and(|n| {
+                    let n = n.to_string_lossy();
+                    n.starts_with("episode_") && n.ends_with(".npz")
+                });
+            if let Some(hint) = way_forward.filter(|_| frame && !e.detail.contains("validate")) {
+                e.detail.push_str(hint);
+            }
             eprintln!("error: {e}");
             ExitCode::from(2)
         }
+    }
+}
+
+/// What a user can do about a broken frame file, by command: leave it out, or list them all.
+fn way_forward(cmd: &Cmd) -> Option<&'static str> {
+    const SKIP: &str = "; rerun with --skip-bad to leave the bad frames out, or run \
+                        `calvin-tool validate DATASET` for every problem";
+    const VALIDATE: &str = "; run `calvin-tool validate DATASET` for every problem";
+    match cmd {
+        Cmd::Convert(a) if !a.skip_bad => Some(SKIP),
+        Cmd::Windows(a) if !a.skip_bad => Some(SKIP),
+        Cmd::Stats(a) if !a.skip_bad => Some(SKIP),
+        Cmd::Report(a) if !a.skip_bad => Some(SKIP),
+        Cmd::Validate(_) => None,
+        _ => Some(VALIDATE),
     }
 }
 

@@ -289,29 +289,34 @@ fn stats_defaults_to_the_split_a_folder_is() {
 #[test]
 fn every_flag_has_help_and_dataset_says_what_it_takes() {
     let tmp = calvin_tool::testing::tempdir().unwrap();
-    for sub in [
+    let takes_dataset = [
         "info", "validate", "convert", "dump", "windows", "stats", "split",
-    ] {
+    ];
+    for sub in takes_dataset.iter().chain(&["merge", "report", "schema"]) {
         let r = run(&[sub, "--help"], tmp.path());
         assert_eq!(r.code, 0);
         assert!(
-            r.stdout.contains("our Parquet output") && r.stdout.contains("our MCAP"),
+            !takes_dataset.contains(sub)
+                || (r.stdout.contains("our Parquet output") && r.stdout.contains("our MCAP")),
             "{sub}: {}",
             r.stdout
         );
-        // Every option has a description: after its name, or on the next (indented) line.
+        // Every option has a description: after its name, or on the next (indented) line; a
+        // bare "[default: ...]" or "[possible values: ...]" is not one.
+        let described = |d: &str| {
+            let d = d.trim();
+            !d.is_empty() && !d.starts_with('[') && !d.starts_with("Possible values:")
+        };
         let lines: Vec<&str> = r.stdout.lines().collect();
         for (i, line) in lines.iter().enumerate() {
             let t = line.trim_start();
             if !t.starts_with('-') || t.starts_with("- ") {
                 continue;
             }
-            let same = t
-                .split_once("  ")
-                .is_some_and(|(_, d)| !d.trim().is_empty());
+            let same = t.split_once("  ").is_some_and(|(_, d)| described(d));
             let next = lines.get(i + 1).is_some_and(|n| {
                 let nt = n.trim_start();
-                !nt.is_empty() && !nt.starts_with('-') && n.len() - nt.len() > line.len() - t.len()
+                described(nt) && !nt.starts_with('-') && n.len() - nt.len() > line.len() - t.len()
             });
             assert!(same || next, "{sub}: no description: {line:?}");
         }

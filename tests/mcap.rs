@@ -194,6 +194,7 @@ fn every_file_reads_back_with_counts_and_values_equal() {
                     "/scene/red_block",
                     "/scene/blue_block",
                     "/scene/pink_block",
+                    "/scene/blocks",
                     "/scene/tcp",
                     "/scene/tcp_path",
                     "/static_camera/calibration",

@@ -82,7 +82,8 @@ pub struct Args {
     /// MCAP: also the two DIGIT tactile sensors (rgb and depth)
     #[arg(long)]
     pub tactile: bool,
-    /// MCAP: at most this many frames per file (viewers hold a whole file in memory)
+    /// MCAP: at most this many frames per file (default 5000, ~3 min; viewers hold a whole file
+    /// in memory, and shards can only be cut where a file starts); 0: one file per recording
     #[arg(long)]
     pub mcap_max_frames: Option<u64>,
     /// MCAP: chunk compression (docs/BENCHMARKS.md compares them)
@@ -149,9 +150,6 @@ pub fn run(a: Args) -> Result<ExitCode> {
             "--row-group-rows and --rows-per-file must be positive",
         ));
     }
-    if a.mcap_max_frames == Some(0) {
-        return Err(Error::msg("--mcap-max-frames must be positive"));
-    }
     let (to_parquet, to_mcap, to_lerobot) = (
         a.to.contains(&Target::Parquet),
         a.to.contains(&Target::Mcap),
@@ -192,6 +190,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             }
         }
     }
+    refuse_out_inside(&a.dataset, &a.out)?;
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &keys, a.quiet)?;
     let splits = ds.select(&a.splits)?;
     if a.lang_folder != DEFAULT_LANG
@@ -204,7 +203,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             format!("no split has a {} folder", a.lang_folder),
         ));
     }
-    cli::warn_notes(&splits, a.quiet);
+    cli::warn_notes(&splits);
     // Converting OUT/mcap (or OUT/parquet) into the same OUT with --force would replace the very
     // files being read, once the run succeeds: refuse before reading a frame.
     if a.force {
@@ -228,7 +227,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             let mut at = Vec::new();
             let mut base = 0;
             for ep in splits.iter().flat_map(|s| s.episodes.iter()) {
-                for (f, _) in mcap_sink::slice_ranges(ep, a.mcap_max_frames) {
+                for (f, _) in mcap_sink::slice_ranges(ep, mcap_max(&a)) {
                     at.push(base + f - ep.start);
                 }
                 base += ep.len();
@@ -239,13 +238,29 @@ pub fn run(a: Args) -> Result<ExitCode> {
         };
         Plan::new(&splits, sh, &cuts)
     });
+    if let Some(p) = &plan {
+        if to_mcap {
+            warn_unbalanced(p, mcap_max(&a));
+        }
+    }
     let run = fingerprint(&a, &source);
     let Some((out_dir, shard_doc)) =
         shard::target(&a.out, plan.as_ref(), &splits, run, SPEC.manifest, a.force)
     else {
         return Ok(ExitCode::SUCCESS);
     };
-    let out = Output::begin(&out_dir, SPEC, a.force)?;
+    let mut out = Output::begin(&out_dir, SPEC, a.force)?;
+    // --force replaces what this run writes; an earlier run's other targets stay.
+    let targets: Vec<&str> =
+        a.to.iter()
+            .map(|t| match t {
+                Target::Parquet => "parquet",
+                Target::Mcap => "mcap",
+                Target::Lerobot => "lerobot",
+            })
+            .chain(["problems.json"])
+            .collect();
+    out.replace_only(&targets);
     let dir = out.dir();
     let pq_dir = dir.join("parquet");
     let mut written: Vec<Written> = Vec::new();
@@ -341,6 +356,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "block_order": a.block_order,
         "lang_folder": a.lang_folder,
         "scene_diff": a.scene_diff,
+        "mcap_max_frames": mcap_max(&a),
         "skip_bad": a.skip_bad,
         "problems": problems,
         "conventions": conventions(),
@@ -377,6 +393,80 @@ pub fn run(a: Args) -> Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// MCAP files at most this long by default: ~3 minutes of play, ~250 MB with images; bounded
+/// files for viewers, and places where a shard may be cut (docs/cluster.md).
+pub const MCAP_MAX_FRAMES: u64 = 5000;
+
+/// `--mcap-max-frames`: the default when not given, `0` for one file per recording.
+fn mcap_max(a: &Args) -> Option<u64> {
+    match a.mcap_max_frames {
+        None => Some(MCAP_MAX_FRAMES),
+        Some(0) => None,
+        Some(n) => Some(n),
+    }
+}
+
+/// Shards can be cut only where an MCAP file starts: say so when that leaves some shards with
+/// far fewer frames than others (an empty shard wastes a Slurm task), and what balances them.
+fn warn_unbalanced(p: &Plan, max: Option<u64>) {
+    let n = p.bounds.len() - 1;
+    let sizes: Vec<u64> = p.bounds.windows(2).map(|w| w[1] - w[0]).collect();
+    let mean = p.total() as f64 / n as f64;
+    let small: Vec<usize> = (0..n).filter(|&i| (sizes[i] as f64) < mean / 2.0).collect();
+    if small.is_empty() {
+        return;
+    }
+    let empty = small.iter().filter(|&&i| sizes[i] == 0).count();
+    let limit = max.map_or("one file per recording".to_string(), |m| {
+        format!("every {m} frames")
+    });
+    let fix = ((mean / 2.0) as u64).max(1);
+    eprintln!(
+        "warning: {} of {n} shards get less than half their share of {:.0} frames ({empty} none;          frames per shard: {sizes:?}): MCAP files start only at recordings and {limit};          --mcap-max-frames {fix} (or fewer shards) balances them",
+        small.len(),
+        mean,
+    );
+}
+
+/// OUT inside DATASET (or equal to it) would write into the dataset being read: refused.
+fn refuse_out_inside(dataset: &std::path::Path, out: &std::path::Path) -> Result<()> {
+    // A file (one MCAP) cannot hold OUT; a missing DATASET is the source's error to give.
+    let Ok(ds) = dataset.canonicalize() else {
+        return Ok(());
+    };
+    if !ds.is_dir() {
+        return Ok(());
+    }
+    // OUT may not exist yet: its nearest existing ancestor, resolved, plus the rest.
+    let mut existing = out.to_path_buf();
+    let mut rest = Vec::new();
+    while !existing.exists() {
+        match (existing.file_name(), existing.parent()) {
+            (Some(n), Some(p)) => {
+                rest.push(n.to_owned());
+                existing = if p.as_os_str().is_empty() {
+                    ".".into()
+                } else {
+                    p.to_path_buf()
+                };
+            }
+            _ => break,
+        }
+    }
+    let mut full = existing.canonicalize().unwrap_or(existing);
+    full.extend(rest.iter().rev());
+    if full.starts_with(&ds) {
+        return Err(Error::new(
+            out,
+            format!(
+                "is inside the dataset being converted ({}): choose an --out outside it",
+                ds.display()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Everything that makes two shards parts of the same run: the source, its frames, and every
 /// option that changes a byte of the output (`merge` requires it equal in all shards).
 fn fingerprint(a: &Args, source: &str) -> serde_json::Value {
@@ -393,7 +483,7 @@ fn fingerprint(a: &Args, source: &str) -> serde_json::Value {
         "rows_per_file": a.rows_per_file,
         "images": format!("{:?}", a.images).to_lowercase(),
         "tactile": a.tactile,
-        "mcap_max_frames": a.mcap_max_frames,
+        "mcap_max_frames": mcap_max(a),
         "mcap_compression": format!("{:?}", a.mcap_compression).to_lowercase(),
         "mcap_zstd_level": a.mcap_zstd_level,
     })
@@ -519,11 +609,9 @@ fn write_lerobot(
         }),
     };
     let pb = progress::bar(total, &format!("{} lerobot", s.name), a.quiet);
-    let quiet = a.quiet;
+    // A warning (frames left out of a layout) shows under --quiet too.
     let w = lerobot::write_split(s, &opts, &root, &|n| pb.inc(n), &|m| {
-        if !quiet {
-            pb.suspend(|| eprintln!("calvin-tool: {m}"));
-        }
+        pb.suspend(|| eprintln!("warning: {m}"));
     });
     pb.finish_and_clear();
     // Name files where they will be (OUT/...), not in the staging folder that is about to go.
@@ -565,7 +653,7 @@ fn write_mcap(
     for p in pieces {
         let ep = &s.episodes[p.episode];
         // A shard's pieces start and end at file boundaries (the plan cuts only there).
-        for (first, last) in mcap_sink::slice_ranges(ep, a.mcap_max_frames)
+        for (first, last) in mcap_sink::slice_ranges(ep, mcap_max(a))
             .into_iter()
             .filter(|&(f, _)| p.first <= f && f <= p.last)
         {

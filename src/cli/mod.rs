@@ -54,11 +54,9 @@ pub(crate) fn report_skipped(problems: &[Problem], path: &Path) {
     );
 }
 
-/// Warnings about side files that do not stop a run (an unparseable statistics.yaml).
-pub(crate) fn warn_notes(splits: &[&Split], quiet: bool) {
-    if quiet {
-        return;
-    }
+/// Warnings about side files that do not stop a run (an unparseable statistics.yaml). Printed
+/// under `--quiet` too: it quiets progress and summaries, not what is wrong with the data.
+pub(crate) fn warn_notes(splits: &[&Split]) {
     for s in splits {
         for w in &s.warnings {
             eprintln!("warning: {w}");

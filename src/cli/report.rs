@@ -70,7 +70,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let pb = progress::bar(total, "report", a.quiet);
     let gathered = report::gather(&splits, a.bins, a.points, |n| pb.inc(n))?;
     pb.finish_and_clear();
-    crate::cli::warn_notes(&splits, a.quiet);
+    crate::cli::warn_notes(&splits);
 
     // what `windows` and `split` wrote into DATASET (a converted folder), if anything
     let here = a.dataset.is_dir().then_some(a.dataset.as_path());

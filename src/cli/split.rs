@@ -42,6 +42,7 @@ pub struct Args {
     /// Give a task with fewer than N windows all it has instead of failing
     #[arg(long)]
     pub allow_short: bool,
+    /// Language folder whose annotations are split (lang_annotations or lang_<model>)
     #[arg(long, default_value = DEFAULT_LANG)]
     pub lang_folder: String,
     /// Replace the splits an earlier run wrote into OUT (per splits/manifest.json)

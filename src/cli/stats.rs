@@ -145,7 +145,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         });
     }
     pb.finish_and_clear();
-    crate::cli::warn_notes(&[s], a.quiet);
+    crate::cli::warn_notes(&[s]);
 
     let out = Output::begin(&out_dir, SPEC, a.force)?;
     let mut files = vec![SPEC.manifest.to_string()];

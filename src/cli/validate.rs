@@ -3,7 +3,8 @@
 //! Checks that every frame of every episode opens and holds the ten keys with the documented
 //! dtype and shape (decoding each member, so zip CRCs and lengths are verified; `--headers-only`
 //! reads just the npy headers), that every annotation window lies inside one episode, and that
-//! `scene_info.npy` covers every training episode. Prints every problem with its file and exits
+//! `scene_info.npy` covers every training episode, that no frame's state appears in two splits
+//! (derive/defects.rs; not with `--headers-only`). Prints every problem with its file and exits
 //! 0 only when there is none (1 with problems, 2 when the dataset cannot be read at all).
 //! For our MCAP or Parquet output it reads every episode back through the source.
 
@@ -12,9 +13,10 @@ use std::process::ExitCode;
 
 use rayon::prelude::*;
 
+use crate::derive::defects::{state_key, StateKeys};
 use crate::error::{Error, Result};
 use crate::progress;
-use crate::source::calvin::npz::{frame_file, Npz, KEYS};
+use crate::source::calvin::npz::{self, frame_file, Npz, KEYS};
 use crate::source::{Dataset, FrameStore};
 
 /// Check every frame and side file of a CALVIN dataset.
@@ -68,6 +70,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let ds = Dataset::open_lenient(&a.dataset)?;
     let mut problems: Vec<String> = Vec::new();
     let mut frames = 0u64;
+    let mut keys = StateKeys::default();
     for s in &ds.splits {
         problems.extend(s.problems.iter().map(|p| p.to_string()));
         problems.extend(s.warnings.iter().map(|p| p.to_string()));
@@ -77,7 +80,11 @@ pub fn run(a: Args) -> Result<ExitCode> {
             // through the reader, which checks names, counts and frame order.
             for ep in &s.episodes {
                 frames += ep.len();
-                if let Err(e) = s.for_each_chunk(ep, |_| Ok(())) {
+                let r = s.for_each_chunk(ep, |c| {
+                    keys.add(&s.name, c.iter().map(|f| (f.frame, state_key(f))));
+                    Ok(())
+                });
+                if let Err(e) = r {
                     problems.push(e.to_string());
                 }
             }
@@ -87,19 +94,31 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let ids = s.present_frames();
         frames = frames.saturating_add(s.frame_count());
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
-        let mut found: Vec<(u64, Vec<Error>)> = ids
+        let checked: Vec<(u64, Vec<Error>, Option<u64>)> = ids
             .par_iter()
             .map(|&f| {
                 let path = frame_file(&s.dir, f);
                 let errs = check_frame(&path, a.headers_only);
+                // The state of a sound frame, for the check across splits.
+                let key = (errs.is_empty() && !a.headers_only)
+                    .then(|| npz::read_frame(&s.dir, f).ok().map(|fr| state_key(&fr)))
+                    .flatten();
                 pb.inc(1);
-                (f, errs)
+                (f, errs, key)
             })
-            .filter(|(_, e)| !e.is_empty())
             .collect();
         pb.finish_and_clear();
         // Interrupted: every frame after the signal "failed"; report the signal, not them.
         crate::cancel::check()?;
+        keys.add(
+            &s.name,
+            checked.iter().filter_map(|&(f, _, k)| k.map(|k| (f, k))),
+        );
+        let mut found: Vec<(u64, Vec<Error>)> = checked
+            .into_iter()
+            .filter(|(_, e, _)| !e.is_empty())
+            .map(|(f, e, _)| (f, e))
+            .collect();
         found.sort_by_key(|(f, _)| *f);
         problems.extend(
             found
@@ -107,6 +126,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 .flat_map(|(_, e)| e.into_iter().map(|e| e.to_string())),
         );
     }
+    problems.extend(keys.duplicates().iter().map(|d| d.to_string()));
     for p in &problems {
         println!("{p}");
     }

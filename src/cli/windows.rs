@@ -68,6 +68,7 @@ pub struct Args {
     /// z-score every feature with this stats.json (from `calvin-tool stats`); std 0 counts as 1
     #[arg(long)]
     pub normalize: Option<PathBuf>,
+    /// Order of the three blocks' SO columns: by colour, or as CALVIN stores each scene's slots
     #[arg(long, value_enum, default_value = "colour")]
     pub block_order: BlockOrder,
     /// Language folder of the labels
@@ -206,7 +207,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         None => (vec![0.0; cols.len()], vec![1.0; cols.len()]),
     };
     let sel = Selection { cols, mean, scale };
-    crate::cli::warn_notes(&splits, a.quiet);
+    crate::cli::warn_notes(&splits);
     // An empty tensor is almost always a wrong flag: say which, unless asked for.
     if !a.allow_empty {
         for s in &splits {

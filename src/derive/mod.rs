@@ -1,4 +1,5 @@
 //! Values computed from the frame model.
+pub mod defects;
 pub mod features;
 pub mod pose;
 pub mod report;

@@ -138,6 +138,8 @@ impl Tracks {
 pub struct Gathered {
     pub splits: Vec<SplitReport>,
     pub tracks: Vec<Tracks>,
+    /// Frames whose state appears in two splits (derive/defects.rs).
+    pub duplicates: Vec<super::defects::Duplicate>,
 }
 
 /// Streams every split once: statistics and histograms per split, tracks per scene.
@@ -163,6 +165,7 @@ pub fn gather(
     // a frame's position among its scene's frames, for the subsampling
     let mut seen = vec![0u64; tracks.len()];
     let mut out = Vec::new();
+    let mut keys = super::defects::StateKeys::default();
     for s in splits {
         let mut cols: Vec<Column> = (0..fields.len()).map(|_| Column::default()).collect();
         for ep in &s.episodes {
@@ -176,6 +179,11 @@ pub fn gather(
                 .for_each(|(_, l)| l.push(Vec::new()));
             s.for_each_chunk(ep, |chunk| {
                 let rows: Vec<[f64; 46]> = chunk.par_iter().map(|f| row(f, ep.scene)).collect();
+                let k: Vec<(u64, u64)> = chunk
+                    .par_iter()
+                    .map(|f| (f.frame, super::defects::state_key(f)))
+                    .collect();
+                keys.add(&s.name, k);
                 cols.par_iter_mut().enumerate().for_each(|(j, c)| {
                     rows.iter().for_each(|r| c.add(r[j]));
                 });
@@ -222,6 +230,7 @@ pub fn gather(
     Ok(Gathered {
         splits: out,
         tracks,
+        duplicates: keys.duplicates(),
     })
 }
 

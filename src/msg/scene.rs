@@ -2,14 +2,16 @@
 //! `foxglove.VoxelGrid` cell each in its own TF frame, the TCP as an axis triad of points in
 //! frame `tcp`, the file's TCP path as one `foxglove.PointCloud` in `world`, and both cameras as
 //! `foxglove.CameraCalibration` in frames connected to `world` through `/tf`. Rerun draws
-//! PointCloud, VoxelGrid and CameraCalibration (+ RawImage) by default; it draws nothing for
-//! `SceneUpdate`, and Foxglove draws all of these, so SceneUpdate is not written (it would draw
-//! each block twice in Foxglove).
+//! PointCloud, VoxelGrid and CameraCalibration (+ RawImage) by default and nothing for
+//! `SceneUpdate`; Lichtblick (the open-source Foxglove Studio) has no VoxelGrid and drops those
+//! topics without a word. So the blocks are written twice, each for the viewers that draw it:
+//! the VoxelGrids, and `/scene/blocks`, one `foxglove.SceneUpdate` of three frame-locked cubes of
+//! the same size, colour and frame. Foxglove draws both, in the same place.
 
 use foxglove::messages::packed_element_field::NumericType;
 use foxglove::messages::{
-    CameraCalibration, FrameTransform, PackedElementField, PointCloud, Pose, Quaternion, Timestamp,
-    Vector3, VoxelGrid,
+    CameraCalibration, Color, CubePrimitive, FrameTransform, PackedElementField, PointCloud, Pose,
+    Quaternion, SceneEntity, SceneUpdate, Timestamp, Vector3, VoxelGrid,
 };
 
 use crate::model::Scene;
@@ -19,6 +21,8 @@ pub const GRIPPER_CAMERA: &str = "gripper_camera";
 
 /// Topics of the scene, each sent once at a file's first frame (their frames move via `/tf`).
 pub const BLOCK_TOPICS: [&str; 3] = ["/scene/red_block", "/scene/blue_block", "/scene/pink_block"];
+/// The same blocks as SceneUpdate cubes, for Lichtblick and Foxglove.
+pub const BLOCK_CUBES: &str = "/scene/blocks";
 pub const TCP_MARKER: &str = "/scene/tcp";
 pub const TCP_PATH: &str = "/scene/tcp_path";
 pub const STATIC_CALIBRATION: &str = "/static_camera/calibration";
@@ -240,6 +244,37 @@ pub fn block(t: Option<Timestamp>, colour: usize, scene: Scene) -> VoxelGrid {
             .map(|(i, n)| field(n, i as u32, NumericType::Uint8))
             .collect(),
         data: BLOCK_RGBA[colour].to_vec().into(),
+    }
+}
+
+/// The three blocks as one SceneUpdate: a cube per block (entity `red_block`, ...) centred on
+/// its TF frame and locked to it, so that it moves with `/tf` as the VoxelGrid does.
+pub fn block_cubes(t: Option<Timestamp>, scene: Scene) -> SceneUpdate {
+    let entities = (0..3)
+        .map(|colour| {
+            let name = format!("{}_block", crate::model::COLOURS[colour]);
+            let [r, g, b, a] = BLOCK_RGBA[colour].map(|c| c as f64 / 255.0);
+            SceneEntity {
+                timestamp: t,
+                frame_id: name.clone(),
+                id: name,
+                lifetime: None,
+                frame_locked: true,
+                cubes: vec![CubePrimitive {
+                    pose: Some(Pose {
+                        position: xyz([0.0; 3]),
+                        orientation: quat(IDENTITY),
+                    }),
+                    size: xyz(block_sizes(scene)[colour]),
+                    color: Some(Color { r, g, b, a }),
+                }],
+                ..Default::default()
+            }
+        })
+        .collect();
+    SceneUpdate {
+        deletions: Vec::new(),
+        entities,
     }
 }
 

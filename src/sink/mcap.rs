@@ -15,7 +15,7 @@ use std::path::Path;
 
 use foxglove::messages::{
     CameraCalibration, FrameTransform, FrameTransforms, Log, PointCloud, Quaternion, RawImage,
-    Timestamp, Vector3, VoxelGrid,
+    SceneUpdate, Timestamp, Vector3, VoxelGrid,
 };
 use foxglove::Encode;
 use serde_json::json;
@@ -114,6 +114,7 @@ enum Ch {
     BlockRed,
     BlockBlue,
     BlockPink,
+    BlockCubes,
     TcpMarker,
     TcpPath,
     StaticCalibration,
@@ -161,6 +162,7 @@ fn register<W: std::io::Write + std::io::Seek>(
     };
     let tf = proto(w, FrameTransforms::get_schema())?;
     let voxels = proto(w, VoxelGrid::get_schema())?;
+    let cubes = proto(w, SceneUpdate::get_schema())?;
     let cloud = proto(w, PointCloud::get_schema())?;
     let calib = proto(w, CameraCalibration::get_schema())?;
     let log = proto(w, Log::get_schema())?;
@@ -184,6 +186,7 @@ fn register<W: std::io::Write + std::io::Seek>(
         w.add_channel(voxels, s3d::BLOCK_TOPICS[0], "protobuf", &none)?,
         w.add_channel(voxels, s3d::BLOCK_TOPICS[1], "protobuf", &none)?,
         w.add_channel(voxels, s3d::BLOCK_TOPICS[2], "protobuf", &none)?,
+        w.add_channel(cubes, s3d::BLOCK_CUBES, "protobuf", &none)?,
         w.add_channel(cloud, s3d::TCP_MARKER, "protobuf", &none)?,
         w.add_channel(cloud, s3d::TCP_PATH, "protobuf", &none)?,
         w.add_channel(calib, s3d::STATIC_CALIBRATION, "protobuf", &none)?,
@@ -444,6 +447,7 @@ fn scene_messages(ns: u64, scene: Scene, path: &[[f64; 3]]) -> Vec<(Ch, Vec<u8>)
         (Ch::BlockRed, pb(&s3d::block(t, 0, scene))),
         (Ch::BlockBlue, pb(&s3d::block(t, 1, scene))),
         (Ch::BlockPink, pb(&s3d::block(t, 2, scene))),
+        (Ch::BlockCubes, pb(&s3d::block_cubes(t, scene))),
         (Ch::TcpMarker, pb(&s3d::tcp_marker(t))),
         (Ch::TcpPath, pb(&s3d::tcp_path(t, path))),
         (

@@ -23,7 +23,7 @@
 
 use std::collections::BTreeSet;
 use std::fs::File;
-use std::io::{Read, Seek, Write};
+use std::io::{Read, Write};
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 
@@ -86,6 +86,9 @@ pub struct Output {
     /// Usually one; a merge commits the outputs of several commands as one transaction.
     specs: Vec<Spec>,
     force: bool,
+    /// The top-level names this run writes, when it writes only some of its command's (a
+    /// convert to Parquet keeps an earlier LeRobot export): only their old files are replaced.
+    targets: Option<Vec<String>>,
     created_out: bool,
     _lock: File,
     committed: bool,
@@ -104,7 +107,7 @@ fn staging_prefix(out: &Path) -> String {
 fn lock(out: &Path) -> Result<File> {
     let path = out.join(LOCK);
     for _ in 0..10 {
-        let mut f = std::fs::OpenOptions::new()
+        let f = std::fs::OpenOptions::new()
             .read(true)
             .write(true)
             .create(true)
@@ -114,10 +117,11 @@ fn lock(out: &Path) -> Result<File> {
         match f.try_lock() {
             Ok(()) => {}
             Err(std::fs::TryLockError::WouldBlock) => {
-                let mut pid = String::new();
-                let _ = f.read_to_string(&mut pid);
-                let pid = pid.trim();
-                let who = if pid.is_empty() { "?" } else { pid };
+                let who = f
+                    .metadata()
+                    .ok()
+                    .and_then(|m| lock_holder(m.dev(), m.ino()));
+                let who = who.map_or("?".to_string(), |p| p.to_string());
                 return Err(Error::new(
                     out,
                     format!(
@@ -136,12 +140,32 @@ fn lock(out: &Path) -> Result<File> {
         if !same {
             continue;
         }
-        f.set_len(0).at(&path)?;
-        f.rewind().at(&path)?;
-        write!(f, "{}", std::process::id()).at(&path)?;
+        // Empty, so that two identical runs leave byte-identical trees (the holder's pid is
+        // found in /proc/locks instead); an older version's pid is cleared.
+        if f.metadata().is_ok_and(|m| m.len() > 0) {
+            f.set_len(0).at(&path)?;
+        }
         return Ok(f);
     }
     Err(Error::new(&path, "the lock file keeps being replaced"))
+}
+
+/// The pid holding a flock on the file `dev:ino`, from Linux's /proc/locks
+/// (`1: FLOCK  ADVISORY  WRITE 4242 08:01:1234 0 EOF`; device numbers in hex).
+fn lock_holder(dev: u64, ino: u64) -> Option<u32> {
+    let text = std::fs::read_to_string("/proc/locks").ok()?;
+    let (major, minor) = (libc::major(dev), libc::minor(dev));
+    text.lines().find_map(|l| {
+        let f: Vec<&str> = l.split_whitespace().collect();
+        let (kind, pid, id) = (*f.get(1)?, f.get(4)?, f.get(5)?);
+        let mut parts = id.split(':');
+        let maj = u32::from_str_radix(parts.next()?, 16).ok()?;
+        let min = u32::from_str_radix(parts.next()?, 16).ok()?;
+        let i: u64 = parts.next()?.parse().ok()?;
+        (kind == "FLOCK" && maj == major && min == minor && i == ino)
+            .then(|| pid.parse().ok())
+            .flatten()
+    })
 }
 
 /// Files listed by an earlier run's manifest (and an unfinished commit's intent): the only
@@ -473,6 +497,7 @@ impl Output {
             staging: PathBuf::new(),
             specs: specs.to_vec(),
             force,
+            targets: None,
             created_out,
             _lock: lock,
             committed: false,
@@ -536,7 +561,72 @@ impl Output {
     /// Write the command's manifest into the staging folder. A shard's manifest (one with a
     /// `shard` record) also gets each listed file's content hash (`xxh3`), which `merge`
     /// verifies: a shard edited or damaged after it was written is refused, not merged.
+    /// This run writes only these top-level names of OUT: an earlier run's files elsewhere
+    /// (say `lerobot/`, hours of encoded video) stay, and stay listed in the new manifest.
+    pub fn replace_only(&mut self, targets: &[&str]) {
+        self.targets = Some(targets.iter().map(|t| t.to_string()).collect());
+    }
+
+    /// Whether an old file is replaced by this run (rather than kept).
+    fn replaces(&self, rel: &str) -> bool {
+        let top = rel.split('/').next().unwrap_or(rel);
+        self.targets
+            .as_ref()
+            .is_none_or(|t| t.iter().any(|x| x == top))
+            || self.specs.iter().any(|sp| sp.manifest == rel)
+            || rel == INTENT
+    }
+
+    /// The old manifest's entries of files this run keeps (present, listed, not replaced).
+    fn kept_entries(&self, name: &str) -> Result<(Vec<serde_json::Value>, serde_json::Value)> {
+        let old = self.out.join(name);
+        let none = || Ok((Vec::new(), serde_json::Value::Null));
+        if self.targets.is_none() || !old.is_file() {
+            return none();
+        }
+        let spec = self.specs.iter().find(|sp| sp.manifest == name);
+        let owned = match spec {
+            Some(sp) => owned_by(&self.out, sp)?,
+            None => return none(),
+        };
+        let doc = read_doc(&old)?;
+        let kept = doc
+            .get("files")
+            .and_then(|f| f.as_array())
+            .map(|a| {
+                a.iter()
+                    .filter(|f| {
+                        let rel = f.get("path").and_then(|x| x.as_str()).or(f.as_str());
+                        rel.is_some_and(|r| {
+                            owned.contains(r)
+                                && !self.replaces(r)
+                                && std::fs::symlink_metadata(self.out.join(r))
+                                    .is_ok_and(|m| m.is_file())
+                        })
+                    })
+                    .cloned()
+                    .collect()
+            })
+            .unwrap_or_default();
+        Ok((kept, doc.get("source").cloned().unwrap_or_default()))
+    }
+
     pub fn write_manifest(&self, name: &str, mut doc: serde_json::Value) -> Result<()> {
+        let (kept, source) = self.kept_entries(name)?;
+        if !kept.is_empty() {
+            let mut tops: Vec<String> = kept
+                .iter()
+                .filter_map(|f| f.get("path").and_then(|x| x.as_str()).or(f.as_str()))
+                .map(|r| r.split('/').next().unwrap_or(r).to_string())
+                .collect();
+            tops.sort();
+            tops.dedup();
+            // Listed so that they stay owned, and said so: they may come from another source.
+            doc["kept_from_earlier_run"] = json!({"outputs": tops, "source": source});
+            if let Some(files) = doc["files"].as_array_mut() {
+                files.extend(kept);
+            }
+        }
         if !doc["shard"].is_null() {
             if let Some(files) = doc["files"].as_array_mut() {
                 let hashes: Vec<Option<String>> = files
@@ -619,7 +709,10 @@ impl Output {
         }
         // From here a signal waits for the commit (or, arrived just before, stops it here).
         cancel::begin_commit()?;
-        let r = self.swap(&new, &owned);
+        // Only the targets this run writes are replaced; an earlier run's others stay.
+        let replaced: BTreeSet<String> =
+            owned.iter().filter(|f| self.replaces(f)).cloned().collect();
+        let r = self.swap(&new, &replaced);
         cancel::end_commit(r.is_ok());
         if let Err(e) = r {
             if std::fs::symlink_metadata(self.out.join(INTENT)).is_ok() {

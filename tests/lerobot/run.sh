@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # LeRobot's own loader on our export (tests/lerobot/check_lerobot.py). Not part of tests/run.sh:
-# lerobot needs torch (~1.5 GB of wheels), so it gets a venv of its own, .venv-lerobot, made on
+# lerobot needs torch (~8 GB installed, with its CUDA wheels), so it gets a venv of its own, .venv-lerobot, made on
 # first use. Needs ffmpeg (Debian's package) for the video cases.
 set -euo pipefail
 cd "$(dirname "$0")/../.."

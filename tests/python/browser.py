@@ -107,7 +107,8 @@ class Browser:
                 return m
             self.events.append(m)
 
-    def load(self, path, screenshot=None, settle=0.5, at=None):
+    def load(self, path, screenshot=None, settle=0.5, at=None, expr=None):
+        """Open a page; `expr` (JavaScript) is evaluated after load, its value in ["eval"]."""
         url = "file://" + os.path.abspath(path)
         target = self.send("Target.createTarget", {"url": "about:blank"})["targetId"]
         s = self.send("Target.attachToTarget", {"targetId": target, "flatten": True})["sessionId"]
@@ -123,6 +124,10 @@ class Browser:
                           session=s)["result"]["value"]
         figures = self.send("Runtime.evaluate", {"expression": FIGURES, "returnByValue": True},
                             session=s)["result"]["value"]
+        extra = None
+        if expr:
+            extra = self.send("Runtime.evaluate", {"expression": expr, "returnByValue": True},
+                              session=s)["result"].get("value")
         png = None
         if screenshot:
             if at:  # start the picture at this element
@@ -150,6 +155,7 @@ class Browser:
                     if m.get("method") == "Log.entryAdded"],
             "requests": [m["params"]["request"]["url"] for m in ev if m.get("method") == "Network.requestWillBeSent"],
             "png": png,
+            "eval": extra,
         }
 
     def close(self):

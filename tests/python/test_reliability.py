@@ -72,13 +72,14 @@ def run(*args, timeout=30, cwd=None):
                ru.ru_maxrss, time.monotonic() - t0, timed_out)
 
 
-def tree(out: Path):
-    """Every file below OUT (the lock file aside) with its hash: the state a failed run must keep."""
+def tree(out: Path, lock=False):
+    """Every file below OUT (the lock file aside unless `lock`) with its hash: the state a failed
+    run must keep."""
     if not out.exists():
         return None
     got = {}
     for p in sorted(out.rglob("*")):
-        if p.is_file() and p.name != ".calvin-tool.lock":
+        if p.is_file() and (lock or p.name != ".calvin-tool.lock"):
             got[str(p.relative_to(out))] = hashlib.sha256(p.read_bytes()).hexdigest()
     return got
 
@@ -294,12 +295,14 @@ def test_outputs_are_byte_identical_across_reruns_and_thread_counts(tmp_path):
         p = subprocess.run([EXE, "convert", MINI, "--out", out, "--tactile", "--quiet"], env=env,
                            capture_output=True, text=True)
         assert p.returncode == 0, p.stderr
-        for args, sub in ((["windows", "--unlabeled-len", "32", "--stride", "16"], "w"), (["stats"], "s")):
+        for args, sub in ((["windows", "--unlabeled-len", "32", "--stride", "16"], "w"), (["stats"], "s"),
+                          (["convert", "--to", "lerobot", "--images", "none"], "l")):
             p = subprocess.run([EXE, args[0], MINI, "--out", out / sub, *args[1:], "--quiet"], env=env,
                                capture_output=True, text=True)
             assert p.returncode == 0, p.stderr
-        t = tree(out)
-        # the manifest names its source and nothing that varies: compare everything
+        t = tree(out, lock=True)
+        assert ".calvin-tool.lock" in t and "l/.calvin-tool.lock" in t
+        # the manifest names its source and nothing that varies: compare every file, lock included
         trees[f"{threads}-{len(trees)}"] = t
     first = next(iter(trees.values()))
     assert len(first) > 20

@@ -191,3 +191,23 @@ def test_the_static_camera_in_the_mcap_reprojects_blocks_onto_their_pixels(tool,
         checked += 1
     assert checked >= 5
     print(f"reprojection error over {checked} frames: max {max(errors):.2f} px, mean {np.mean(errors):.2f} px")
+
+
+def test_one_command_opens_a_recording_with_our_layout(converted, tmp_path):
+    """docs/calvin_blueprint.py EPISODE.mcap --rrd: Rerun's own MCAP importer and our blueprint in one
+    file (without --rrd the same call spawns the viewer)."""
+    import sys
+    mcap = converted("mini_D") / "mcap" / "training" / "episode_0000070_0000149.mcap"
+    rrd = tmp_path / "laid_out.rrd"
+    script = Path(__file__).resolve().parents[2] / "docs" / "calvin_blueprint.py"
+    p = subprocess.run([sys.executable, str(script), str(mcap), "--rrd", str(rrd)], capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    cols = rrd_columns(rrd)
+    # the recording: the same entities `rerun mcap convert` gives
+    assert "VoxelGridMap:voxel_size" in cols["/scene/red_block"]
+    assert any(k.startswith("/rgb_static") for k in cols)
+    printed = subprocess.run([RERUN, "rrd", "print", str(rrd)], capture_output=True, text=True).stdout
+    # the layout: a blueprint store of application "calvin" with our eight views
+    assert re.search(r"Blueprint,\s*\"calvin\"", printed), printed[:2000]
+    views = set(re.findall(r"/view/([0-9a-f-]{36})\b", printed))
+    assert len(views) == 8, views

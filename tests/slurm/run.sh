@@ -76,7 +76,7 @@ SlurmdPort=${CALVIN_SLURMD_PORT:-16818}
 ProctrackType=proctrack/linuxproc
 TaskPlugin=task/none
 SelectType=select/cons_tres
-SelectTypeParameters=CR_Core
+SelectTypeParameters=CR_Core_Memory
 ReturnToService=2
 MpiDefault=none
 JobCompType=jobcomp/none
@@ -120,16 +120,12 @@ wait_jobs() {
   squeue >&2
   return 1
 }
-# Submit the array (4 tasks) and the merge, as examples/slurm/submit.sh does.
+# Submit the array (4 tasks) and the merge with examples/slurm/submit.sh itself; small sizes so
+# that the 4 tasks run side by side on this node. Prints "ARRAY_ID MERGE_ID".
 submit() {
   local out="$1" final="$2"
-  local jid mid
-  jid=$(OUT="$out" DATASET="$DATA" CALVIN_TOOL="$EXE" sbatch --parsable --array=0-3 --cpus-per-task=1 --mem=400M \
-    --chdir="$DIR/jobs" --output="$DIR/jobs/shard-%A_%a.out" examples/slurm/shard.sbatch)
-  mid=$(OUT="$out" FINAL="$final" CALVIN_TOOL="$EXE" sbatch --parsable --cpus-per-task=1 --mem=400M \
-    --dependency=afterok:"$jid" --kill-on-invalid-dep=yes \
-    --chdir="$DIR/jobs" --output="$DIR/jobs/merge-%j.out" examples/slurm/merge.sbatch)
-  echo "$jid $mid"
+  OUT="$out" DATASET="$DATA" FINAL="$final" CALVIN_TOOL="$EXE" SBATCH_OPTS="--chdir=$DIR/jobs" \
+    SHARD_CPUS=1 SHARD_MEM=400M MERGE_CPUS=1 MERGE_MEM=400M bash examples/slurm/submit.sh 4 | tail -1
 }
 
 t0=$(date +%s)
@@ -152,7 +148,7 @@ states="$(for i in 0 1 2 3; do job_state "${JID}_$i"; done | tr '\n' ' ')"
 [ "$states" = "COMPLETED COMPLETED FAILED COMPLETED " ] || { echo "array tasks: $states" >&2; exit 1; }
 [ "$(job_state "$MID")" = CANCELLED ] || { echo "merge job after a failed task: $(job_state "$MID")" >&2; exit 1; }
 echo "slurm: merge job $(job_state "$MID") ($(job_reason "$MID")) after task 2 failed"
-grep -q "episode_0001500.npz" "$DIR"/jobs/shard-"${JID}"_2.out || { echo "task 2's log does not name the bad frame" >&2; exit 1; }
+grep -q "episode_0001500.npz" "$DIR"/jobs/calvin-shard-"${JID}"_2.out || { echo "task 2's log does not name the bad frame" >&2; exit 1; }
 [ ! -e "$DIR/final2" ] || { echo "a merged output exists after the fault" >&2; exit 1; }
 [ ! -e "$DIR/shards2/shard-0002-of-0004" ] || [ ! -e "$DIR/shards2/shard-0002-of-0004/manifest.json" ] ||
   { echo "the failed shard left a manifest" >&2; exit 1; }
@@ -162,7 +158,28 @@ cp "$DIR/victim.npz" "$VICTIM"
 read -r JID MID < <(submit "$DIR/shards2" "$DIR/final2")
 wait_jobs "$JID" "$MID"
 [ "$(job_state "$MID")" = COMPLETED ] || { echo "merge after the fix: $(job_state "$MID")" >&2; exit 1; }
-skipped="$(for i in 0 1 2 3; do grep -c "skipped" "$DIR"/jobs/shard-"${JID}"_"$i".out || true; done | tr '\n' ' ')"
+skipped="$(for i in 0 1 2 3; do grep -c "skipped" "$DIR"/jobs/calvin-shard-"${JID}"_"$i".out || true; done | tr '\n' ' ')"
 [ "$skipped" = "3 3 0 3 " ] || { echo "skipped per task (convert, windows, stats): $skipped" >&2; exit 1; }
 CALVIN_TOOL="$EXE" "$PY" tests/python/cluster_check.py "$DIR/single" "$DIR/final2"
 echo "slurm: fault cancelled the merge; the rerun redid only shard 2 and merged equal ($(( $(date +%s) - t0 )) s in all)"
+
+# submit.sh is one step. Unsized, the example asked 8 CPUs and 8G a task and 16G for the merge:
+# on this node Slurm queued the array for ever (PartitionConfig) and refused the merge. Sized
+# from the node, both are accepted and can run (then cancelled); a refused merge cancels the
+# queued array; a missing binary queues nothing. (--hold would skip Slurm's check, so none here.)
+queued() { squeue -h -o %i 2>/dev/null | wc -l; }
+sub() { OUT="$DIR/s3" DATASET="$DATA" FINAL="$DIR/f3" SBATCH_OPTS="--chdir=$DIR/jobs" bash examples/slurm/submit.sh 2 2>&1; }
+log="$(CALVIN_TOOL="$EXE" sub)" || { echo "submit.sh with node-sized defaults failed: $log" >&2; exit 1; }
+echo "$log" | grep -q "$(nproc) CPUs and 2000M each" || { echo "defaults not sized from the node: $log" >&2; exit 1; }
+read -r A M < <(echo "$log" | tail -1)
+[ "$(job_reason "${A}_0")" != PartitionConfig ] && [ "$(job_reason "$A")" != PartitionConfig ] ||
+  { echo "the sized array can never run: $(job_reason "$A")" >&2; exit 1; }
+scancel "$A" "$M"; wait_jobs "$A" "$M"
+if log="$(CALVIN_TOOL="$EXE" MERGE_MEM=100000M sub)"; then echo "a refused merge was not an error: $log" >&2; exit 1; fi
+echo "$log" | grep -q "cancelled, nothing is left queued" || { echo "refused merge: $log" >&2; exit 1; }
+wait_jobs "$(echo "$log" | sed -n 's/^submit.sh: array job \([0-9]*\).*/\1/p')"
+[ "$(queued)" = 0 ] || { echo "jobs left queued after a refused merge" >&2; squeue >&2; exit 1; }
+if log="$(CALVIN_TOOL=/nonexistent/calvin-tool sub)"; then echo "a missing binary was not an error" >&2; exit 1; fi
+echo "$log" | grep -q "not found.*cargo install --path" || { echo "missing binary: $log" >&2; exit 1; }
+[ "$(queued)" = 0 ] || { echo "jobs queued without a binary" >&2; exit 1; }
+echo "slurm: submit.sh sizes from the node, cancels the array when the merge is refused, checks the binary first"

@@ -18,12 +18,7 @@ pub fn check_target(path: &Path, force: bool) -> Result<()> {
             "is a folder: give the report's file name, e.g. OUT/report.html",
         ));
     }
-    if !force && std::fs::symlink_metadata(path).is_ok() {
-        return Err(Error::new(
-            path,
-            "exists (an earlier report): --force replaces it",
-        ));
-    }
+    // The name first: `--out .../episode_0000001.npz` is not "an earlier report".
     if !path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("html") || e.eq_ignore_ascii_case("htm"))
@@ -31,6 +26,12 @@ pub fn check_target(path: &Path, force: bool) -> Result<()> {
         return Err(Error::new(
             path,
             "is not an .html file name: the report is one HTML page (e.g. OUT/report.html)",
+        ));
+    }
+    if !force && std::fs::symlink_metadata(path).is_ok() {
+        return Err(Error::new(
+            path,
+            "exists (an earlier report): --force replaces it",
         ));
     }
     Ok(())

@@ -12,7 +12,7 @@ use crate::derive::report::{ColumnReport, Gathered, Tracks};
 use crate::derive::stats::QUANTILES;
 use crate::model::{Annotation, Scene, TASKS};
 use crate::source::skip::Problem;
-use crate::source::{Dataset, Split, DEFAULT_LANG};
+use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
 /// Everything the page shows.
 pub struct Inputs<'a> {
@@ -122,7 +122,7 @@ table{border-collapse:collapse;margin:8px 0;font-size:.85em}th,td{border:1px sol
 th{background:#eee}td:first-child,th:first-child{text-align:left}figure{margin:12px 0}figcaption{font-size:.9em;color:#333}
 svg{max-width:100%;height:auto}details{margin:6px 0}summary{cursor:pointer;color:#0057a0}
 .legend span{margin-right:14px;font-size:.9em}.legend i{display:inline-block;width:12px;height:12px;margin-right:4px;vertical-align:-1px}
-nav a{margin-right:12px}.wide{overflow-x:auto}td:nth-child(2),td[data-v]{white-space:nowrap}.note{color:#555;font-size:.9em}.tracks{display:flex;flex-wrap:wrap;gap:8px}";
+nav a{margin-right:12px}.wide{overflow-x:auto;width:calc(100vw - 48px);margin-left:calc(50% - 50vw + 24px)}.wide table{margin:8px auto}td:nth-child(2),td[data-v]{white-space:nowrap}.note{color:#555;font-size:.9em}.tracks{display:flex;flex-wrap:wrap;gap:8px}";
 
 /// The whole page.
 pub fn render(i: &Inputs) -> Result<String, String> {
@@ -139,7 +139,7 @@ pub fn render(i: &Inputs) -> Result<String, String> {
          (numpy's <code>np.histogram</code>).</p>\n<nav><a href=\"#summary\">Summary</a>\
          <a href=\"#tasks\">Annotations per task</a><a href=\"#timeline\">Timeline</a>\
          <a href=\"#distributions\">Distributions</a><a href=\"#tracks\">Top view</a>\
-         <a href=\"#windows\">Windows and splits</a></nav>\n",
+         <a href=\"#windows\">Windows and splits</a><a href=\"#defects\">Data defects</a></nav>\n",
         src = esc(&i.source),
         ver = env!("CARGO_PKG_VERSION"),
         bins = i.bins
@@ -150,8 +150,51 @@ pub fn render(i: &Inputs) -> Result<String, String> {
     distributions(&mut o, i)?;
     tracks(&mut o, i)?;
     windows(&mut o, i);
+    defects(&mut o, i);
     o.push_str("</body></html>\n");
     Ok(o)
+}
+
+/// What `calvin-tool validate` would report that does not stop a report: states shared by two
+/// splits, side-file warnings, and what `--skip-bad` left out.
+fn defects(o: &mut String, i: &Inputs) {
+    o.push_str("<section id=\"defects\"><h2>Data defects</h2>\n");
+    let mut items: Vec<String> = Vec::new();
+    for d in &i.gathered.duplicates {
+        items.push(format!(
+            "<li data-k=\"defects.duplicates.{}.{}\" data-v=\"{}\">{}</li>",
+            esc(&d.a),
+            esc(&d.b),
+            d.count,
+            esc(&d.to_string())
+        ));
+    }
+    for s in &i.ds.splits {
+        for w in &s.warnings {
+            items.push(format!("<li>{}</li>", esc(&w.to_string())));
+        }
+    }
+    for p in i.problems {
+        items.push(format!(
+            "<li>left out by --skip-bad: {} {} {}-{} ({}): {}</li>",
+            esc(&p.split),
+            p.kind,
+            p.first_frame,
+            p.last_frame,
+            esc(&p.file),
+            esc(&p.reason)
+        ));
+    }
+    if items.is_empty() {
+        o.push_str(
+            "<p id=\"no-defects\">None found: no frame's state appears in two splits, the side \
+             files read cleanly, nothing was left out (<code>calvin-tool validate</code> also \
+             decodes every member of every frame).</p>\n",
+        );
+    } else {
+        let _ = writeln!(o, "<ul id=\"defect-list\">{}</ul>", items.concat());
+    }
+    o.push_str("</section>\n");
 }
 
 fn default_lang(split: &Value) -> Option<&Value> {
@@ -601,6 +644,24 @@ fn tracks(o: &mut String, i: &Inputs) -> Result<(), String> {
 fn windows(o: &mut String, i: &Inputs) {
     o.push_str("<section id=\"windows\"><h2>Windows and few-shot splits</h2>\n");
     match &i.windows {
+        None if i
+            .ds
+            .splits
+            .iter()
+            .any(|s| matches!(s.store, FrameStore::Npz(_))) =>
+        {
+            let _ = writeln!(
+                o,
+                "<p class=\"note\" id=\"windows-elsewhere\">This report was made from CALVIN's own \
+                 files ({}): windows and few-shot splits are not read from there. <code>calvin-tool \
+                 windows</code> and <code>calvin-tool split</code> write them into a converted \
+                 folder (the OUT of <code>convert</code>); run <code>calvin-tool report OUT</code> \
+                 to see them here.</p>",
+                esc(&i.source)
+            );
+            o.push_str("</section>\n");
+            return;
+        }
         None => o.push_str(
             "<p>No windows here (<code>calvin-tool windows</code> writes them into a \
             converted folder; give that folder as DATASET to see them).</p>\n",

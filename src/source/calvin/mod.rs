@@ -282,6 +282,30 @@ fn lang_folders(split: &mut Split, mut names: Vec<String>) -> Result<Vec<LangFol
         } else {
             None
         };
+        // An annotated task that embeddings.npy lacks: a language-conditioned evaluation meets
+        // a task it has no embedding for. (Embeddings of tasks never annotated are normal: the
+        // file lists CALVIN's 34 tasks, a small split annotates fewer.)
+        if let Some((_, te)) = &task_embeddings {
+            let of_emb: std::collections::BTreeSet<&str> =
+                te.iter().map(|t| t.task.as_str()).collect();
+            let missing: std::collections::BTreeSet<&str> = la
+                .task
+                .iter()
+                .map(String::as_str)
+                .filter(|t| !of_emb.contains(t))
+                .collect();
+            if !missing.is_empty() {
+                split.warnings.push(Error::new(
+                    &emb_path,
+                    format!(
+                        "lists {} tasks but not {} that auto_lang_ann.npy annotates: [{}]",
+                        of_emb.len(),
+                        missing.len(),
+                        missing.into_iter().collect::<Vec<_>>().join(", ")
+                    ),
+                ));
+            }
+        }
         out.push(LangFolder {
             name,
             annotations,
