@@ -183,10 +183,20 @@ def test_a_huge_episode_end_is_a_quick_clear_error(data, tmp_path, end):
 # --- two runs into one OUT -------------------------------------------------------------------
 
 def lock_pid(out: Path):
+    """The pid holding the flock on OUT's lock file, from Linux's /proc/locks (the file is empty)."""
     try:
-        return int((out / ".calvin-tool.lock").read_text() or 0)
-    except (OSError, ValueError):
+        st = (out / ".calvin-tool.lock").stat()
+        text = Path("/proc/locks").read_text()
+    except OSError:
         return 0
+    want = (os.major(st.st_dev), os.minor(st.st_dev), st.st_ino)
+    for line in text.splitlines():
+        f = line.split()
+        if len(f) > 5 and f[1] == "FLOCK":
+            maj, mn, ino = f[5].split(":")
+            if (int(maj, 16), int(mn, 16), int(ino)) == want:
+                return int(f[4])
+    return 0
 
 
 def start(*args):
@@ -365,7 +375,9 @@ def test_force_with_a_corrupt_frame_keeps_the_good_output(data, tmp_path):
     r = run("convert", data, "--out", out, "--force", "--to", "parquet", "--quiet")
     assert r.rc == 0, r.err
     assert mine.read_text().startswith("a user's file")
-    assert not (out / "mcap").exists(), "the old run's MCAP files (in its manifest) are replaced by nothing"
+    # --force replaces the targets the run writes (issue 26): the earlier MCAP stays, still listed
+    assert {k for k in tree(out) if k.startswith("mcap/")} == {k for k in before if k.startswith("mcap/")}
+    assert json.loads((out / "manifest.json").read_text())["kept_from_earlier_run"]["outputs"] == ["mcap"]
     assert_valid_output(out)
 
 
