@@ -417,12 +417,18 @@ fn warn_unbalanced(p: &Plan, max: Option<u64>) {
         return;
     }
     let empty = small.iter().filter(|&&i| sizes[i] == 0).count();
-    let limit = max.map_or("one file per recording".to_string(), |m| {
-        format!("every {m} frames")
-    });
+    let limit = max.map_or(String::new(), |m| format!(" and every {m} frames"));
     let fix = ((mean / 2.0) as u64).max(1);
+    // every shard's size for a readable count of shards; a Slurm array of 1,000 gets the count only
+    let sizes = if n <= 32 {
+        format!("; frames per shard: {sizes:?}")
+    } else {
+        String::new()
+    };
     eprintln!(
-        "warning: {} of {n} shards get less than half their share of {:.0} frames ({empty} none;          frames per shard: {sizes:?}): MCAP files start only at recordings and {limit};          --mcap-max-frames {fix} (or fewer shards) balances them",
+        "warning: {} of {n} shards get less than half their share of {:.0} frames ({empty} \
+         none{sizes}): MCAP files start only at recordings{limit}; --mcap-max-frames {fix} \
+         (or fewer shards) balances them",
         small.len(),
         mean,
     );

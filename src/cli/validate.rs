@@ -16,7 +16,7 @@ use rayon::prelude::*;
 use crate::derive::defects::{state_key, StateKeys};
 use crate::error::{Error, Result};
 use crate::progress;
-use crate::source::calvin::npz::{self, frame_file, Npz, KEYS};
+use crate::source::calvin::npz::{frame_file, Npz, KEYS};
 use crate::source::{Dataset, FrameStore};
 
 /// Check every frame and side file of a CALVIN dataset.
@@ -32,10 +32,15 @@ pub struct Args {
     pub quiet: bool,
 }
 
-fn check_frame(path: &std::path::Path, headers_only: bool) -> Vec<Error> {
+/// A frame's problems, and (decoding, when it has none) its state key for the check across splits.
+fn check_frame(
+    path: &std::path::Path,
+    frame: u64,
+    headers_only: bool,
+) -> (Vec<Error>, Option<u64>) {
     let mut npz = match Npz::open(path) {
         Ok(n) => n,
-        Err(e) => return vec![e],
+        Err(e) => return (vec![e], None),
     };
     let present = npz.keys();
     let mut out: Vec<Error> = npz
@@ -63,7 +68,10 @@ fn check_frame(path: &std::path::Path, headers_only: bool) -> Vec<Error> {
             out.push(e);
         }
     }
-    out
+    let key = (out.is_empty() && !headers_only)
+        .then(|| npz.frame(frame).ok().map(|fr| state_key(&fr)))
+        .flatten();
+    (out, key)
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
@@ -98,11 +106,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             .par_iter()
             .map(|&f| {
                 let path = frame_file(&s.dir, f);
-                let errs = check_frame(&path, a.headers_only);
-                // The state of a sound frame, for the check across splits.
-                let key = (errs.is_empty() && !a.headers_only)
-                    .then(|| npz::read_frame(&s.dir, f).ok().map(|fr| state_key(&fr)))
-                    .flatten();
+                let (errs, key) = check_frame(&path, f, a.headers_only);
                 pb.inc(1);
                 (f, errs, key)
             })

@@ -376,14 +376,9 @@ impl Totals {
                 .map(one)
                 .collect()
         };
-        let mut at = 0;
-        feats
+        summaries(feats, &per, img)
             .iter()
-            .map(|f| {
-                let s = feature_summary(f, &per[at..at + width(f)], img);
-                at += width(f);
-                stats::Flat::new(&s)
-            })
+            .map(|s| stats::Flat::new(s))
             .collect()
     }
 
@@ -402,16 +397,21 @@ impl Totals {
                 }
             })
             .collect();
-        let mut at = 0;
-        feats
-            .iter()
-            .map(|f| {
-                let s = feature_summary(f, &cols[at..at + width(f)], img);
-                at += width(f);
-                s
-            })
-            .collect()
+        summaries(feats, &cols, img)
     }
+}
+
+/// Each feature's summary from the statistics of all columns (features' columns in order).
+fn summaries(feats: &[Feature], cols: &[stats::Stats], img: &[stats::Image]) -> Vec<Summary> {
+    let mut at = 0;
+    feats
+        .iter()
+        .map(|f| {
+            let s = feature_summary(f, &cols[at..at + width(f)], img);
+            at += width(f);
+            s
+        })
+        .collect()
 }
 
 /// Columns (one per dimension) of a feature's values; videos have none.
