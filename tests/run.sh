@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Runs every test: the Rust suite (cargo test), the Python checks that read our outputs with
-# numpy, pyarrow and polars, and the benchmark's smoke mode. Installs the Python packages into
+# numpy, pyarrow and polars, the training side (tests/training, with torch), and the benchmark's
+# smoke mode. Installs the Python packages into
 # .venv on first use.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -28,6 +29,11 @@ if [ "$(id -u)" = 0 ] && command -v slurmctld >/dev/null && command -v sbatch >/
 else
   echo "tests/run.sh: Slurm test skipped (needs root and slurmctld slurmd slurm-client munge: apt-get install them, as .ci/run does)" >&2
 fi
+# The training side (docs/training.md): `pip install .` into a venv with torch (.venv-training,
+# ~2.5 GB the first time), the readers against numpy and Parquet, the DataLoader, the reference
+# backend's CPU smoke training, a fresh install without torch, the README's training lines.
+bash tests/training/run.sh
+took "training tests (tests/training/run.sh)"
 # The benchmark in smoke mode: every command and baseline runs on 120 frames and their outputs
 # agree; nothing is timed (docs/BENCHMARKS.md has the real run).
 "$PY" bench/run.py --smoke

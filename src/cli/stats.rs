@@ -109,6 +109,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         frames: n_frames,
         episodes: pieces.len(),
         source: source.clone(),
+        fingerprint: s.episodes_fingerprint(),
         scene_diff: json!(a.scene_diff),
         block_order: json!(a.block_order),
         skip_bad: a.skip_bad,
@@ -116,6 +117,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     };
     let run = json!({
         "command": "stats", "version": env!("CARGO_PKG_VERSION"), "source": source,
+        "split_fingerprint": s.episodes_fingerprint(),
         "scene_diff": a.scene_diff, "block_order": a.block_order, "calvin_yaml": a.calvin_yaml,
     });
     let Some((out_dir, shard_doc)) =

@@ -18,7 +18,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use serde_json::json;
 
 use crate::derive::features::{self, WIDTH};
-use crate::derive::windows::{self, Window};
+use crate::derive::windows::{self, Window, FRAMES_INDEX_COLUMNS, INDEX_COLUMNS};
 use crate::error::{Error, Result};
 use crate::model::BlockOrder;
 use crate::pipeline::shard::{self, Cuts, Plan};
@@ -161,6 +161,29 @@ impl Index {
         ];
         RecordBatch::try_new(index_schema(), cols).map_err(|e| Error::msg(e.to_string()))
     }
+
+    /// The same rows as int64 `[N, INDEX_COLUMNS]` (numpy reads it without pyarrow).
+    fn npy(&self, path: &Path) -> Result<crate::sink::Written> {
+        let n = self.episode.len();
+        let mut w = NpyWriter::create(path, "<i8", &[n as u64, INDEX_COLUMNS.len() as u64])?;
+        for i in 0..n {
+            let scene = ["A", "B", "C", "D"]
+                .iter()
+                .position(|l| *l == self.scene[i])
+                .map_or(-1, |p| p as i64);
+            w.push_i64s(&[
+                i as i64,
+                self.episode[i],
+                scene,
+                self.first[i],
+                self.last[i],
+                self.pad[i],
+                self.task_id[i].map_or(-1, i64::from),
+                self.annotation[i].unwrap_or(-1),
+            ])?;
+        }
+        w.finish()
+    }
 }
 
 fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
@@ -274,6 +297,19 @@ pub fn run(a: Args) -> Result<ExitCode> {
             })
             .collect();
         let n_unl: u64 = plans.iter().map(|st| st.len() as u64).sum();
+        // Every frame of the split's episodes once (a shard: the frames it owns), for
+        // `calvin_tool.data.Frames`, which draws windows of any length from them.
+        let mut owned: Vec<Option<(u64, u64)>> = vec![None; s.episodes.len()];
+        for p in shard::pieces(plan.as_ref(), k, s) {
+            owned[p.episode] = Some((p.first, p.last));
+        }
+        let n_frames: u64 = owned.iter().flatten().map(|(a, b)| b - a + 1).sum();
+        let mut frames_out = NpyWriter::create(&dir.join("frames.npy"), "<f4", &[n_frames, f])?;
+        let mut frames_ix = NpyWriter::create(
+            &dir.join("frames_index.npy"),
+            "<i8",
+            &[n_frames, FRAMES_INDEX_COLUMNS.len() as u64],
+        )?;
         let mut lab = NpyWriter::create(
             &dir.join("labeled.npy"),
             "<f4",
@@ -292,12 +328,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let (mut li, mut ui) = (Index::default(), Index::default());
         let mut buf = Vec::new();
         let mut next = 0;
-        for (ep, starts) in s.episodes.iter().zip(&plans) {
+        for ((ep, starts), own) in s.episodes.iter().zip(&plans).zip(&owned) {
             let mine = order[next..]
                 .iter()
                 .take_while(|(e, _)| e.index == ep.index)
                 .count();
-            if starts.is_empty() && mine == 0 {
+            if starts.is_empty() && mine == 0 && own.is_none() {
                 continue;
             }
             let labeled: Vec<Window> = order[next..next + mine]
@@ -310,12 +346,21 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 .collect();
             // Only the frames the windows cover, and one either side for their diffs.
             let all_w = || labeled.iter().chain(&unlabeled).flat_map(|w| &w.frames);
-            let lo = all_w().copied().min().unwrap_or(ep.start);
-            let hi = all_w().copied().max().unwrap_or(ep.end);
+            let own_ends = || own.iter().flat_map(|&(a, b)| [a, b]);
+            let lo = all_w().copied().chain(own_ends()).min().unwrap_or(ep.start);
+            let hi = all_w().copied().chain(own_ends()).max().unwrap_or(ep.end);
             // Rows of those frames, read with a neighbour either side: a context frame's own
             // row (diff 0 at a read edge inside the episode) is never used by a window.
             let (first, frames) = s.frames_around(ep, lo, hi)?;
             let rows = features::episode_rows(&frames, ep.scene, a.block_order, a.scene_diff);
+            if let Some((a, b)) = *own {
+                for fr in a..=b {
+                    buf.clear();
+                    sel.row(&rows[(fr - first) as usize], &mut buf);
+                    frames_out.push_f32(&buf)?;
+                    frames_ix.push_i64s(&[ep.index as i64, fr as i64])?;
+                }
+            }
             let mut emit = |w: &Window, out: &mut NpyWriter, idx: &mut Index| -> Result<()> {
                 buf.clear();
                 for fr in &w.frames {
@@ -355,10 +400,14 @@ pub fn run(a: Args) -> Result<ExitCode> {
         written.push(lab.finish()?);
         written.push(labels.finish()?);
         written.push(unl.finish()?);
+        written.push(frames_out.finish()?);
+        written.push(frames_ix.finish()?);
         counts.insert(
             s.name.clone(),
-            json!({"labeled": li.episode.len(), "unlabeled": ui.episode.len()}),
+            json!({"labeled": li.episode.len(), "unlabeled": ui.episode.len(), "frames": n_frames}),
         );
+        written.push(li.npy(&dir.join("labeled_index.npy"))?);
+        written.push(ui.npy(&dir.join("unlabeled_index.npy"))?);
         written.push(write_table(
             &dir.join("labeled_index.parquet"),
             li.batch(&s.name)?,
@@ -391,6 +440,14 @@ pub fn run(a: Args) -> Result<ExitCode> {
         "block_order": a.block_order,
         "labeled": {"length": a.labeled_len, "anchor": "frames [end - T, end) of CALVIN's (start, end); padded at an episode start by repeating its first frame", "labels": "task id, CALVIN's order (34 classes)"},
         "unlabeled": {"length": a.unlabeled_len, "stride": a.stride, "keep_tail": a.keep_tail, "anchor": "starts at each episode's first frame; never across episodes; the tail is dropped unless keep_tail (padded by repeating the last frame)"},
+        "tasks": crate::model::TASKS.to_vec(),
+        // Each group's column names, and the thesis's default set: what a reader selects by.
+        "group_columns": features::GROUPS.iter().map(|g| (g.to_string(), json!(features::group(g).unwrap_or_default().iter().map(|&c| all[c].name.clone()).collect::<Vec<_>>()))).collect::<serde_json::Map<_, _>>(),
+        "default_groups": features::DEFAULT_GROUPS,
+        "index_columns": INDEX_COLUMNS,
+        "scenes": ["A", "B", "C", "D"],
+        "frames": {"columns": FRAMES_INDEX_COLUMNS, "rows": "every frame of each split's episodes in episode order, features as in the windows (frames.npy float32 [n, F]; frames_index.npy int64 [n, 2])"},
+        "split_fingerprints": splits.iter().map(|s| (s.name.clone(), json!(s.episodes_fingerprint()))).collect::<serde_json::Map<_, _>>(),
         "normalized": a.normalize.as_ref().map(|p| json!({"stats": p.display().to_string(), "mean": sel.mean, "std": sel.scale, "rule": "(x - mean) / std, std 0 -> 1"})),
         "counts": counts,
         "skip_bad": a.skip_bad,

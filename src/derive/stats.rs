@@ -291,6 +291,8 @@ pub struct Meta {
     pub frames: u64,
     pub episodes: usize,
     pub source: String,
+    /// The split's [`crate::source::Split::episodes_fingerprint`].
+    pub fingerprint: String,
     pub scene_diff: Value,
     pub block_order: Value,
     pub skip_bad: bool,
@@ -323,6 +325,7 @@ pub fn document(m: &Meta, names: &[String], cols: &mut [Column], raw_scene: &[Pa
         "frames": m.frames,
         "episodes": m.episodes,
         "source": m.source,
+        "split_fingerprint": m.fingerprint,
         "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
         "scene_diff": m.scene_diff,
         "block_order": m.block_order,

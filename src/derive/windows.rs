@@ -11,6 +11,23 @@
 use crate::model::{Annotation, Episode};
 use crate::source::Split;
 
+/// Columns of `<kind>_index.npy`, int64 `[N, 8]`: the index for readers without Parquet
+/// (`calvin_tool.data`). `scene` is 0-3 for A-D; `task_id` and `annotation` are -1 when unlabeled.
+pub const INDEX_COLUMNS: [&str; 8] = [
+    "window",
+    "episode",
+    "scene",
+    "first_frame",
+    "last_frame",
+    "pad_frames",
+    "task_id",
+    "annotation",
+];
+
+/// Columns of `frames_index.npy`, int64 `[n, 2]`: the episode and frame id of each row of
+/// `frames.npy` (every frame of the split's episodes, features as the windows have them).
+pub const FRAMES_INDEX_COLUMNS: [&str; 2] = ["episode", "frame"];
+
 /// Frame ids (within one episode) a window reads, in order, and how many of them are padding.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Window {

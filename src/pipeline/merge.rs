@@ -20,6 +20,7 @@ use serde_json::{json, Value};
 use super::shard::{dir_name, parse_dir_name};
 use super::{CONVERT, STATS, STATS_VALUES, WINDOWS};
 use crate::derive::stats::{self, Column, Meta, Partial};
+use crate::derive::windows::INDEX_COLUMNS;
 use crate::error::{Error, IoContext, Result};
 use crate::sink::npy::NpyWriter;
 use crate::sink::output::{Output, Spec};
@@ -590,6 +591,7 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
             let mut rows: Vec<((i64, i64), usize, u64)> = Vec::new();
             let mut tensors = Vec::new();
             let mut labels = Vec::new();
+            let mut index_npys = Vec::new();
             let mut tables = Vec::new();
             for (k, l) in shards.iter().enumerate() {
                 let base = l.shard.dir.join("windows").join(split);
@@ -615,6 +617,14 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
                 if kind == "labeled" {
                     labels.push(NpyIn::open(&base.join("labeled_labels.npy"))?);
                 }
+                let inpy = NpyIn::open(&base.join(format!("{kind}_index.npy")))?;
+                if inpy.rows() != t.rows() || inpy.row_bytes != 8 * INDEX_COLUMNS.len() as u64 {
+                    return Err(Error::new(
+                        &inpy.path,
+                        "does not match its tensor (rows or columns): damaged",
+                    ));
+                }
+                index_npys.push(inpy);
                 tensors.push(t);
                 tables.push(ix);
             }
@@ -643,6 +653,15 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
                 written.push((path, rows.len() as u64));
             }
             // The index tables in the same order, `window` numbered again from 0.
+            let path = sdir.join(format!("{kind}_index.npy"));
+            let mut w = NpyWriter::create(&path, "<i8", &[rows.len() as u64, 8])?;
+            for (n, &(_, k, i)) in rows.iter().enumerate() {
+                index_npys[k].row(i, &mut buf)?;
+                buf[..8].copy_from_slice(&(n as i64).to_le_bytes());
+                w.push_bytes(&buf)?;
+            }
+            w.finish()?;
+            let index_npy = (path, rows.len() as u64);
             let schema = tables[0].schema();
             let all = arrow::compute::concat_batches(&schema, &tables)
                 .map_err(|e| Error::msg(e.to_string()))?;
@@ -675,10 +694,56 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
             n_kind.insert(kind, rows.len());
             listed.extend(written);
             listed.push((ipath, index_written.rows));
+            listed.push(index_npy);
+        }
+        // Every frame once, in (episode, frame) order: the single run's rows.
+        let mut frames = Vec::new();
+        let mut fixes = Vec::new();
+        let mut keys: Vec<((i64, i64), usize, u64)> = Vec::new();
+        for (k, l) in shards.iter().enumerate() {
+            let base = l.shard.dir.join("windows").join(split);
+            let t = NpyIn::open(&base.join("frames.npy"))?;
+            let ix = NpyIn::open(&base.join("frames_index.npy"))?;
+            if ix.rows() != t.rows() || ix.row_bytes != 16 {
+                return Err(Error::new(
+                    &ix.path,
+                    "does not match frames.npy (rows or columns): damaged",
+                ));
+            }
+            for i in 0..ix.rows() {
+                ix.row(i, &mut buf)?;
+                let v = |o: usize| i64::from_le_bytes(buf[o..o + 8].try_into().expect("8 bytes"));
+                keys.push(((v(0), v(8)), k, i));
+            }
+            frames.push(t);
+            fixes.push(ix);
+        }
+        keys.sort();
+        if let Some(w) = keys.windows(2).find(|w| w[0].0 == w[1].0) {
+            return Err(Error::new(
+                &fixes[w[1].1].path,
+                format!(
+                    "frame {} of episode {} is in two shards",
+                    w[0].0 .1, w[0].0 .0
+                ),
+            ));
+        }
+        let n_frames = keys.len() as u64;
+        for (name, src) in [("frames.npy", &frames), ("frames_index.npy", &fixes)] {
+            let mut dims = vec![n_frames];
+            dims.extend_from_slice(&src[0].header.shape[1..]);
+            let path = sdir.join(name);
+            let mut w = NpyWriter::create(&path, &src[0].header.descr, &dims)?;
+            for &(_, k, i) in &keys {
+                src[k].row(i, &mut buf)?;
+                w.push_bytes(&buf)?;
+            }
+            w.finish()?;
+            listed.push((path, n_frames));
         }
         counts.insert(
             split.clone(),
-            json!({"labeled": n_kind["labeled"], "unlabeled": n_kind["unlabeled"]}),
+            json!({"labeled": n_kind["labeled"], "unlabeled": n_kind["unlabeled"], "frames": n_frames}),
         );
     }
     // The single run's file order: per split the tensors, then the index tables.
@@ -698,8 +763,12 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
             "labeled.npy",
             "labeled_labels.npy",
             "unlabeled.npy",
+            "frames.npy",
+            "frames_index.npy",
             "labeled_index.parquet",
             "unlabeled_index.parquet",
+            "labeled_index.npy",
+            "unlabeled_index.npy",
         ]
         .iter()
         .position(|n| *n == name)
@@ -780,6 +849,10 @@ fn merge_stats(shards: &[Loaded], out: &Output) -> Result<()> {
         frames: split["frames"].as_u64().unwrap_or(0),
         episodes: split["episodes"].as_u64().unwrap_or(0) as usize,
         source: run["source"].as_str().unwrap_or_default().to_string(),
+        fingerprint: run["split_fingerprint"]
+            .as_str()
+            .unwrap_or_default()
+            .to_string(),
         scene_diff: run["scene_diff"].clone(),
         block_order: run["block_order"].clone(),
         skip_bad: false,

@@ -85,6 +85,12 @@ impl NpyWriter {
         Ok(())
     }
 
+    /// One row of int64 values.
+    pub fn push_i64s(&mut self, row: &[i64]) -> Result<()> {
+        debug_assert_eq!(row.len() as u64, self.row_len);
+        self.push_values(row.iter().map(|x| x.to_le_bytes()))
+    }
+
     pub fn push_i64(&mut self, v: i64) -> Result<()> {
         self.w
             .as_mut()

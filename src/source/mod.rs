@@ -78,6 +78,19 @@ pub struct Dataset {
 }
 
 impl Split {
+    /// What identifies the split's frames whatever form it was read from (CALVIN, our Parquet,
+    /// our MCAP): its name and episodes (ranges and scenes), as xxh3-64 hex. `windows` and
+    /// `stats` record it, so that a training reader can tell stats of another dataset.
+    pub fn episodes_fingerprint(&self) -> String {
+        use std::hash::Hasher;
+        let mut h = twox_hash::XxHash3_64::new();
+        h.write(format!("calvin-tool split v1\n{}\n", self.name).as_bytes());
+        for e in &self.episodes {
+            h.write(format!("{} {} {}\n", e.start, e.end, e.scene.letter()).as_bytes());
+        }
+        format!("{:016x}", h.finish())
+    }
+
     /// Episode containing `frame` (binary search over sorted episodes).
     pub fn episode_of(&self, frame: u64) -> Option<&Episode> {
         let i = self.episodes.partition_point(|e| e.start <= frame);

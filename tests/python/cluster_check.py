@@ -67,7 +67,8 @@ def assert_same(single, merged, tool=None, kinds=("convert", "windows", "stats")
     if "windows" in kinds:
         f1 = json.loads((single / "windows" / "features.json").read_text())
         f2 = json.loads((merged / "windows" / "features.json").read_text())
-        for k in ("features", "counts", "labeled", "unlabeled", "source", "scene_diff"):
+        for k in ("features", "counts", "labeled", "unlabeled", "source", "scene_diff", "split_fingerprints",
+                  "group_columns", "tasks", "index_columns"):
             assert f1[k] == f2[k], f"features.json {k}"
         for n in rel_files(single, "windows/*/*"):
             a, b = single / n, merged / n
