@@ -11,7 +11,8 @@ frame), then `calvin-tool windows --features rso` (labeled 64-frame windows, unl
 windows every 64 frames) and `calvin-tool stats`. Both loaders yield the same float32 RSO tensors
 (the baseline: np.load of the npz of every frame of every window, robot_obs and scene_obs, scene D
 whose slots are in colour order); `--smoke` checks they are equal. Each configuration runs in its
-own process under GNU time (peak RSS), one warm-up batch, then --batches timed batches of 32.
+own process under GNU time (peak RSS, torch's import included), timed from the loader's start to its
+last batch of 32 (windows cycle when the data has fewer than the batches need).
 """
 import argparse
 import json
@@ -60,9 +61,17 @@ class NpzWindows:
         return np.stack(rows).astype(np.float32), np.int64(self.labels[i]), {"window": i}
 
 
-def dataset(which, data, out, kind):
+def dataset(which, data, out, kind, n=None):
+    """The training windows; with `n`, n items cycling over them (a small dataset, measured long)."""
     from calvin_tool.data import Windows
-    return Windows(out, "training", kind) if which == "ours" else NpzWindows(data, out, "training", kind)
+    ours = Windows(out, "training", kind)
+    ids = None if n is None else np.resize(np.arange(len(ours)), n)
+    if which == "ours":
+        return ours if ids is None else Windows(out, "training", kind, ids=ids)
+    base = NpzWindows(data, out, "training", kind)
+    if ids is not None:
+        base.frames, base.labels = [base.frames[i] for i in ids], base.labels[ids]
+    return base
 
 
 def one(a):
@@ -70,15 +79,11 @@ def one(a):
     import torch
     from calvin_tool.torch import loader
     torch.set_num_threads(1)
-    ds = dataset(a.one, a.data, a.out, a.kind)
-    it = iter(loader(ds, batch_size=32, shuffle=True, num_workers=a.workers, seed=0, drop_last=False))
-    next(it)
+    ds = dataset(a.one, a.data, a.out, a.kind, 32 * a.batches)
+    # From the loader's start (worker start-up and the first batch included: with prefetching,
+    # a warm-up batch would hide the first timed ones) to its last batch.
     n, t0 = 0, time.perf_counter()
-    for _ in range(a.batches):
-        try:
-            x, _, _ = next(it)
-        except StopIteration:
-            break
+    for x, _, _ in loader(ds, batch_size=32, shuffle=True, num_workers=a.workers, seed=0):
         n += len(x)
     dt = time.perf_counter() - t0
     print(json.dumps({"windows": n, "seconds": dt}))
@@ -138,8 +143,9 @@ def prepare(a):
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--frames", type=int, default=6000)
-    p.add_argument("--batches", type=int, default=20)
-    p.add_argument("--npz-batches", type=int, default=2, help="timed batches of the npz baseline")
+    p.add_argument("--batches", type=int, default=500, help="timed batches of calvin_tool.data")
+    p.add_argument("--npz-batches", type=int, default=6,
+                   help="timed batches of the npz baseline, labeled (unlabeled: 2, ~1 min each)")
     p.add_argument("--work", default=None)
     p.add_argument("--write", default=None)
     p.add_argument("--smoke", action="store_true")
@@ -172,7 +178,7 @@ def main():
         for workers in (0, 2):
             r = {}
             for which in ("ours", "npz"):
-                b = a.batches if which == "ours" else a.npz_batches
+                b = a.batches if which == "ours" else (a.npz_batches if length == 64 else 2)
                 r[which] = run_one(["--one", which, "--kind", kind, "--workers", workers, "--data", data,
                                     "--out", out, "--batches", b])
                 print(kind, workers, which, r[which], file=sys.stderr)
@@ -186,7 +192,9 @@ def main():
     import torch
     lines = [f"Measured {time.strftime('%Y-%m-%d')} on {platform.machine()}, {os.cpu_count()} cores, torch "
              f"{torch.__version__} (CPU), {a.frames} CALVIN-sized frames (bench/make_data.py, two recordings), RSO "
-             f"windows (39 features), batch 32, page cache warm. `.venv-training/bin/python bench/loader.py` reruns it.",
+             f"windows (39 features), batch 32, page cache warm, timed from the loader's start to its last batch "
+             f"({a.batches} batches ours, {a.npz_batches} / 2 labeled / unlabeled for the npz loader). "
+             f"`.venv-training/bin/python bench/loader.py --write docs/BENCHMARKS.md` reruns it.",
              "", "| windows | workers | calvin_tool.data windows/s | npz per frame windows/s | ratio | peak RSS ours / npz |",
              "|---|---:|---:|---:|---:|---:|"]
     for kind, length, workers, r in rows:

@@ -8,7 +8,7 @@ from calvin_tool.torch import loader
 
 
 def batches(ds, **kw):
-    return [(x.clone(), y.clone(), {k: (v.clone() if torch.is_tensor(v) else list(v)) for k, v in r.items()})
+    return [(x.clone(), y.clone(), {k: (v.copy() if isinstance(v, np.ndarray) else list(v)) for k, v in r.items()})
             for x, y, r in loader(ds, **kw)]
 
 
@@ -17,7 +17,7 @@ def same(a, b):
     for (x1, y1, r1), (x2, y2, r2) in zip(a, b):
         assert torch.equal(x1, x2) and torch.equal(y1, y2)
         for k in r1:
-            assert (torch.equal(r1[k], r2[k]) if torch.is_tensor(r1[k]) else r1[k] == r2[k]), k
+            assert (np.array_equal(r1[k], r2[k]) if isinstance(r1[k], np.ndarray) else r1[k] == r2[k]), k
 
 
 def test_batches_have_the_model_shapes(prepared):
@@ -26,10 +26,10 @@ def test_batches_have_the_model_shapes(prepared):
     x, y, rows = next(iter(loader(ds, batch_size=8)))
     assert x.shape == (8, 32, 36) and x.dtype == torch.float32
     assert y.shape == (8,) and y.dtype == torch.int64
-    assert rows["episode"].dtype == torch.int64 and rows["padded"].dtype == torch.bool
+    assert rows["episode"].dtype == np.int64 and rows["padded"].dtype == bool
     assert isinstance(rows["task"], list) and len(rows["task"]) == 8
     for i in range(8):  # each batch row is its dataset item
-        w = rows["window"][i].item()
+        w = int(rows["window"][i])
         assert torch.equal(x[i], torch.from_numpy(ds[w][0])) and y[i].item() == ds[w][1]
 
 
