@@ -61,3 +61,22 @@ def test_loader_benchmark_smoke(tmp_path):
                        capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "agree" in p.stdout
+
+
+def test_maturin_builds_a_wheel_with_the_binary_and_the_package(tmp_path):
+    import zipfile
+    maturin = shutil.which("maturin")
+    assert maturin, "maturin is in tests/training/requirements.txt"
+    p = subprocess.run([maturin, "build", "--release", "--out", str(tmp_path), "--quiet"], cwd=REPO,
+                       capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-3000:]
+    wheels = list(tmp_path.glob("calvin_tool-*.whl"))
+    assert len(wheels) == 1, wheels
+    names = zipfile.ZipFile(wheels[0]).namelist()
+    assert any(n.endswith(".data/scripts/calvin-tool") for n in names), names
+    for mod in ("calvin_tool/__init__.py", "calvin_tool/data.py", "calvin_tool/torch.py",
+                "calvin_tool/blind_robot/__main__.py", "calvin_tool/blind_robot/model.py"):
+        assert mod in names, mod
+    meta = next(n for n in names if n.endswith(".dist-info/METADATA"))
+    text = zipfile.ZipFile(wheels[0]).read(meta).decode()
+    assert "Requires-Dist: numpy" in text and "Requires-Dist: torch" in text and "extra == 'torch'" in text.replace('"', "'")
