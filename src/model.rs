@@ -189,3 +189,13 @@ pub fn conventions() -> serde_json::Value {
         "dtype": "state vectors float64 (float32 sources widen exactly); embeddings float32",
     })
 }
+
+/// Part of one episode a run (or a shard of it) handles: frames `first..=last`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Piece {
+    /// Index into the run's splits.
+    pub split: usize,
+    pub episode: usize,
+    pub first: u64,
+    pub last: u64,
+}

@@ -70,7 +70,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let pb = progress::bar(total, "report", a.quiet);
     let gathered = report::gather(&splits, a.bins, a.points, |n| pb.inc(n))?;
     pb.finish_and_clear();
-    crate::cli::warn_notes(&splits);
+    crate::pipeline::warn_notes(&splits);
 
     // what `windows` and `split` wrote into DATASET (a converted folder), if anything
     let here = a.dataset.is_dir().then_some(a.dataset.as_path());
@@ -111,6 +111,6 @@ pub fn run(a: Args) -> Result<ExitCode> {
             splits.len()
         );
     }
-    crate::cli::report_skipped(&problems, &a.out);
+    crate::pipeline::report_skipped(&problems, &a.out);
     Ok(ExitCode::SUCCESS)
 }

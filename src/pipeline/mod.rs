@@ -1,9 +1,21 @@
-//! Runs beneath the cli: what each command owns in OUT, how a run is cut into shards, and how
-//! shards are merged back into exactly the single run's output.
+//! Runs beneath the cli: what each command owns in OUT, the convert pipeline ([`convert`]: a
+//! source's frames to sinks), the reading half every frame-reading command shares ([`stream`]),
+//! how a run is cut into shards, and how shards are merged back into exactly the single run's
+//! output.
+pub mod convert;
 pub mod merge;
 pub mod shard;
+pub mod stats;
+pub mod stream;
+pub mod windows;
 
+use std::path::Path;
+
+use crate::error::Result;
 use crate::sink::output::Spec;
+use crate::sink::{write_json, Written};
+use crate::source::skip::Problem;
+use crate::source::Split;
 
 /// convert's outputs in OUT; the manifest is moved into place last.
 pub const CONVERT: Spec = Spec {
@@ -26,3 +38,47 @@ pub const STATS: Spec = Spec {
 /// A stats shard's values: float64 `[columns, frames]`, columns in stats.json's order (exact
 /// quantiles of the merged split need every value).
 pub const STATS_VALUES: &str = "stats_values.npy";
+
+/// `problems.json` of a `--skip-bad` run: what was left out and why (empty when nothing was).
+pub fn write_problems(path: &Path, problems: &[Problem]) -> Result<Written> {
+    let frames: u64 = problems
+        .iter()
+        .filter(|p| p.kind != "annotation")
+        .map(|p| p.last_frame - p.first_frame + 1)
+        .sum();
+    write_json(
+        path,
+        &serde_json::json!({"frames_left_out": frames, "problems": problems}),
+    )?;
+    let bytes = std::fs::metadata(path).map_or(0, |m| m.len());
+    Ok(Written {
+        path: path.display().to_string(),
+        rows: problems.len() as u64,
+        bytes,
+    })
+}
+
+/// One line on stderr when `--skip-bad` left something out.
+pub fn report_skipped(problems: &[Problem], path: &Path) {
+    if problems.is_empty() {
+        return;
+    }
+    let first = &problems[0];
+    eprintln!(
+        "warning: --skip-bad left out {} bad frame ranges, episodes or annotations (first: {}: {}); see {}",
+        problems.len(),
+        first.file,
+        first.reason,
+        path.display()
+    );
+}
+
+/// Warnings about side files that do not stop a run (an unparseable statistics.yaml). Printed
+/// under `--quiet` too: it quiets progress and summaries, not what is wrong with the data.
+pub fn warn_notes(splits: &[&Split]) {
+    for s in splits {
+        for w in &s.warnings {
+            eprintln!("warning: {w}");
+        }
+    }
+}

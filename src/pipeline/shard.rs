@@ -108,15 +108,7 @@ pub enum Cuts {
     At(Vec<u64>),
 }
 
-/// Part of one episode a shard handles: frames `first..=last`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Piece {
-    /// Index into the run's splits.
-    pub split: usize,
-    pub episode: usize,
-    pub first: u64,
-    pub last: u64,
-}
+pub use crate::model::Piece;
 
 /// The layout of frames and the shard boundaries.
 #[derive(Debug, Clone)]

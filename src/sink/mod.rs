@@ -1,4 +1,10 @@
 //! Where frames go. Every sink writes under a temporary name and renames when complete.
+//!
+//! A convert output (MCAP, Parquet, LeRobot) is a [`Sink`]: the convert pipeline
+//! (`crate::pipeline::convert`) opens the source, plans the run, begins the output transaction
+//! and hands each sink one split at a time through a [`Feed`], which owns the reading threads, their
+//! order and the parallel writers; the sink says what to write. A new output is a module here with
+//! a `Sink` impl, and a `--to` value in `cli/convert.rs`.
 pub mod lerobot;
 pub mod mcap;
 pub mod npy;
@@ -9,6 +15,63 @@ pub mod report;
 use std::path::{Path, PathBuf};
 
 use serde::Serialize;
+
+use crate::derive::features::WIDTH;
+use crate::error::Result;
+use crate::model::{BlockOrder, Episode, Frame, Piece};
+use crate::schema::DiffDirection;
+use crate::source::calvin::npz::Key;
+use crate::source::Split;
+use output::Output;
+
+/// What a sink is handed of one split: its frames, read by the pipeline.
+pub trait Feed: Sync {
+    /// The split, and this run's pieces of it (whole episodes, or a shard's share).
+    fn split(&self) -> &Split;
+    fn pieces(&self) -> &[Piece];
+    /// `--quiet`: no progress bars.
+    fn quiet(&self) -> bool;
+    /// The source as outputs record it (its canonical path).
+    fn source(&self) -> &str;
+    /// The pieces' frames in order with their feature rows, a chunk at a time, read ahead in
+    /// parallel (`crate::pipeline::stream::rows`).
+    fn rows(
+        &self,
+        order: BlockOrder,
+        diff: DiffDirection,
+        f: &mut dyn FnMut(&Episode, &[Frame], &[[f64; WIDTH]]) -> Result<()>,
+    ) -> Result<()>;
+    /// `n` independent units (files) written in parallel, results in unit order
+    /// (`crate::pipeline::stream::parallel`).
+    fn parallel(&self, n: usize, write: &(dyn Fn(usize) -> Result<Written> + Sync)) -> Result<Vec<Written>>;
+}
+
+/// One convert output.
+pub trait Sink {
+    /// Its folder in OUT, which `--force` replaces (and its `--to` name).
+    fn target(&self) -> &'static str;
+    /// The npz members it reads from every frame.
+    fn keys(&self) -> Vec<Key>;
+    /// Positions (the run's frames laid end to end) where a shard may be cut, if not anywhere:
+    /// an MCAP file is never cut.
+    fn cuts(&self, _splits: &[&Split]) -> Option<Vec<u64>> {
+        None
+    }
+    /// Told the planned shard sizes (frames) before anything is read or written.
+    fn planned(&self, _shard_frames: Option<&[u64]>) -> Result<()> {
+        Ok(())
+    }
+    /// Write one split under `out` (the staging folder), the files in manifest order.
+    fn split(&mut self, feed: &dyn Feed, out: &Output) -> Result<Vec<Written>>;
+    /// After every split: files about the whole run (Parquet's episode and annotation tables).
+    fn finish(&mut self, _splits: &[&Split], _out: &Output) -> Result<Vec<Written>> {
+        Ok(Vec::new())
+    }
+    /// Its own section of manifest.json, if any.
+    fn manifest(&self) -> Option<(&'static str, serde_json::Value)> {
+        None
+    }
+}
 
 /// A finished output file, for the manifest.
 #[derive(Debug, Clone, Serialize)]

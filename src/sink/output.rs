@@ -548,6 +548,11 @@ impl Output {
         &self.staging
     }
 
+    /// OUT itself, where the files will be once committed (for messages naming them).
+    pub fn final_dir(&self) -> &Path {
+        &self.out
+    }
+
     /// A file under [`Output::dir`] is complete: fsync it now, in the background (the commit
     /// fsyncs whatever was not handed over here).
     pub fn sync_soon(&self, path: &Path) {

@@ -926,3 +926,72 @@ mod tests {
         assert_eq!(json_number(0.05), json!(0.05));
     }
 }
+
+/// `--to lerobot`: a LeRobot dataset per split in OUT/lerobot/<split>.
+pub struct LerobotSink {
+    /// Its `source` is the feed's.
+    pub opts: Options,
+}
+
+impl crate::sink::Sink for LerobotSink {
+    fn target(&self) -> &'static str {
+        "lerobot"
+    }
+
+    fn keys(&self) -> Vec<Key> {
+        let mut keys = npz::STATE.to_vec();
+        if self.opts.video.is_some() {
+            keys.extend(CAMERAS.iter().map(|(_, k)| *k));
+        }
+        keys
+    }
+
+    fn split(
+        &mut self,
+        feed: &dyn crate::sink::Feed,
+        out: &crate::sink::output::Output,
+    ) -> Result<Vec<Written>> {
+        let s = feed.split();
+        let root = out.dir().join("lerobot").join(&s.name);
+        crate::fsx::create_dir_all(&root)?;
+        let total: u64 = match self.opts.layout {
+            Layout::Recordings => s.frame_count(),
+            Layout::Annotations => s.lang_folder(&self.opts.lang_folder).map_or(0, |l| {
+                l.annotations
+                    .iter()
+                    .map(|x| x.end.saturating_sub(x.start))
+                    .sum()
+            }),
+        };
+        let pb = crate::progress::bar(total, &format!("{} lerobot", s.name), feed.quiet());
+        // A warning (frames left out of a layout) shows under --quiet too.
+        let opts = Options {
+            source: feed.source().to_string(),
+            ..self.opts.clone()
+        };
+        let w = write_split(s, &opts, &root, &|n| pb.inc(n), &|m| {
+            pb.suspend(|| eprintln!("warning: {m}"));
+        });
+        pb.finish_and_clear();
+        // Name files where they will be (OUT/...), not in the staging folder that is about to go.
+        w.map_err(|mut e| {
+            if let Some(rel) = e.path.as_ref().and_then(|p| p.strip_prefix(out.dir()).ok()) {
+                e.path = Some(out.final_dir().join(rel));
+            }
+            e
+        })
+    }
+
+    fn manifest(&self) -> Option<(&'static str, Value)> {
+        Some((
+            "lerobot",
+            serde_json::json!({
+                "codebase_version": CODEBASE_VERSION,
+                "episodes": self.opts.layout,
+                "task_text": self.opts.task_text,
+                "action": self.opts.action,
+                "videos": self.opts.video,
+            }),
+        ))
+    }
+}

@@ -62,7 +62,7 @@ fn svg(
     let head = s[..open_end].replacen("<svg ", "<svg role=\"img\" ", 1);
     Ok(format!(
         "{head}><title>{}</title>{}",
-        super::page::esc(title),
+        super::html::esc(title),
         &s[open_end + 1..]
     ))
 }

@@ -1,6 +1,8 @@
 //! `report`'s output: one self-contained HTML page ([`page`]) with plotters' SVG charts
-//! ([`charts`]), written atomically ([`write_atomic`]).
+//! ([`charts`]), written atomically ([`write_atomic`]). Dependencies run one way:
+//! page -> charts -> html.
 pub mod charts;
+pub mod html;
 pub mod page;
 
 use std::io::Write;

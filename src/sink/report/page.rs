@@ -8,6 +8,7 @@ use std::fmt::Write;
 use serde_json::Value;
 
 use super::charts::{self, hex, scene_colour};
+use super::html::esc;
 use crate::derive::report::{ColumnReport, Gathered, Tracks};
 use crate::derive::stats::QUANTILES;
 use crate::model::{Annotation, Scene, TASKS};
@@ -29,22 +30,6 @@ pub struct Inputs<'a> {
     pub source: String,
     pub bins: usize,
     pub points: usize,
-}
-
-/// HTML text escaping (also safe inside attribute values).
-pub fn esc(s: &str) -> String {
-    let mut o = String::with_capacity(s.len());
-    for c in s.chars() {
-        match c {
-            '&' => o.push_str("&amp;"),
-            '<' => o.push_str("&lt;"),
-            '>' => o.push_str("&gt;"),
-            '"' => o.push_str("&quot;"),
-            '\'' => o.push_str("&#39;"),
-            c => o.push(c),
-        }
-    }
-    o
 }
 
 /// A float as shown: 5 significant digits.

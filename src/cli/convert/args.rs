@@ -1,0 +1,119 @@
+//! `convert`'s flags (the command's usage is in its module doc).
+
+use std::path::PathBuf;
+
+use crate::cli;
+use crate::model::BlockOrder;
+use crate::pipeline::shard;
+use crate::schema::{DiffDirection, ObsSchema};
+use crate::sink::{lerobot, mcap as mcap_sink};
+use crate::source::DEFAULT_LANG;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Target {
+    Parquet,
+    Mcap,
+    /// LeRobot v3.0 datasets, OUT/lerobot/<split> (docs/lerobot.md)
+    Lerobot,
+}
+
+/// Convert CALVIN npz episodes (or our MCAP) to MCAP and Parquet.
+#[derive(clap::Args)]
+pub struct Args {
+    #[arg(help = crate::cli::DATASET_HELP)]
+    pub dataset: PathBuf,
+    /// Output folder (refused if it holds an earlier convert's output, unless --force)
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Output formats
+    #[arg(long, value_delimiter = ',', default_value = "parquet,mcap")]
+    pub to: Vec<Target>,
+    /// Splits to convert (default: all present)
+    #[arg(long, value_delimiter = ',')]
+    pub splits: Vec<String>,
+    /// Observation columns: ro (15), so (24, with scene diffs) or rso (both)
+    #[arg(long, value_enum, default_value = "rso")]
+    pub schema: ObsSchema,
+    /// Block columns by colour (default) or in CALVIN's raw per-scene slot order
+    #[arg(long, value_enum, default_value = "colour")]
+    pub block_order: BlockOrder,
+    /// Scene-diff convention of the diff columns: backward (diff_*, sdiff_*) or forward (fdiff_*, fsdiff_*)
+    #[arg(long, value_enum, default_value = "backward")]
+    pub scene_diff: DiffDirection,
+    /// Language folder for annotations.parquet (lang_annotations or lang_<model>)
+    #[arg(long, default_value = DEFAULT_LANG)]
+    pub lang_folder: String,
+    /// Rows per Parquet row group (8192: measured fastest and a third of the memory of 65536)
+    #[arg(long, default_value_t = 8192)]
+    pub row_group_rows: usize,
+    /// Rows per frames file before a new part starts
+    #[arg(long, default_value_t = 1 << 20)]
+    pub rows_per_file: u64,
+    /// MCAP and LeRobot: camera images (raw; LeRobot: videos) or state only (none)
+    #[arg(long, value_enum, default_value = "raw")]
+    pub images: mcap_sink::Images,
+    /// MCAP: also the two DIGIT tactile sensors (rgb and depth)
+    #[arg(long)]
+    pub tactile: bool,
+    /// MCAP: at most this many frames per file (default 5000, ~3 min; viewers hold a whole file
+    /// in memory, and shards can only be cut where a file starts); 0: one file per recording
+    #[arg(long)]
+    pub mcap_max_frames: Option<u64>,
+    /// MCAP: chunk compression (docs/BENCHMARKS.md compares them)
+    #[arg(long, value_enum, default_value = "zstd")]
+    pub mcap_compression: mcap_sink::Compression,
+    /// MCAP: zstd level, 1 (fastest) to 19 (smallest); 0 is zstd's default (3)
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=19))]
+    pub mcap_zstd_level: u32,
+    /// LeRobot: one episode per language annotation, or per CALVIN recording (every frame)
+    #[arg(long, value_enum, default_value = "annotations")]
+    pub lerobot_episodes: lerobot::episodes::Layout,
+    /// LeRobot: an annotation's task text, the instruction or CALVIN's task name
+    #[arg(long, value_enum, default_value = "instruction")]
+    pub lerobot_task: lerobot::episodes::TaskText,
+    /// LeRobot: the `action` feature, CALVIN's rel_actions (relative) or actions (absolute)
+    #[arg(long, value_enum, default_value = "relative")]
+    pub lerobot_action: lerobot::Action,
+    /// LeRobot: files per chunk folder (LeRobot's default)
+    #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
+    pub lerobot_chunk_size: u64,
+    /// LeRobot: data (and episodes) Parquet files roll at about this many MB (LeRobot's default)
+    #[arg(long, default_value_t = 100.0, value_parser = cli::positive_f64)]
+    pub lerobot_data_file_mb: f64,
+    /// LeRobot: video files roll at about this many MB (LeRobot's default)
+    #[arg(long, default_value_t = 200.0, value_parser = cli::positive_f64)]
+    pub lerobot_video_file_mb: f64,
+    /// LeRobot videos: ffmpeg encoder (LeRobot's default libsvtav1, AV1; libx264rgb with
+    /// --video-crf 0 --video-pix-fmt rgb24 is lossless)
+    #[arg(long, default_value = "libsvtav1")]
+    pub video_codec: String,
+    /// LeRobot videos: pixel format of the encoded stream
+    #[arg(long, default_value = "yuv420p")]
+    pub video_pix_fmt: String,
+    /// LeRobot videos: constant rate factor (quality; lower is better, 0 lossless for x264)
+    #[arg(long, default_value_t = 30)]
+    pub video_crf: u32,
+    /// LeRobot videos: a keyframe every this many frames (LeRobot: 2, for fast random access)
+    #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..))]
+    pub video_gop: u32,
+    /// LeRobot videos: encoder preset (default: 12 for libsvtav1, as LeRobot; ffmpeg's otherwise)
+    #[arg(long)]
+    pub video_preset: Option<String>,
+    /// Replace the files an earlier convert wrote into OUT (per its manifest; other files are
+    /// never touched), once the new output is complete
+    #[arg(long)]
+    pub force: bool,
+    /// Leave out missing or corrupt frames, cutting each recording around them, and list them in
+    /// OUT/problems.json (without it the first bad frame is an error)
+    #[arg(long)]
+    pub skip_bad: bool,
+    #[arg(long, value_name = "N", value_parser = cli::positive, help = shard::NUM_SHARDS_HELP)]
+    pub num_shards: Option<usize>,
+    /// Which shard this run writes, 0..N-1 (with --num-shards)
+    #[arg(long, value_name = "I")]
+    pub shard_index: Option<usize>,
+    /// No progress bar, no summary line
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+

@@ -1,0 +1,170 @@
+//! `calvin-tool convert DATASET --out OUT [--to parquet,mcap] [--splits training,validation]
+//!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]
+//!  [--images raw|none] [--tactile] [--mcap-max-frames N] [--mcap-compression zstd|lz4|none]
+//!  [--lerobot-episodes annotations|recordings] [--lerobot-task instruction|name]
+//!  [--lerobot-action relative|absolute] [--video-codec C --video-crf N --video-pix-fmt F ...]
+//!  [--num-shards N --shard-index I]`
+//!
+//! DATASET is a CALVIN root or split folder, or our MCAP (a file or a folder of them). Writes:
+//! - `mcap/<split>/episode_<first>_<last>.mcap`: one file per recording (or slice), for Foxglove
+//!   and Rerun, and as the interchange format (docs/mcap.md)
+//! - `parquet/frames/split=<split>/part-NNNNN.parquet`: one row per frame, (episode, frame) order
+//! - `parquet/episodes.parquet`, `parquet/annotations.parquet`, `parquet/task_embeddings.parquet`
+//! - `lerobot/<split>/`: a LeRobot v3.0 dataset per split (`--to lerobot`, docs/lerobot.md)
+//! - `manifest.json`: source, splits, counts, conventions, every file written (written last)
+//!
+//! This module parses the flags into sinks and calls the convert pipeline
+//! (`crate::pipeline::convert`), which reads, orders, writes and commits. For Parquet only the
+//! four state members of each npz are inflated. See docs/parquet.md for every table and column.
+
+use std::process::ExitCode;
+
+use serde_json::{json, Map, Value};
+
+use crate::error::{Error, Result};
+
+mod args;
+pub use args::{Args, Target};
+use crate::pipeline::convert::{self as pipeline, Request};
+use crate::sink::{lerobot, mcap as mcap_sink, parquet as pq, Sink};
+
+pub fn run(a: Args) -> Result<ExitCode> {
+    if a.row_group_rows == 0 || a.rows_per_file == 0 {
+        return Err(Error::msg(
+            "--row-group-rows and --rows-per-file must be positive",
+        ));
+    }
+    let has = |t: Target| a.to.contains(&t);
+    if a.tactile && !has(Target::Mcap) {
+        return Err(Error::msg(
+            "--tactile is for MCAP: the LeRobot export leaves depth and tactile images out (docs/lerobot.md)",
+        ));
+    }
+    if has(Target::Lerobot) && a.num_shards.is_some() {
+        return Err(Error::msg(
+            "--to lerobot does not shard yet: run it without --num-shards (LeRobot's episode and \
+             frame indices run across the whole dataset)",
+        ));
+    }
+    let video = (has(Target::Lerobot) && a.images == mcap_sink::Images::Raw).then(|| {
+        lerobot::video::VideoOptions {
+            codec: a.video_codec.clone(),
+            pix_fmt: a.video_pix_fmt.clone(),
+            crf: a.video_crf,
+            gop: a.video_gop,
+            preset: a.video_preset.clone(),
+        }
+    });
+    if video.is_some() {
+        lerobot::video::check_ffmpeg()?;
+    }
+    // Each split goes to MCAP, LeRobot, then Parquet (the manifest lists files in that order).
+    let mut sinks: Vec<Box<dyn Sink>> = Vec::new();
+    if has(Target::Mcap) {
+        sinks.push(Box::new(mcap_sink::McapSink {
+            opts: mcap_sink::Options {
+                images: a.images,
+                compression: a.mcap_compression,
+                zstd_level: a.mcap_zstd_level,
+                tactile: a.tactile,
+                block_order: a.block_order,
+                lang_folder: a.lang_folder.clone(),
+                source: String::new(),
+            },
+            max: mcap_max(&a),
+        }));
+    }
+    if has(Target::Lerobot) {
+        sinks.push(Box::new(lerobot::LerobotSink {
+            opts: lerobot::Options {
+                layout: a.lerobot_episodes,
+                task_text: a.lerobot_task,
+                action: a.lerobot_action,
+                video,
+                lang_folder: a.lang_folder.clone(),
+                chunks_size: a.lerobot_chunk_size,
+                data_files_size_in_mb: a.lerobot_data_file_mb,
+                video_files_size_in_mb: a.lerobot_video_file_mb,
+                source: String::new(),
+            },
+        }));
+    }
+    if has(Target::Parquet) {
+        sinks.push(Box::new(pq::ParquetSink {
+            layout: pq::FrameLayout {
+                obs: a.schema,
+                order: a.block_order,
+                diff: a.scene_diff,
+            },
+            row_group_rows: a.row_group_rows,
+            rows_per_file: a.rows_per_file,
+            lang_folder: a.lang_folder.clone(),
+        }));
+    }
+    let mut options = Map::new();
+    options.insert("outputs".into(), json!(targets(&a)));
+    options.insert("schema".into(), json!(a.schema.name()));
+    options.insert("block_order".into(), json!(a.block_order));
+    options.insert("lang_folder".into(), json!(a.lang_folder));
+    options.insert("scene_diff".into(), json!(a.scene_diff));
+    options.insert("mcap_max_frames".into(), json!(mcap_max(&a)));
+    let identity = fingerprint(&a);
+    let req = Request {
+        dataset: a.dataset,
+        out: a.out,
+        splits: a.splits,
+        lang_folder: a.lang_folder,
+        skip_bad: a.skip_bad,
+        num_shards: a.num_shards,
+        shard_index: a.shard_index,
+        force: a.force,
+        quiet: a.quiet,
+        identity: Box::new(move |source| {
+            let mut v = identity.clone();
+            v["source"] = json!(source);
+            v
+        }),
+        options,
+    };
+    pipeline::run(&req, sinks)?;
+    Ok(ExitCode::SUCCESS)
+}
+
+/// MCAP files at most this long by default: ~3 minutes of play, ~250 MB with images; bounded
+/// files for viewers, and places where a shard may be cut (docs/cluster.md).
+pub const MCAP_MAX_FRAMES: u64 = 5000;
+
+/// `--mcap-max-frames`: the default when not given, `0` for one file per recording.
+fn mcap_max(a: &Args) -> Option<u64> {
+    match a.mcap_max_frames {
+        None => Some(MCAP_MAX_FRAMES),
+        Some(0) => None,
+        Some(n) => Some(n),
+    }
+}
+
+fn targets(a: &Args) -> Vec<String> {
+    a.to.iter().map(|t| format!("{t:?}").to_lowercase()).collect()
+}
+
+/// Everything that makes two shards parts of the same run: the source (filled in by the
+/// pipeline), its frames, and every option that changes a byte of the output.
+fn fingerprint(a: &Args) -> Value {
+    json!({
+        "command": "convert",
+        "version": env!("CARGO_PKG_VERSION"),
+        "source": "",
+        "to": targets(a),
+        "schema": a.schema.name(),
+        "block_order": a.block_order,
+        "scene_diff": a.scene_diff,
+        "lang_folder": a.lang_folder,
+        "row_group_rows": a.row_group_rows,
+        "rows_per_file": a.rows_per_file,
+        "images": format!("{:?}", a.images).to_lowercase(),
+        "tactile": a.tactile,
+        "mcap_max_frames": mcap_max(a),
+        "mcap_compression": format!("{:?}", a.mcap_compression).to_lowercase(),
+        "mcap_zstd_level": a.mcap_zstd_level,
+    })
+}

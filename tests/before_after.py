@@ -1,0 +1,136 @@
+#!/usr/bin/env python3
+"""Before/after check for a refactor: two calvin-tool binaries run every output family on the same
+inputs, and every file they write must be byte-identical.
+
+    python3 tests/before_after.py BEFORE_BIN AFTER_BIN [--sample DIR] [--work DIR] [--only NAME]
+
+Each binary runs in its own working folder with the same relative OUT names, so that paths written
+into outputs are equal; the datasets are given by absolute path. Fields that embed a time or a
+machine-specific value are normalised before comparing: the list is NORMALISE below (today: none
+is needed; a field that must be added there is named in the report). Families: Parquet; MCAP with
+each compression, with --tactile and --images none; LeRobot in both episode layouts, with and
+without videos; sharded convert/windows/stats and their merge; --skip-bad on a copy of mini_D with a
+truncated frame; windows, stats (--calvin-yaml), split; all on fixtures/mini_D and the simulator
+sample. Build BEFORE from the old commit (e.g. `git worktree add /tmp/old OLD && cargo build
+--release --manifest-path /tmp/old/Cargo.toml`), AFTER from the new.
+"""
+import argparse
+import filecmp
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+SAMPLE = Path(os.environ.get("CALVIN_SIM_SAMPLE", REPO.parent / "shared" / "data" / "calvin_sim_sample"))
+# (file name pattern, what it embeds): fields that may differ between two correct runs.
+NORMALISE = []
+
+
+def cases(mini, sample, bad):
+    """(name, [argv, ...]): the commands of one case, run in order into the case's folder."""
+    c = []
+    for name, data in (("D", mini), ("sim", sample)):
+        if data is None:
+            continue
+        c += [
+            (f"{name}-parquet", [["convert", data, "--to", "parquet", "--out", "out"]]),
+            (f"{name}-mcap-zstd", [["convert", data, "--to", "mcap", "--out", "out"]]),
+            (f"{name}-mcap-lz4", [["convert", data, "--to", "mcap", "--mcap-compression", "lz4", "--out", "out"]]),
+            (f"{name}-mcap-none", [["convert", data, "--to", "mcap", "--mcap-compression", "none", "--out", "out"]]),
+            (f"{name}-mcap-tactile-slices", [["convert", data, "--to", "mcap", "--tactile", "--mcap-max-frames", "16",
+                                              "--out", "out"]]),
+            (f"{name}-mcap-state", [["convert", data, "--to", "mcap,parquet", "--images", "none", "--out", "out"]]),
+            (f"{name}-lerobot-annotations-video", [["convert", data, "--to", "lerobot", "--video-codec", "libx264rgb",
+                                                    "--video-pix-fmt", "rgb24", "--video-crf", "0", "--out", "out"]]),
+            (f"{name}-lerobot-recordings-state", [["convert", data, "--to", "lerobot", "--lerobot-episodes",
+                                                   "recordings", "--images", "none", "--out", "out"]]),
+            (f"{name}-lerobot-annotations-state", [["convert", data, "--to", "lerobot", "--images", "none",
+                                                    "--out", "out"]]),
+            (f"{name}-training", [["windows", data, "--out", "out", "--unlabeled-len", "32", "--stride", "16"],
+                                  ["stats", data, "--out", "out", "--calvin-yaml"],
+                                  ["split", data, "--out", "out", "--n", "1", "--n", "2", "--allow-short"]]),
+            (f"{name}-shards", [cmd for i in range(3) for cmd in (
+                ["convert", data, "--to", "parquet,mcap", "--mcap-max-frames", "20", "--num-shards", "3",
+                 "--shard-index", str(i), "--out", "shards"],
+                ["windows", data, "--unlabeled-len", "16", "--stride", "8", "--num-shards", "3", "--shard-index",
+                 str(i), "--out", "shards"],
+                ["stats", data, "--calvin-yaml", "--num-shards", "3", "--shard-index", str(i), "--out", "shards"],
+            )] + [["merge", "shards", "--out", "merged"]]),
+        ]
+    c.append(("D-lerobot-av1", [["convert", mini, "--to", "lerobot", "--out", "out"]]))
+    c.append(("bad-skip", [["convert", bad, "--to", "parquet,mcap", "--skip-bad", "--out", "out"],
+                           ["windows", bad, "--skip-bad", "--unlabeled-len", "16", "--stride", "16", "--out", "out"],
+                           ["stats", bad, "--skip-bad", "--out", "out"]]))
+    return c
+
+
+def run(binary, argv, cwd):
+    p = subprocess.run([binary, *map(str, argv), "--quiet"] if argv[0] != "merge" else [binary, *map(str, argv)],
+                       cwd=cwd, capture_output=True, text=True)
+    return p.returncode, p.stderr
+
+
+def tree(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and p.name != ".calvin-tool.lock")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("before")
+    ap.add_argument("after")
+    ap.add_argument("--sample", default=str(SAMPLE))
+    ap.add_argument("--work", default=None)
+    ap.add_argument("--only", default=None, help="run the cases whose name contains this")
+    a = ap.parse_args()
+    work = Path(a.work or tempfile.mkdtemp(prefix="calvin-before-after-"))
+    mini = REPO / "fixtures" / "mini_D"
+    sample = Path(a.sample) if Path(a.sample).is_dir() else None
+    if sample is None:
+        print(f"before_after: no simulator sample at {a.sample}: its cases are skipped", file=sys.stderr)
+    bad = work / "bad_D"
+    if not bad.exists():
+        shutil.copytree(mini, bad)
+        f = bad / "training" / "episode_0000100.npz"
+        f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])  # a truncated download
+    failures, compared = [], 0
+    for name, cmds in cases(mini, sample, bad):
+        if a.only and a.only not in name:
+            continue
+        roots = {}
+        for side, binary in (("before", a.before), ("after", a.after)):
+            d = work / name / side
+            shutil.rmtree(d, ignore_errors=True)
+            d.mkdir(parents=True)
+            codes = [run(os.path.abspath(binary), cmd, d) for cmd in cmds]
+            roots[side] = (d, codes)
+        (bd, bc), (ad, ac) = roots["before"], roots["after"]
+        if [c for c, _ in bc] != [c for c, _ in ac]:
+            failures.append(f"{name}: exit codes {[c for c, _ in bc]} before, {[c for c, _ in ac]} after")
+            continue
+        bad_exit = [(cmd, err) for cmd, (c, err) in zip(cmds, bc) if c != 0]
+        if bad_exit:
+            failures.append(f"{name}: {bad_exit[0][0][0]} failed on both sides: {bad_exit[0][1][-400:]}")
+            continue
+        tb, ta = tree(bd), tree(ad)
+        if tb != ta:
+            failures.append(f"{name}: files differ: only before {sorted(set(tb) - set(ta))[:5]}, "
+                            f"only after {sorted(set(ta) - set(tb))[:5]}")
+            continue
+        diff = [f for f in tb if not filecmp.cmp(bd / f, ad / f, shallow=False)]
+        compared += len(tb)
+        if diff:
+            failures.append(f"{name}: {len(diff)} of {len(tb)} files differ: {diff[:6]}")
+        else:
+            print(f"{name}: {len(tb)} files byte-identical")
+    if failures:
+        print("\n".join(["before_after: DIFFERENT"] + failures))
+        return 1
+    print(f"before_after: all {compared} files byte-identical (work folder {work})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
