@@ -1,7 +1,21 @@
 //! calvin-tool: CALVIN dataset toolkit and log converter (library behind the binary).
 //!
-//! Data flows one way: `source` (CALVIN npz, our MCAP) -> `model` (frames, episodes, annotations) ->
-//! `sink` (MCAP, Parquet) and `derive` (scene diffs, poses). MCAP is also a source. `pipeline` cuts runs into shards and merges them; `cli` only parses flags and wires them up.
+//! Module map: data flows down this list and no module uses one above it.
+//!
+//! - `cli`: one module per subcommand: usage text, flags, and one call into `pipeline`.
+//! - `pipeline`: runs. `convert` (a source's frames -> the sinks, inside the output
+//!   transaction), `windows`, `stats`, `split`; `stream`, the reading half they share (ordered,
+//!   bounded, parallel; units written one per core); `shard` and `merge` for sharded runs.
+//! - `sink`: outputs. `Sink` + `Feed` (sink/mod.rs) are what a convert output implements
+//!   (`mcap`, `parquet`, `lerobot`); `npy`, `report`; `output`, the transaction (lock,
+//!   staging, commit). A new output: a module here with a `Sink` impl and a `--to` value.
+//! - `derive`: values computed from frames: features and scene diffs, poses, windows, stats,
+//!   few-shot draws, defects, the report's numbers.
+//! - `msg`: MCAP topics and message encodings. `schema`: the field lists (one source of truth).
+//! - `source`: every readable form of a dataset as one `Dataset` (`source/calvin` npz and
+//!   pickles, `source/mcap`, `source/parquet`). A new source: a `FrameStore` variant here.
+//! - `model`: the frame model (Frame, Episode, Annotation, Piece, Scene, tasks).
+//! - beside them: `error`, `fsx` (file-system rules), `cancel` (signals), `progress`.
 
 pub mod cancel;
 pub mod cli;

@@ -10,11 +10,8 @@ pub mod stats;
 pub mod validate;
 pub mod windows;
 
-
 /// What every command takes as DATASET (one text for every `--help`).
 pub const DATASET_HELP: &str = "CALVIN root (task_D_D, task_ABC_D, task_ABCD_D, calvin_debug_dataset) or one training/ or validation/ folder, our Parquet output (OUT of convert), or our MCAP (a .mcap file or a folder of them)";
-
-
 
 /// clap parser for sizes that must be above 0 (`--lerobot-data-file-mb`).
 pub fn positive_f64(s: &str) -> std::result::Result<f64, String> {

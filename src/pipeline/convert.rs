@@ -14,12 +14,11 @@ use serde_json::{json, Map, Value};
 use super::shard::{self, Cuts, Plan};
 use super::stream;
 use super::CONVERT as SPEC;
-use crate::derive::features::WIDTH;
 use crate::error::{Error, Result};
-use crate::model::{conventions, BlockOrder, Episode, Frame, Piece};
+use crate::model::{conventions, BlockOrder, Piece};
 use crate::schema::DiffDirection;
 use crate::sink::output::Output;
-use crate::sink::{Feed, Sink, Written};
+use crate::sink::{Feed, RowsFn, Sink, Written};
 use crate::source::calvin::npz::Key;
 use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
 
@@ -67,12 +66,7 @@ impl Feed for SplitFeed<'_> {
         self.source
     }
 
-    fn rows(
-        &self,
-        order: BlockOrder,
-        diff: DiffDirection,
-        f: &mut dyn FnMut(&Episode, &[Frame], &[[f64; WIDTH]]) -> Result<()>,
-    ) -> Result<()> {
+    fn rows(&self, order: BlockOrder, diff: DiffDirection, f: &mut RowsFn) -> Result<()> {
         stream::rows(self.split, &self.pieces, stream::PIPE_CHUNK, order, diff, f)
     }
 
@@ -113,7 +107,8 @@ fn cuts(sinks: &[Box<dyn Sink>], splits: &[&Split]) -> Cuts {
 pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
     let shard = shard::from_args(req.num_shards, req.shard_index, req.skip_bad)?;
     refuse_out_inside(&req.dataset, &req.out)?;
-    let (ds, problems) = Dataset::open_frames(&req.dataset, req.skip_bad, &keys(&sinks), req.quiet)?;
+    let (ds, problems) =
+        Dataset::open_frames(&req.dataset, req.skip_bad, &keys(&sinks), req.quiet)?;
     let splits = ds.select(&req.splits)?;
     if req.lang_folder != DEFAULT_LANG
         && !splits

@@ -5,6 +5,7 @@
 pub mod convert;
 pub mod merge;
 pub mod shard;
+pub mod split;
 pub mod stats;
 pub mod stream;
 pub mod windows;

@@ -6,13 +6,13 @@ use std::path::PathBuf;
 use rayon::prelude::*;
 use serde_json::json;
 
+use super::shard::{self, Cuts, Plan};
+use super::stream;
+use super::{STATS as SPEC, STATS_VALUES as VALUES};
 use crate::derive::features;
 use crate::derive::stats::{self, Column, Meta, Partial};
 use crate::error::{Error, Result};
 use crate::model::BlockOrder;
-use super::shard::{self, Cuts, Plan};
-use super::stream;
-use super::{STATS as SPEC, STATS_VALUES as VALUES};
 use crate::progress;
 use crate::schema::DiffDirection;
 use crate::sink::npy::NpyWriter;
@@ -35,7 +35,6 @@ pub struct Request {
     pub num_shards: Option<usize>,
     pub shard_index: Option<usize>,
 }
-
 
 /// Describe one split of `a.dataset` into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
@@ -99,18 +98,25 @@ pub fn run(a: &Request) -> Result<()> {
     let mut raw_scene: Vec<Partial> = vec![Partial::default(); 24];
     let pb = progress::bar(n_frames, &s.name, a.quiet);
     // Chunks of the pieces in frame order (each piece read with its neighbours for the diffs).
-    stream::rows(s, &pieces, stream::PIPE_CHUNK, a.block_order, a.scene_diff, |_, frames, rows| {
-        pb.inc(frames.len() as u64);
-        // Columns are independent (and exact sums do not depend on order): one task each.
-        cols.par_iter_mut().enumerate().for_each(|(j, c)| {
-            c.values.reserve(rows.len());
-            rows.iter().for_each(|r| c.add(r[j]));
-        });
-        raw_scene.par_iter_mut().enumerate().for_each(|(j, p)| {
-            frames.iter().for_each(|f| p.add(f.scene_obs[j]));
-        });
-        Ok(())
-    })?;
+    stream::rows(
+        s,
+        &pieces,
+        stream::PIPE_CHUNK,
+        a.block_order,
+        a.scene_diff,
+        |_, frames, rows| {
+            pb.inc(frames.len() as u64);
+            // Columns are independent (and exact sums do not depend on order): one task each.
+            cols.par_iter_mut().enumerate().for_each(|(j, c)| {
+                c.values.reserve(rows.len());
+                rows.iter().for_each(|r| c.add(r[j]));
+            });
+            raw_scene.par_iter_mut().enumerate().for_each(|(j, p)| {
+                frames.iter().for_each(|f| p.add(f.scene_obs[j]));
+            });
+            Ok(())
+        },
+    )?;
     pb.finish_and_clear();
     super::warn_notes(&[s]);
 

@@ -127,7 +127,10 @@ pub fn piece_rows(
 /// `n` independent units, `write(i)` each, at most one per rayon thread at a time (a unit's own
 /// work, e.g. zstd, runs serially in its thread, and the shared pool reads and encodes). Stops
 /// handing out units after the first error; results (the first error) in unit order.
-pub fn parallel(n: usize, write: &(dyn Fn(usize) -> Result<Written> + Sync)) -> Result<Vec<Written>> {
+pub fn parallel(
+    n: usize,
+    write: &(dyn Fn(usize) -> Result<Written> + Sync),
+) -> Result<Vec<Written>> {
     use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering::SeqCst};
     let next = AtomicUsize::new(0);
     let failed = AtomicBool::new(false);
@@ -154,7 +157,8 @@ pub fn parallel(n: usize, write: &(dyn Fn(usize) -> Result<Written> + Sync)) -> 
             .into_iter()
             .map(|h| {
                 h.join().unwrap_or_else(|p| {
-                    let e = Error::msg(format!("internal error: {}", crate::error::panic_text(&*p)));
+                    let e =
+                        Error::msg(format!("internal error: {}", crate::error::panic_text(&*p)));
                     vec![(usize::MAX, Err(e))]
                 })
             })

@@ -10,13 +10,13 @@ use arrow::array::{ArrayRef, BooleanArray, Int32Array, Int64Array, RecordBatch, 
 use arrow::datatypes::{DataType, Field, Schema};
 use serde_json::json;
 
+use super::shard::{self, Cuts, Plan};
+use super::stream;
+use super::WINDOWS as SPEC;
 use crate::derive::features::{self, WIDTH};
 use crate::derive::windows::{self, Window, FRAMES_INDEX_COLUMNS, INDEX_COLUMNS};
 use crate::error::{Error, Result};
 use crate::model::BlockOrder;
-use super::shard::{self, Cuts, Plan};
-use super::stream;
-use super::WINDOWS as SPEC;
 use crate::schema::DiffDirection;
 use crate::sink::npy::NpyWriter;
 use crate::sink::output::Output;
@@ -45,7 +45,6 @@ pub struct Request {
     pub shard_index: Option<usize>,
     pub quiet: bool,
 }
-
 
 struct Selection {
     cols: Vec<usize>,
@@ -214,7 +213,7 @@ pub fn run(a: &Request) -> Result<()> {
         }
     }
     let plan = shard.map(|sh| Plan::new(&splits, sh, &Cuts::Anywhere));
-    let run = fingerprint(&a, &ds.root, &sel);
+    let run = fingerprint(a, &ds.root, &sel);
     let Some((out_dir, shard_doc)) =
         shard::target(&a.out, plan.as_ref(), &splits, run, SPEC.manifest, a.force)
     else {

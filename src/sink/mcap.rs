@@ -879,7 +879,9 @@ impl super::Sink for McapSink {
             return Ok(());
         }
         let empty = small.iter().filter(|&&i| sizes[i] == 0).count();
-        let limit = self.max.map_or(String::new(), |m| format!(" and every {m} frames"));
+        let limit = self
+            .max
+            .map_or(String::new(), |m| format!(" and every {m} frames"));
         let fix = ((mean / 2.0) as u64).max(1);
         // every shard's size for a readable count of shards; a Slurm array of 1,000 gets the count
         let sizes = if n <= 32 {
@@ -897,15 +899,19 @@ impl super::Sink for McapSink {
         Ok(())
     }
 
-    fn split(&mut self, feed: &dyn super::Feed, out: &super::output::Output) -> Result<Vec<Written>> {
+    fn split(
+        &mut self,
+        feed: &dyn super::Feed,
+        out: &super::output::Output,
+    ) -> Result<Vec<Written>> {
         let s = feed.split();
         let dir = out.dir().join("mcap").join(&s.name);
         crate::fsx::create_dir_all(&dir)?;
         let lang = s.lang_folder(&self.opts.lang_folder);
         let stats = match &s.store {
-            FrameStore::Npz(d) if s.has_statistics => {
-                Some(crate::fsx::read_input(&d.join("statistics.yaml")).at(&d.join("statistics.yaml"))?)
-            }
+            FrameStore::Npz(d) if s.has_statistics => Some(
+                crate::fsx::read_input(&d.join("statistics.yaml")).at(&d.join("statistics.yaml"))?,
+            ),
             _ => None,
         };
         let mut slices = Vec::new();

@@ -24,6 +24,9 @@ use crate::source::calvin::npz::Key;
 use crate::source::Split;
 use output::Output;
 
+/// What [`Feed::rows`] calls for each chunk: its episode, frames and their feature rows.
+pub type RowsFn<'a> = dyn FnMut(&Episode, &[Frame], &[[f64; WIDTH]]) -> Result<()> + 'a;
+
 /// What a sink is handed of one split: its frames, read by the pipeline.
 pub trait Feed: Sync {
     /// The split, and this run's pieces of it (whole episodes, or a shard's share).
@@ -35,15 +38,14 @@ pub trait Feed: Sync {
     fn source(&self) -> &str;
     /// The pieces' frames in order with their feature rows, a chunk at a time, read ahead in
     /// parallel (`crate::pipeline::stream::rows`).
-    fn rows(
-        &self,
-        order: BlockOrder,
-        diff: DiffDirection,
-        f: &mut dyn FnMut(&Episode, &[Frame], &[[f64; WIDTH]]) -> Result<()>,
-    ) -> Result<()>;
+    fn rows(&self, order: BlockOrder, diff: DiffDirection, f: &mut RowsFn) -> Result<()>;
     /// `n` independent units (files) written in parallel, results in unit order
     /// (`crate::pipeline::stream::parallel`).
-    fn parallel(&self, n: usize, write: &(dyn Fn(usize) -> Result<Written> + Sync)) -> Result<Vec<Written>>;
+    fn parallel(
+        &self,
+        n: usize,
+        write: &(dyn Fn(usize) -> Result<Written> + Sync),
+    ) -> Result<Vec<Written>>;
 }
 
 /// One convert output.

@@ -673,32 +673,64 @@ impl super::Sink for ParquetSink {
         crate::source::calvin::npz::STATE.to_vec()
     }
 
-    fn split(&mut self, feed: &dyn super::Feed, out: &super::output::Output) -> Result<Vec<Written>> {
+    fn split(
+        &mut self,
+        feed: &dyn super::Feed,
+        out: &super::output::Output,
+    ) -> Result<Vec<Written>> {
         let s = feed.split();
         let n_frames: u64 = feed.pieces().iter().map(|p| p.last - p.first + 1).sum();
-        let fdir = out.dir().join("parquet").join("frames").join(format!("split={}", s.name));
-        let mut w = FramesWriter::new(&fdir, &s.name, self.layout, self.row_group_rows, self.rows_per_file)?;
+        let fdir = out
+            .dir()
+            .join("parquet")
+            .join("frames")
+            .join(format!("split={}", s.name));
+        let mut w = FramesWriter::new(
+            &fdir,
+            &s.name,
+            self.layout,
+            self.row_group_rows,
+            self.rows_per_file,
+        )?;
         let pb = crate::progress::bar(n_frames, &format!("{} parquet", s.name), feed.quiet());
         let obs = self.layout.obs;
-        feed.rows(self.layout.order, self.layout.diff, &mut |ep, frames, rows| {
-            let ids: Vec<u64> = frames.iter().map(|f| f.frame).collect();
-            w.push_rows(ep.scene, ep.index, &ids, rows, obs)?;
-            pb.inc(frames.len() as u64);
-            Ok(())
-        })?;
+        feed.rows(
+            self.layout.order,
+            self.layout.diff,
+            &mut |ep, frames, rows| {
+                let ids: Vec<u64> = frames.iter().map(|f| f.frame).collect();
+                w.push_rows(ep.scene, ep.index, &ids, rows, obs)?;
+                pb.inc(frames.len() as u64);
+                Ok(())
+            },
+        )?;
         pb.finish_and_clear();
         w.finish()
     }
 
-    fn finish(&mut self, splits: &[&crate::source::Split], out: &super::output::Output) -> Result<Vec<Written>> {
+    fn finish(
+        &mut self,
+        splits: &[&crate::source::Split],
+        out: &super::output::Output,
+    ) -> Result<Vec<Written>> {
         let dir = out.dir().join("parquet");
         crate::fsx::create_dir_all(&dir)?;
         let mut written = Vec::new();
         let eps: Vec<_> = splits.iter().flat_map(|s| s.episodes.iter()).collect();
-        written.push(write_table(&dir.join("episodes.parquet"), episodes_batch(&eps)?)?);
-        let langs = || splits.iter().filter_map(|s| s.lang_folder(&self.lang_folder));
+        written.push(write_table(
+            &dir.join("episodes.parquet"),
+            episodes_batch(&eps)?,
+        )?);
+        let langs = || {
+            splits
+                .iter()
+                .filter_map(|s| s.lang_folder(&self.lang_folder))
+        };
         let anns: Vec<_> = langs().flat_map(|l| l.annotations.iter()).collect();
-        written.push(write_table(&dir.join("annotations.parquet"), annotations_batch(&anns)?)?);
+        written.push(write_table(
+            &dir.join("annotations.parquet"),
+            annotations_batch(&anns)?,
+        )?);
         if let Some((dim, rows)) = langs().find_map(|l| l.task_embeddings.as_ref()) {
             let b = task_embeddings_batch(&self.lang_folder, *dim, rows)?;
             written.push(write_table(&dir.join("task_embeddings.parquet"), b)?);

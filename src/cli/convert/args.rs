@@ -116,4 +116,3 @@ pub struct Args {
     #[arg(long, short)]
     pub quiet: bool,
 }
-

@@ -24,9 +24,9 @@ use serde_json::{json, Map, Value};
 use crate::error::{Error, Result};
 
 mod args;
-pub use args::{Args, Target};
 use crate::pipeline::convert::{self as pipeline, Request};
 use crate::sink::{lerobot, mcap as mcap_sink, parquet as pq, Sink};
+pub use args::{Args, Target};
 
 pub fn run(a: Args) -> Result<ExitCode> {
     if a.row_group_rows == 0 || a.rows_per_file == 0 {
@@ -144,7 +144,9 @@ fn mcap_max(a: &Args) -> Option<u64> {
 }
 
 fn targets(a: &Args) -> Vec<String> {
-    a.to.iter().map(|t| format!("{t:?}").to_lowercase()).collect()
+    a.to.iter()
+        .map(|t| format!("{t:?}").to_lowercase())
+        .collect()
 }
 
 /// Everything that makes two shards parts of the same run: the source (filled in by the

@@ -622,6 +622,25 @@ pub fn write_split(
     progress: &dyn Fn(u64),
     warn: &dyn Fn(String),
 ) -> Result<Vec<Written>> {
+    let plan = plan_split(s, o, warn)?;
+    let mut w = SplitWriter::open(s, o, root, &plan);
+    read_episodes(s, &plan, o.video.is_some(), |c| {
+        if w.rows.len() == c.episode {
+            w.end_episode()?;
+            w.start_episode(c.episode)?;
+        }
+        w.write_data(&c)?;
+        w.encode_images(&c)?;
+        progress(c.frames.len() as u64);
+        Ok(())
+    })?;
+    w.end_episode()?;
+    w.finish()
+}
+
+/// The split's LeRobot episodes, refusing videos from a source without camera frames and
+/// warning about recordings the annotations layout leaves out.
+fn plan_split(s: &Split, o: &Options, warn: &dyn Fn(String)) -> Result<Plan> {
     if o.video.is_some() && !matches!(s.store, FrameStore::Npz(_)) {
         return Err(Error::new(
             &s.dir,
@@ -640,102 +659,145 @@ pub fn write_split(
             s.episodes.len()
         ));
     }
-    let feats = features(o);
-    let schema = data_schema(&feats);
-    // Uncompressed bytes of a data row: 4 per float32, 8 per int64.
-    let row_bytes: u64 = feats
-        .iter()
-        .map(|f| match f.kind {
-            Kind::Vector(n) => 4 * n as u64,
-            Kind::Float => 4,
-            Kind::Int => 8,
-            Kind::Video(_) => 0,
-        })
-        .sum();
-    let row_bytes = row_bytes as f64;
-    let mut data = DataFiles {
-        base: root.join("data"),
-        schema: schema.clone(),
-        at: At::default(),
-        rows: 0,
-        max_rows: ((mib(o.data_files_size_in_mb) / row_bytes) as u64).max(1),
-        chunks_size: o.chunks_size,
-        writer: None,
-        written: Vec::new(),
-    };
-    let mut videos: Vec<VideoFiles> = match &o.video {
-        None => Vec::new(),
-        Some(_) => CAMERAS
+    Ok(plan)
+}
+
+/// One split's dataset as it is written: the data and video files, the episodes so far, and
+/// the statistics of the current episode and of the whole split.
+struct SplitWriter<'a> {
+    s: &'a Split,
+    o: &'a Options,
+    plan: &'a Plan,
+    meta: PathBuf,
+    feats: Vec<Feature>,
+    schema: SchemaRef,
+    data: DataFiles,
+    videos: Vec<VideoFiles>,
+    rows: Vec<EpisodeRow>,
+    /// The dataset's frame index of the next frame.
+    index: u64,
+    /// The current episode's stored values per non-video column, in row order; at its end
+    /// they become its statistics and join `totals`.
+    values: Vec<Vec<f64>>,
+    totals: Totals,
+    /// The current episode's pixel histograms per camera, and the dataset's.
+    hist: Vec<stats::Image>,
+    all_images: Vec<stats::Image>,
+    table: tables::EpisodesTable,
+}
+
+impl<'a> SplitWriter<'a> {
+    fn open(s: &'a Split, o: &'a Options, root: &Path, plan: &'a Plan) -> SplitWriter<'a> {
+        let feats = features(o);
+        let schema = data_schema(&feats);
+        // Uncompressed bytes of a data row: 4 per float32, 8 per int64.
+        let row_bytes: u64 = feats
             .iter()
-            .map(|(name, key)| VideoFiles {
-                base: root.join("videos").join(name),
-                at: At::default(),
-                width: key.shape[1] as u32,
-                height: key.shape[0] as u32,
-                limit: mib(o.video_files_size_in_mb),
-                chunks_size: o.chunks_size,
-                enc: None,
-                written: Vec::new(),
-                info: None,
+            .map(|f| match f.kind {
+                Kind::Vector(n) => 4 * n as u64,
+                Kind::Float => 4,
+                Kind::Int => 8,
+                Kind::Video(_) => 0,
             })
-            .collect(),
-    };
-    let mut rows: Vec<EpisodeRow> = Vec::with_capacity(plan.episodes.len());
-    let mut index = 0u64;
-    // The current episode's stored values per non-video column, in row order; at its end they
-    // become its statistics and join the dataset's totals.
-    let ncols = feats.iter().map(width).sum();
-    let mut values: Vec<Vec<f64>> = vec![Vec::new(); ncols];
-    let mut totals = Totals::new(&feats);
-    // The current episode's pixel histograms per camera, and the dataset's.
-    let mut hist = vec![stats::Image::default(); videos.len()];
-    let mut all_images = vec![stats::Image::default(); videos.len()];
-    let meta = root.join("meta");
-    let mut table = tables::EpisodesTable::new(&meta.join("episodes"), &feats, o);
-    // The last episode of `rows` is complete: its statistics, then the episodes table.
-    let mut finish = |rows: &mut [EpisodeRow],
-                      values: &mut [Vec<f64>],
-                      hist: &mut Vec<stats::Image>|
-     -> Result<()> {
-        if let Some(r) = rows.last_mut() {
-            r.stats = totals.episode(&feats, values, hist);
-            for (a, b) in all_images.iter_mut().zip(hist.iter()) {
+            .sum();
+        let data = DataFiles {
+            base: root.join("data"),
+            schema: schema.clone(),
+            at: At::default(),
+            rows: 0,
+            max_rows: ((mib(o.data_files_size_in_mb) / row_bytes as f64) as u64).max(1),
+            chunks_size: o.chunks_size,
+            writer: None,
+            written: Vec::new(),
+        };
+        let videos: Vec<VideoFiles> = match &o.video {
+            None => Vec::new(),
+            Some(_) => CAMERAS
+                .iter()
+                .map(|(name, key)| VideoFiles {
+                    base: root.join("videos").join(name),
+                    at: At::default(),
+                    width: key.shape[1] as u32,
+                    height: key.shape[0] as u32,
+                    limit: mib(o.video_files_size_in_mb),
+                    chunks_size: o.chunks_size,
+                    enc: None,
+                    written: Vec::new(),
+                    info: None,
+                })
+                .collect(),
+        };
+        let meta = root.join("meta");
+        let ncols = feats.iter().map(width).sum();
+        SplitWriter {
+            s,
+            o,
+            plan,
+            table: tables::EpisodesTable::new(&meta.join("episodes"), &feats, o),
+            meta,
+            values: vec![Vec::new(); ncols],
+            totals: Totals::new(&feats),
+            hist: vec![stats::Image::default(); videos.len()],
+            all_images: vec![stats::Image::default(); videos.len()],
+            rows: Vec::with_capacity(plan.episodes.len()),
+            index: 0,
+            feats,
+            schema,
+            data,
+            videos,
+        }
+    }
+
+    /// Episode `e` of the plan begins: its place in the data and video files.
+    fn start_episode(&mut self, e: usize) -> Result<()> {
+        let ep = &self.plan.episodes[e];
+        let rec = &self.s.episodes[ep.recording];
+        let at = self.data.start_episode(ep.len())?;
+        let mut vids = Vec::new();
+        for v in &mut self.videos {
+            vids.push(v.start_episode(ep.len(), self.o.video.as_ref().expect("videos"))?);
+        }
+        self.rows.push(EpisodeRow {
+            length: ep.len(),
+            tasks: ep
+                .tasks()
+                .iter()
+                .map(|&t| self.plan.tasks[t as usize].clone())
+                .collect(),
+            data: at,
+            from: self.index,
+            videos: vids,
+            recording: ep.recording,
+            scene: rec.scene.letter(),
+            first_frame: ep.first,
+            last_frame: ep.last,
+            annotation: ep.annotation,
+            stats: Vec::new(),
+        });
+        Ok(())
+    }
+
+    /// The last episode of `rows` is complete: its statistics, then the episodes table.
+    fn end_episode(&mut self) -> Result<()> {
+        if let Some(r) = self.rows.last_mut() {
+            r.stats = self
+                .totals
+                .episode(&self.feats, &mut self.values, &self.hist);
+            for (a, b) in self.all_images.iter_mut().zip(self.hist.iter()) {
                 a.absorb(b);
             }
-            hist.iter_mut().for_each(|h| *h = stats::Image::default());
-            table.add(&feats, rows, o)?;
+            self.hist
+                .iter_mut()
+                .for_each(|h| *h = stats::Image::default());
+            self.table.add(&self.feats, &mut self.rows, self.o)?;
         }
         Ok(())
-    };
+    }
 
-    read_episodes(s, &plan, o.video.is_some(), |c| {
-        let ep = &plan.episodes[c.episode];
-        let rec = &s.episodes[ep.recording];
-        if rows.len() == c.episode {
-            finish(&mut rows, &mut values, &mut hist)?;
-            let at = data.start_episode(ep.len())?;
-            let mut vids = Vec::new();
-            for v in &mut videos {
-                vids.push(v.start_episode(ep.len(), o.video.as_ref().expect("videos"))?);
-            }
-            rows.push(EpisodeRow {
-                length: ep.len(),
-                tasks: ep
-                    .tasks()
-                    .iter()
-                    .map(|&t| plan.tasks[t as usize].clone())
-                    .collect(),
-                data: at,
-                from: index,
-                videos: vids,
-                recording: ep.recording,
-                scene: rec.scene.letter(),
-                first_frame: ep.first,
-                last_frame: ep.last,
-                annotation: ep.annotation,
-                stats: Vec::new(),
-            });
-        }
+    /// A chunk's data rows, and its values for the episode's statistics.
+    fn write_data(&mut self, c: &Chunk) -> Result<()> {
+        let ep = &self.plan.episodes[c.episode];
+        let rec = &self.s.episodes[ep.recording];
         let n = c.frames.len();
         let mut cols: [Vec<f32>; 3] = Default::default();
         let mut ints: [Vec<i64>; 5] = Default::default();
@@ -743,18 +805,18 @@ pub fn write_split(
         for fr in &c.frames {
             let fi = fr.frame - ep.first;
             let task = ep.task_at(fi);
-            let vals = frame_values(o, fr, rec.scene);
+            let vals = frame_values(self.o, fr, rec.scene);
             let t = (fi as f64 / FPS as f64) as f32;
             ts.push(t);
             let iv = [
                 fi as i64,
                 c.episode as i64,
-                index as i64,
+                self.index as i64,
                 task as i64,
                 fr.frame as i64,
             ];
             // The value columns in feature order: 3 vectors, timestamp, the 5 ints.
-            let mut k = values.iter_mut();
+            let mut k = self.values.iter_mut();
             for (col, v) in cols.iter_mut().zip(&vals) {
                 col.extend_from_slice(v);
                 for (&y, dst) in v.iter().zip(&mut k) {
@@ -766,9 +828,9 @@ pub fn write_split(
                 col.push(v);
                 dst.push(v as f64);
             }
-            index += 1;
+            self.index += 1;
         }
-        let mut arrays: Vec<ArrayRef> = Vec::with_capacity(schema.fields().len());
+        let mut arrays: Vec<ArrayRef> = Vec::with_capacity(self.schema.fields().len());
         for (col, w) in cols.into_iter().zip([15, 24, 7]) {
             arrays.push(fixed_list(col, w));
         }
@@ -776,10 +838,14 @@ pub fn write_split(
         for col in ints {
             arrays.push(Arc::new(Int64Array::from(col)));
         }
-        let batch = RecordBatch::try_new(schema.clone(), arrays)
+        let batch = RecordBatch::try_new(self.schema.clone(), arrays)
             .map_err(|e| Error::msg(format!("internal error: data batch: {e}")))?;
-        data.writer.as_mut().expect("open").write(&batch)?;
-        for (cam, v) in videos.iter_mut().enumerate() {
+        self.data.writer.as_mut().expect("open").write(&batch)
+    }
+
+    /// A chunk's camera frames into each camera's encoder, and into its pixel histogram.
+    fn encode_images(&mut self, c: &Chunk) -> Result<()> {
+        for (cam, v) in self.videos.iter_mut().enumerate() {
             let h = c
                 .images
                 .par_iter()
@@ -792,7 +858,7 @@ pub fn write_split(
                     a.absorb(&b);
                     a
                 });
-            hist[cam].absorb(&h);
+            self.hist[cam].absorb(&h);
             let enc = v.enc.as_mut().expect("open");
             for im in &c.images {
                 // A signal stops the run within a frame's encoding, not after the queued chunks.
@@ -800,41 +866,76 @@ pub fn write_split(
                 enc.push(&im[cam])?;
             }
         }
-        progress(n as u64);
         Ok(())
-    })?;
-    finish(&mut rows, &mut values, &mut hist)?;
-    drop(values);
-    let total = totals.finish(&feats, &all_images);
-    let mut written = data.finish()?;
-    let mut video_info = Vec::new();
-    for v in &mut videos {
-        v.close(o.video.as_ref().expect("videos"))?;
-        written.append(&mut v.written);
-        video_info.push(v.info.take().unwrap_or(Value::Null));
     }
-    written.extend(table.finish(&feats, &mut rows, o)?);
-    crate::fsx::create_dir_all(&meta)?;
-    written.push(tables::write_tasks(
-        &meta.join("tasks.parquet"),
-        &plan.tasks,
-    )?);
-    written.push(tables::write_annotations(
-        &meta.join("calvin_annotations.parquet"),
-        s,
-        &plan,
-        &rows,
-    )?);
 
-    // stats.json and info.json
-    let mut st = serde_json::Map::new();
-    for (f, sum) in feats.iter().zip(&total) {
-        let image = matches!(f.kind, Kind::Video(_));
-        st.insert(f.name.to_string(), stats::to_json(sum, image));
+    /// Close the data and video files, then the meta folder: episodes, tasks, annotations,
+    /// stats.json, info.json and calvin.json.
+    fn finish(mut self) -> Result<Vec<Written>> {
+        drop(std::mem::take(&mut self.values));
+        let (s, o, meta) = (self.s, self.o, self.meta.clone());
+        let total = self.totals.finish(&self.feats, &self.all_images);
+        let mut written = self.data.finish()?;
+        let mut video_info = Vec::new();
+        for v in &mut self.videos {
+            v.close(o.video.as_ref().expect("videos"))?;
+            written.append(&mut v.written);
+            video_info.push(v.info.take().unwrap_or(Value::Null));
+        }
+        written.extend(self.table.finish(&self.feats, &mut self.rows, o)?);
+        crate::fsx::create_dir_all(&meta)?;
+        written.push(tables::write_tasks(
+            &meta.join("tasks.parquet"),
+            &self.plan.tasks,
+        )?);
+        written.push(tables::write_annotations(
+            &meta.join("calvin_annotations.parquet"),
+            s,
+            self.plan,
+            &self.rows,
+        )?);
+        let mut st = serde_json::Map::new();
+        for (f, sum) in self.feats.iter().zip(&total) {
+            let image = matches!(f.kind, Kind::Video(_));
+            st.insert(f.name.to_string(), stats::to_json(sum, image));
+        }
+        write_json(&meta.join("stats.json"), &Value::Object(st))?;
+        let info = info_json(
+            s,
+            o,
+            &self.feats,
+            &video_info,
+            self.rows.len(),
+            self.index,
+            self.plan,
+        );
+        write_json(&meta.join("info.json"), &info)?;
+        write_json(&meta.join("calvin.json"), &calvin_json(s, o, self.plan))?;
+        for f in ["stats.json", "info.json", "calvin.json"] {
+            let p = meta.join(f);
+            let bytes = std::fs::metadata(&p).at(&p)?.len();
+            written.push(Written {
+                path: p.display().to_string(),
+                rows: 0,
+                bytes,
+            });
+        }
+        Ok(written)
     }
-    write_json(&meta.join("stats.json"), &Value::Object(st))?;
+}
+
+/// meta/info.json: LeRobot's description of the dataset and its features.
+fn info_json(
+    s: &Split,
+    o: &Options,
+    feats: &[Feature],
+    video_info: &[Value],
+    episodes: usize,
+    frames: u64,
+    plan: &Plan,
+) -> Value {
     let mut fj = serde_json::Map::new();
-    for f in &feats {
+    for f in feats {
         let (dtype, shape) = match f.kind {
             Kind::Vector(n) => ("float32", json!([n])),
             Kind::Float => ("float32", json!([1])),
@@ -855,24 +956,27 @@ pub fn write_split(
     } else {
         s.name.as_str()
     };
-    let info = json!({
+    json!({
         "codebase_version": CODEBASE_VERSION,
         "robot_type": ROBOT_TYPE,
-        "total_episodes": rows.len(),
-        "total_frames": index,
+        "total_episodes": episodes,
+        "total_frames": frames,
         "total_tasks": plan.tasks.len(),
         "chunks_size": o.chunks_size,
         "data_files_size_in_mb": json_number(o.data_files_size_in_mb),
         "video_files_size_in_mb": json_number(o.video_files_size_in_mb),
         "fps": FPS,
-        "splits": {split_key: format!("0:{}", rows.len())},
+        "splits": {split_key: format!("0:{episodes}")},
         "data_path": format!("data/{CHUNK_FILE}.parquet"),
         "video_path": o.video.as_ref().map(|_| format!("videos/{{video_key}}/{CHUNK_FILE}.mp4")),
         "features": fj,
-    });
-    write_json(&meta.join("info.json"), &info)?;
-    // What LeRobot has no place for: where the dataset came from and how it was cut.
-    let calvin = json!({
+    })
+}
+
+/// meta/calvin.json: what LeRobot has no place for, where the dataset came from and how it
+/// was cut.
+fn calvin_json(s: &Split, o: &Options, plan: &Plan) -> Value {
+    json!({
         "tool": "calvin-tool",
         "version": env!("CARGO_PKG_VERSION"),
         "source": o.source,
@@ -886,45 +990,7 @@ pub fn write_split(
         "play_task": episodes::PLAY_TASK,
         "unannotated_recordings": plan.unannotated,
         "conventions": crate::model::conventions(),
-    });
-    write_json(&meta.join("calvin.json"), &calvin)?;
-    for f in ["stats.json", "info.json", "calvin.json"] {
-        let p = meta.join(f);
-        let bytes = std::fs::metadata(&p).at(&p)?.len();
-        written.push(Written {
-            path: p.display().to_string(),
-            rows: 0,
-            bytes,
-        });
-    }
-    Ok(written)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Files roll within a chunk folder until it holds `chunks_size`, then into the next folder.
-    #[test]
-    fn chunk_and_file_indices_roll_like_lerobots() {
-        let mut at = At::default();
-        let mut seen = Vec::new();
-        for _ in 0..5 {
-            seen.push((at.chunk, at.file));
-            at = at.next(2);
-        }
-        assert_eq!(seen, [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0)]);
-        assert_eq!(
-            At { chunk: 1, file: 7 }.path(Path::new("d"), "mp4"),
-            Path::new("d/chunk-001/file-007.mp4")
-        );
-    }
-
-    #[test]
-    fn sizes_are_written_as_lerobot_writes_them() {
-        assert_eq!(json_number(100.0), json!(100));
-        assert_eq!(json_number(0.05), json!(0.05));
-    }
+    })
 }
 
 /// `--to lerobot`: a LeRobot dataset per split in OUT/lerobot/<split>.
@@ -993,5 +1059,32 @@ impl crate::sink::Sink for LerobotSink {
                 "videos": self.opts.video,
             }),
         ))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Files roll within a chunk folder until it holds `chunks_size`, then into the next folder.
+    #[test]
+    fn chunk_and_file_indices_roll_like_lerobots() {
+        let mut at = At::default();
+        let mut seen = Vec::new();
+        for _ in 0..5 {
+            seen.push((at.chunk, at.file));
+            at = at.next(2);
+        }
+        assert_eq!(seen, [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0)]);
+        assert_eq!(
+            At { chunk: 1, file: 7 }.path(Path::new("d"), "mp4"),
+            Path::new("d/chunk-001/file-007.mp4")
+        );
+    }
+
+    #[test]
+    fn sizes_are_written_as_lerobot_writes_them() {
+        assert_eq!(json_number(100.0), json!(100));
+        assert_eq!(json_number(0.05), json!(0.05));
     }
 }
