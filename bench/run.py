@@ -27,6 +27,7 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 BEGIN, END = "<!-- bench:begin (written by bench/run.py) -->", "<!-- bench:end -->"
+CMP_BEGIN, CMP_END = "<!-- compare:begin (written by bench/run.py --compare) -->", "<!-- compare:end -->"
 
 
 GNU_TIME = "/usr/bin/time"
@@ -163,6 +164,8 @@ def main():
     p.add_argument("--data-root", default="/tmp")
     p.add_argument("--write", help="put the tables into this markdown file, between the bench markers")
     p.add_argument("--smoke", action="store_true")
+    p.add_argument("--compare", metavar="BIN", help="time only calvin-tool's commands, this binary against "
+                   "target/release's, interleaved on the same data (a refactor's check)")
     a = p.parse_args()
     if a.smoke:
         a.frames, a.episode_len, a.scale_frames = 120, 60, 0
@@ -183,14 +186,17 @@ def main():
             raise SystemExit(f"bench: {a.data_root} has {free / 1e9:.1f} GB free, the run needs about "
                              f"{need / 1e9:.1f} GB: pass --frames N (e.g. {a.frames * free // need // 1000 * 1000}) "
                              "or --data-root on a bigger disk")
-        subprocess.run(["cargo", "build", "--release", "--locked", "--quiet", "--bin", "calvin-tool",
-                        "--example", "npz_floor", "--features", "zip-bound"], cwd=ROOT, check=True)
+        extra = [] if a.compare else ["--example", "npz_floor", "--features", "zip-bound"]
+        subprocess.run(["cargo", "build", "--release", "--locked", "--quiet", "--bin", "calvin-tool", *extra],
+                       cwd=ROOT, check=True)
     work = tempfile.mkdtemp(prefix="calvin-bench-out-")
     data = (tempfile.mkdtemp(prefix="calvin-bench-smoke-") if a.smoke
             else os.path.join(a.data_root, f"calvin-bench-{a.frames}"))
     try:
         ensure_data(data, a.frames, a.episode_len)
         b = Bench(a, data, work)
+        if a.compare:
+            return publish(compare(b, data, a), a.write, CMP_BEGIN, CMP_END)
         results = measure(b, data, a.frames)
         if a.smoke:
             check_outputs(b, a.frames)
@@ -213,6 +219,33 @@ def main():
         shutil.rmtree(work, ignore_errors=True)
         if a.smoke:
             shutil.rmtree(data, ignore_errors=True)
+
+
+def compare(b, data, a):
+    """calvin-tool's commands with two binaries, median of --runs each, the two interleaved run by
+    run so that both see the same page cache and machine state."""
+    w = b.work
+    cmds = [
+        ("convert --to parquet (state only)", ["convert", data, "--to", "parquet", "--force", "--quiet", "--out", f"{w}/pq"]),
+        ("convert --to mcap --tactile (every member)", ["convert", data, "--to", "mcap", "--tactile", "--force",
+                                                        "--quiet", "--out", f"{w}/mcap"]),
+        ("windows (36 features, labeled + unlabeled)", ["windows", data, "--force", "--quiet", "--out", f"{w}/win"]),
+        ("stats --calvin-yaml", ["stats", data, "--calvin-yaml", "--force", "--quiet", "--out", f"{w}/st"]),
+    ]
+    lines = [f"Measured {datetime.date.today()} on {machine()}; {a.frames} frames (bench/make_data.py), "
+             f"median of {a.runs} runs each after a warm-up, before and after interleaved.", "",
+             "| command | before | after | after / before |", "|---|---:|---:|---:|"]
+    for label, cmd in cmds:
+        times = {"before": [], "after": []}
+        for k in range(a.runs + 1):
+            for side, tool in (("before", a.compare), ("after", b.tool)):
+                dt, _ = run_once([tool] + cmd)
+                if k > 0:
+                    times[side].append(dt)
+        mb, ma = statistics.median(times["before"]), statistics.median(times["after"])
+        print(f"  {label:<48} before {mb:.3f} s  after {ma:.3f} s  ({ma / mb:.3f})", flush=True)
+        lines.append(f"| `{label}` | {mb:.3f} s | {ma:.3f} s | {ma / mb:.2f} |")
+    return lines
 
 
 def measure(b, data, n):

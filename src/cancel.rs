@@ -23,6 +23,7 @@ static STATE: Mutex<State> = Mutex::new(State {
     committed: false,
     forced: false,
     staging: Vec::new(),
+    created_outs: Vec::new(),
     children: Vec::new(),
 });
 
@@ -34,6 +35,8 @@ struct State {
     forced: bool,
     /// (staging folder, OUT when the run created it)
     staging: Vec<(PathBuf, Option<PathBuf>)>,
+    /// OUT folders this run created, from the moment they exist (before their staging does).
+    created_outs: Vec<PathBuf>,
     /// Process groups of child processes (ffmpeg) to kill on a forced stop.
     children: Vec<i32>,
 }
@@ -71,9 +74,14 @@ pub fn install() {
             }
         }
         crate::fsx::stop_creating();
-        let (dirs, children) = {
+        // After stop_creating: every folder created so far is registered (fsx's gate).
+        let (dirs, outs, children) = {
             let st = state();
-            (st.staging.clone(), st.children.clone())
+            (
+                st.staging.clone(),
+                st.created_outs.clone(),
+                st.children.clone(),
+            )
         };
         for pgid in children {
             // SAFETY: kill(2) of a process group we started.
@@ -91,6 +99,9 @@ pub fn install() {
             if let Some(out) = created {
                 remove_if_only_lock(&out);
             }
+        }
+        for out in outs {
+            remove_if_only_lock(&out);
         }
         eprintln!("error: {}", outcome(sig));
         std::process::exit(128 + sig);
@@ -134,6 +145,12 @@ pub fn check() -> Result<()> {
         None => Ok(()),
         Some(s) => Err(Error::msg(format!("interrupted by {}", name(s)))),
     }
+}
+
+/// An OUT folder this run has just created: a forced stop removes it again while it holds
+/// nothing but the lock.
+pub(crate) fn register_created_out(out: &Path) {
+    state().created_outs.push(out.to_path_buf());
 }
 
 pub(crate) fn register(staging: PathBuf, created_out: Option<PathBuf>) {

@@ -102,6 +102,21 @@ pub fn create_dir_all(path: &Path) -> Result<()> {
     gate(path, || std::fs::create_dir_all(path))
 }
 
+/// Create a folder (`all`: with its parents) and, in the same gated step, tell the signal
+/// handler about it (`register`): a forced stop waits for creates under way before it reads
+/// what to remove, so it either sees the folder registered or the folder is never created.
+pub fn create_dir_registered(path: &Path, all: bool, register: impl FnOnce()) -> Result<()> {
+    gate(path, || {
+        if all {
+            std::fs::create_dir_all(path)?;
+        } else {
+            std::fs::create_dir(path)?;
+        }
+        register();
+        Ok(())
+    })
+}
+
 /// 16 hex digits from the kernel's random source: names nobody can plant a file at in advance.
 pub fn random_hex() -> String {
     let mut b = [0u8; 8];

@@ -489,7 +489,11 @@ impl Output {
             return Err(Error::new(out, "exists and is not a folder"));
         }
         let created_out = std::fs::symlink_metadata(out).is_err();
-        std::fs::create_dir_all(out).at(out)?;
+        crate::fsx::create_dir_registered(out, true, || {
+            if created_out {
+                cancel::register_created_out(out);
+            }
+        })?;
         let lock = lock(out)?;
         let mut o = Output {
             out: out.to_path_buf(),
@@ -537,8 +541,9 @@ impl Output {
             std::process::id(),
             crate::fsx::random_hex()
         ));
-        std::fs::create_dir(&staging).at(&staging)?;
-        cancel::register(staging.clone(), created_out.then(|| out.to_path_buf()));
+        crate::fsx::create_dir_registered(&staging, false, || {
+            cancel::register(staging.clone(), created_out.then(|| out.to_path_buf()))
+        })?;
         o.staging = staging;
         Ok(o)
     }
