@@ -58,8 +58,8 @@ impl Feed for SplitFeed<'_> {
         &self.pieces
     }
 
-    fn quiet(&self) -> bool {
-        self.quiet
+    fn bar(&self, total: u64, what: &str) -> indicatif::ProgressBar {
+        crate::progress::bar(total, &format!("{} {what}", self.split.name), self.quiet)
     }
 
     fn source(&self) -> &str {

@@ -942,7 +942,7 @@ impl super::Sink for McapSink {
         // writer thread, and with one writer the inflating cores wait on it
         // (docs/BENCHMARKS.md). Every writer shares the rayon pool for reading and encoding.
         let n_frames: u64 = slices.iter().map(|sl| sl.last - sl.first + 1).sum();
-        let pb = crate::progress::bar(n_frames, &format!("{} mcap", s.name), feed.quiet());
+        let pb = feed.bar(n_frames, "mcap");
         let opts = &Options {
             source: feed.source().to_string(),
             ..self.opts.clone()

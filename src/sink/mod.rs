@@ -32,8 +32,9 @@ pub trait Feed: Sync {
     /// The split, and this run's pieces of it (whole episodes, or a shard's share).
     fn split(&self) -> &Split;
     fn pieces(&self) -> &[Piece];
-    /// `--quiet`: no progress bars.
-    fn quiet(&self) -> bool;
+    /// A progress bar over `total` frames labelled `<split> <what>` (hidden under `--quiet` and
+    /// when stderr is not a terminal).
+    fn bar(&self, total: u64, what: &str) -> indicatif::ProgressBar;
     /// The source as outputs record it (its canonical path).
     fn source(&self) -> &str;
     /// The pieces' frames in order with their feature rows, a chunk at a time, read ahead in

@@ -692,7 +692,7 @@ impl super::Sink for ParquetSink {
             self.row_group_rows,
             self.rows_per_file,
         )?;
-        let pb = crate::progress::bar(n_frames, &format!("{} parquet", s.name), feed.quiet());
+        let pb = feed.bar(n_frames, "parquet");
         let obs = self.layout.obs;
         feed.rows(
             self.layout.order,

@@ -1029,7 +1029,7 @@ impl crate::sink::Sink for LerobotSink {
                     .sum()
             }),
         };
-        let pb = crate::progress::bar(total, &format!("{} lerobot", s.name), feed.quiet());
+        let pb = feed.bar(total, "lerobot");
         // A warning (frames left out of a layout) shows under --quiet too.
         let opts = Options {
             source: feed.source().to_string(),
