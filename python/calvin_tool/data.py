@@ -272,10 +272,22 @@ class FewShot:
         # The windows these ids index: refuse a split drawn from other windows.
         fdoc = _windows_doc(out)
         have = fdoc["counts"].get(self.split, {}).get("labeled")
+        fix = "rerun `calvin-tool split` after `calvin-tool windows`"
         if have is not None and self.ids.size and int(self.ids.max()) >= have:
             raise OutputError(
                 f"{path}: window id {int(self.ids.max())} is beyond the {have} labeled {self.split} windows "
-                f"of {Path(out) / 'windows'}; rerun `calvin-tool split` after `calvin-tool windows`")
+                f"of {Path(out) / 'windows'}; {fix}")
+        # Within range is not enough: each id must be the window of the annotation it was drawn for.
+        index_path = Path(out) / "windows" / self.split / "labeled_index.npy"
+        if index_path.is_file() and self.ids.size:
+            index = np.load(index_path)
+            col = fdoc["index_columns"].index("annotation")
+            for w in doc["windows"]:
+                if int(index[w["window_id"], col]) != w["annotation"]:
+                    raise OutputError(
+                        f"{path}: window {w['window_id']} is annotation {w['annotation']} here but "
+                        f"{int(index[w['window_id'], col])} in {index_path}: the split was drawn from "
+                        f"other windows; {fix}")
 
     def windows(self, **kw):
         """Windows(out, split, "labeled", ids=self.ids, **kw)."""

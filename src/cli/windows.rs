@@ -4,10 +4,12 @@
 //!
 //! Training-ready tensors, readable with numpy alone (docs/windows.md). Per split and kind
 //! (`labeled`, `unlabeled`): `OUT/windows/<split>/<kind>.npy` float32 `[N, T, F]` (C order,
-//! memory-mappable), `labeled_labels.npy` int64 task ids, and `<kind>_index.parquet` (one row per
-//! window). `OUT/windows/features.json` lists the features in tensor order. DATASET is a CALVIN
-//! root, our Parquet output or our MCAP: the same bytes from each. This module parses the flags;
-//! `crate::pipeline::windows` cuts and writes.
+//! memory-mappable), `labeled_labels.npy` int64 task ids, `<kind>_index.parquet` (one row per
+//! window) and `<kind>_index.npy` (its numbers, for numpy alone); `frames.npy` and
+//! `frames_index.npy`: every frame of the split, for readers that cut windows of their own
+//! (`calvin_tool.data.Frames`, docs/training.md). `OUT/windows/features.json` lists the features
+//! in tensor order. DATASET is a CALVIN root, our Parquet output or our MCAP: the same bytes
+//! from each. This module parses the flags; `crate::pipeline::windows` cuts and writes.
 
 use std::path::PathBuf;
 use std::process::ExitCode;

@@ -229,6 +229,11 @@ def test_errors_name_the_file_and_the_fix(prepared, tmp_path):
     (fake / "splits" / "fewshot_n1_seed0.json").write_text(json.dumps(doc))
     with pytest.raises(OutputError, match="beyond the 13 labeled training windows"):
         FewShot(fake, 1)
+    # an id within range that now names another annotation's window (windows rerun since)
+    doc["window_ids"][0] = doc["windows"][0]["window_id"] = (doc["windows"][0]["window_id"] + 1) % 13
+    (fake / "splits" / "fewshot_n1_seed0.json").write_text(json.dumps(doc))
+    with pytest.raises(OutputError, match="the split was drawn from other windows"):
+        FewShot(fake, 1)
     with pytest.raises(OutputError, match=r"fewshot_n8_seed0\.json: not found; run `calvin-tool split"):
         FewShot(out, 8)
     with pytest.raises(OutputError, match=r"features\.json: not found; run `calvin-tool windows"):
