@@ -22,6 +22,7 @@ static STATE: Mutex<State> = Mutex::new(State {
     committing: false,
     committed: false,
     forced: false,
+    exiting: false,
     staging: Vec::new(),
     created_outs: Vec::new(),
     children: Vec::new(),
@@ -33,6 +34,9 @@ struct State {
     committed: bool,
     /// The handler has begun a forced stop: no commit may begin.
     forced: bool,
+    /// The run has returned and cleaned up (its `Output`s dropped): the process is exiting on
+    /// its own, and a forced stop has nothing left to do.
+    exiting: bool,
     /// (staging folder, OUT when the run created it)
     staging: Vec<(PathBuf, Option<PathBuf>)>,
     /// OUT folders this run created, from the moment they exist (before their staging does).
@@ -68,6 +72,9 @@ pub fn install() {
                 continue;
             }
             if again || t0.elapsed() > GRACE {
+                if st.exiting {
+                    return;
+                }
                 // Under the lock: a commit that has not begun never will.
                 st.forced = true;
                 break;
@@ -90,6 +97,18 @@ pub fn install() {
             }
         }
         for (d, created) in dirs {
+            // Moved aside first: the run's threads name it by path, so from here on nothing is
+            // created or renamed into it, and a removal the run has begun (an `Output` being
+            // dropped) cannot race this one.
+            let aside = d.with_file_name(format!(
+                "{}.stopped",
+                d.file_name().unwrap_or_default().to_string_lossy()
+            ));
+            let d = if std::fs::rename(&d, &aside).is_ok() {
+                aside
+            } else {
+                d
+            };
             for _ in 0..5 {
                 if std::fs::remove_dir_all(&d).is_ok() || !d.exists() {
                     break;
@@ -106,6 +125,20 @@ pub fn install() {
         eprintln!("error: {}", outcome(sig));
         std::process::exit(128 + sig);
     });
+}
+
+/// The run has returned (called by `main` before it prints and exits). If a forced stop is under
+/// way, this thread waits for it: the handler removes what is left and exits the process itself,
+/// and an exit from here would cut its removal short. Otherwise a later forced stop stands down.
+pub fn exiting() {
+    let mut st = state();
+    if st.forced {
+        drop(st);
+        loop {
+            std::thread::park();
+        }
+    }
+    st.exiting = true;
 }
 
 /// What an interrupted run did to OUT, for its last line.

@@ -66,6 +66,8 @@ fn main() -> ExitCode {
         eprintln!("error: internal error: {text}{at} (a bug; please report it)");
     }));
     let r = std::panic::catch_unwind(|| run(cli.cmd)).unwrap_or_else(|_| Ok(ExitCode::from(2)));
+    // Everything the run made is cleaned up by now; a forced stop under way finishes first.
+    calvin_tool::cancel::exiting();
     if CLOSED_PIPE.load(Ordering::SeqCst) {
         return ExitCode::from(CLOSED_PIPE_EXIT);
     }

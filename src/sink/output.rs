@@ -817,10 +817,12 @@ impl Drop for Output {
         if self.committed {
             return;
         }
-        cancel::unregister(&self.staging);
+        // Removed while still registered: a forced stop that lands now removes it too (and
+        // exits) instead of leaving this removal half done.
         if !self.staging.as_os_str().is_empty() {
             let _ = std::fs::remove_dir_all(&self.staging);
         }
+        cancel::unregister(&self.staging);
         // A run that created OUT and failed leaves nothing: not even the folder. (Unlink the
         // lock while holding it; a waiting run sees the inode change and locks anew.)
         if self.created_out {
