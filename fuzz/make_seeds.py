@@ -51,6 +51,36 @@ with tempfile.TemporaryDirectory() as t:
     eps = (out / "parquet" / "episodes.parquet").read_bytes()
     for part in sorted((out / "parquet" / "frames").rglob("*.parquet")):
         put("parquet_source", part.parent.name, struct.pack("<I", len(eps)) + eps + part.read_bytes())
+# Small CALVIN archives (a split's side files and three frames) as Python's zipfile writes them:
+# deflated, stored, forced zip64, to an unseekable stream (data descriptors), and truncated.
+import io
+
+
+class Unseekable(io.RawIOBase):
+    def __init__(self):
+        self.buf = bytearray()
+
+    def writable(self):
+        return True
+
+    def write(self, b):
+        self.buf += b
+        return len(b)
+
+
+split = FIX / "mini_D" / "validation"
+members = [split / "ep_start_end_ids.npy", split / "ep_lens.npy"] + sorted(split.glob("episode_*.npz"))[:3]
+for kind in ("deflated", "stored", "zip64", "stream"):
+    sink = Unseekable() if kind == "stream" else io.BytesIO()
+    method = zipfile.ZIP_STORED if kind == "stored" else zipfile.ZIP_DEFLATED
+    with zipfile.ZipFile(sink, "w", method) as z:
+        for p in members:
+            with z.open(f"task_D_D/validation/{p.name}", "w", force_zip64=kind == "zip64") as w:
+                w.write(p.read_bytes())
+    data = bytes(sink.buf) if kind == "stream" else sink.getvalue()
+    for target in ("zip_archive", "zip_stream"):
+        put(target, f"{kind}.zip", data)
+        put(target, f"{kind}-cut.zip", data[: len(data) * 2 // 3])
 # Every earlier finding is a seed too: the smoke run replays them under AddressSanitizer.
 for reg in sorted((HERE / "regressions").glob("*/*")):
     put(reg.parent.name, "regression-" + reg.name, reg.read_bytes())

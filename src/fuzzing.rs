@@ -56,13 +56,12 @@ pub fn pickle(data: &[u8]) {
 
 /// Every side-file reader on the same bytes.
 pub fn side_files(data: &[u8]) {
-    let p = scratch("side").join("side.npy");
-    std::fs::write(&p, data).expect("scratch write");
-    let _ = side::ep_start_end_ids(&p);
-    let _ = side::ep_lens(&p);
-    let _ = side::scene_info(&p);
-    let _ = side::auto_lang_ann(&p);
-    let _ = side::task_embeddings(&p);
+    let p = Path::new("side.npy");
+    let _ = side::ep_start_end_ids(p, data.to_vec());
+    let _ = side::ep_lens(p, data.to_vec());
+    let _ = side::scene_info(p, data.to_vec());
+    let _ = side::auto_lang_ann(p, data.to_vec());
+    let _ = side::task_embeddings(p, data.to_vec());
 }
 
 pub fn statistics_yaml(data: &[u8]) {
@@ -105,7 +104,7 @@ pub fn parquet_source(data: &[u8]) {
 pub type Target = fn(&[u8]);
 
 /// The targets by name (fuzz/Cargo.toml's bins, fuzz/regressions/<name>/).
-pub const TARGETS: [(&str, Target); 7] = [
+pub const TARGETS: [(&str, Target); 9] = [
     ("npz", npz),
     ("npy", npy),
     ("pickle", pickle),
@@ -113,4 +112,50 @@ pub const TARGETS: [(&str, Target); 7] = [
     ("statistics_yaml", statistics_yaml),
     ("mcap_source", mcap_source),
     ("parquet_source", parquet_source),
+    ("zip_archive", zip_archive),
+    ("zip_stream", zip_stream),
 ];
+
+/// A CALVIN release archive: the central directory (or, without one, the local-header scan),
+/// the index, every member read back (side files, frames through their npz), the CRC check of
+/// `verify`, and the dataset built from it, every frame read.
+pub fn zip_archive(data: &[u8]) {
+    use crate::source::zip::Zip;
+    let path = scratch("zip").join("task_D_D.zip");
+    std::fs::write(&path, data).expect("scratch write");
+    if let Ok(z) = Zip::open(&path) {
+        for m in 0..z.members.len().min(64) as u32 {
+            let _ = z.read(m, 1 << 20);
+            let _ = z.npz(m);
+        }
+        let _ = z.check_members(&|_| ());
+        let _ = z.names();
+    }
+    if let Ok(ds) = crate::source::zip::open_archive(&path, None) {
+        read_dataset(&ds);
+    }
+}
+
+/// The same bytes arriving through a pipe (DATASET `-`): the streaming scan, data descriptors,
+/// the state rows kept, and the dataset built from them.
+pub fn zip_stream(data: &[u8]) {
+    use crate::source::calvin::{tree, Tree};
+    use crate::source::zip::stream;
+    let root = Path::new("<stdin>");
+    if let Ok(s) = stream::read(data, root, true) {
+        let t = Tree::Stream(std::sync::Arc::new(s));
+        if let Ok(r) = tree::archive_root(&t) {
+            if let Ok(ds) = crate::source::calvin::open_in(&t, &r) {
+                read_dataset(&ds);
+            }
+        }
+    }
+}
+
+fn read_dataset(ds: &Dataset) {
+    for s in &ds.splits {
+        for ep in s.episodes.iter().take(8) {
+            let _ = s.for_each_chunk(ep, |_| Ok(()));
+        }
+    }
+}

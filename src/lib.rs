@@ -13,7 +13,9 @@
 //!   few-shot draws, defects, the report's numbers.
 //! - `msg`: MCAP topics and message encodings. `schema`: the field lists (one source of truth).
 //! - `source`: every readable form of a dataset as one `Dataset` (`source/calvin` npz and
-//!   pickles, `source/mcap`, `source/parquet`). A new source: a `FrameStore` variant here.
+//!   pickles, read from a folder, a zip archive or a pipe through `calvin::Tree`; `source/zip`
+//!   the archives themselves: central directory, local-header scan, stream, verify;
+//!   `source/mcap`, `source/parquet`). A new source: a `FrameStore` variant here.
 //! - `model`: the frame model (Frame, Episode, Annotation, Piece, Scene, tasks).
 //! - beside them: `error`, `fsx` (file-system rules), `cancel` (signals), `progress`.
 

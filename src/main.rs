@@ -15,6 +15,8 @@ use clap::{Parser, Subcommand};
 struct Cli {
     #[command(subcommand)]
     cmd: Cmd,
+    #[command(flatten)]
+    reading: cli::Reading,
 }
 
 #[derive(Subcommand)]
@@ -29,6 +31,7 @@ enum Cmd {
     Merge(cli::merge::Args),
     Report(cli::report::Args),
     Schema(cli::schema::Args),
+    Verify(cli::verify::Args),
 }
 
 /// Set when printing failed because the reader of stdout (or stderr) went away.
@@ -44,7 +47,7 @@ fn main() -> ExitCode {
     // pipe can never stop them inside a commit; their final print then ends them quietly below.
     if matches!(
         cli.cmd,
-        Cmd::Info(_) | Cmd::Validate(_) | Cmd::Dump(_) | Cmd::Schema(_)
+        Cmd::Info(_) | Cmd::Validate(_) | Cmd::Dump(_) | Cmd::Schema(_) | Cmd::Verify(_)
     ) {
         // SAFETY: restoring the default disposition of one signal, before any thread exists.
         unsafe { libc::signal(libc::SIGPIPE, libc::SIG_DFL) };
@@ -65,7 +68,9 @@ fn main() -> ExitCode {
             .unwrap_or_default();
         eprintln!("error: internal error: {text}{at} (a bug; please report it)");
     }));
-    let r = std::panic::catch_unwind(|| run(cli.cmd)).unwrap_or_else(|_| Ok(ExitCode::from(2)));
+    let reading = cli.reading;
+    let r = std::panic::catch_unwind(|| reading.apply().and_then(|()| run(cli.cmd)))
+        .unwrap_or_else(|_| Ok(ExitCode::from(2)));
     // Everything the run made is cleaned up by now; a forced stop under way finishes first.
     calvin_tool::cancel::exiting();
     if CLOSED_PIPE.load(Ordering::SeqCst) {
@@ -122,5 +127,6 @@ fn run(cmd: Cmd) -> calvin_tool::error::Result<ExitCode> {
         Cmd::Merge(a) => cli::merge::run(a),
         Cmd::Report(a) => cli::report::run(a),
         Cmd::Schema(a) => cli::schema::run(a),
+        Cmd::Verify(a) => cli::verify::run(a),
     }
 }

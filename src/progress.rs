@@ -36,6 +36,36 @@ pub fn bar(len: u64, what: &str, quiet: bool) -> ProgressBar {
     pb
 }
 
+/// Bytes read, with bytes/s: `len` 0 for a stream of unknown length (a spinner).
+pub fn bytes_bar_of(len: u64, what: &str, quiet: bool) -> ProgressBar {
+    if quiet || !std::io::stderr().is_terminal() {
+        return ProgressBar::hidden();
+    }
+    let (pb, t) = if len == 0 {
+        (
+            ProgressBar::new_spinner(),
+            "{spinner} {msg} {bytes}  {bytes_per_sec}  {elapsed}",
+        )
+    } else {
+        (
+            ProgressBar::new(len),
+            "{msg:>10} [{bar:30}] {bytes}/{total_bytes}  {bytes_per_sec}  ETA {eta}",
+        )
+    };
+    pb.set_style(
+        ProgressStyle::with_template(t)
+            .expect("static template")
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// A stream's bytes (length unknown).
+pub fn bytes_bar(what: &str, quiet: bool) -> ProgressBar {
+    bytes_bar_of(0, what, quiet)
+}
+
 #[cfg(test)]
 mod tests {
     #[test]

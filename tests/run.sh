@@ -37,4 +37,5 @@ took "training tests (tests/training/run.sh)"
 # The benchmark in smoke mode: every command and baseline runs on 120 frames and their outputs
 # agree; nothing is timed (docs/BENCHMARKS.md has the real run).
 "$PY" bench/run.py --smoke
+"$PY" bench/archive.py --smoke
 took "benchmark smoke"

@@ -8,10 +8,55 @@ pub mod schema;
 pub mod split;
 pub mod stats;
 pub mod validate;
+pub mod verify;
 pub mod windows;
 
+use crate::error::{Error, Result};
+use crate::model::Scene;
+
+/// Options of reading a DATASET that every command shares (given before or after the command).
+#[derive(clap::Args, Debug)]
+pub struct Reading {
+    /// Scene (A, B, C or D) of training recordings whose scene_info.npy is missing (a truncated
+    /// archive's split): without it such a split is left out
+    #[arg(long, global = true, value_name = "A|B|C|D")]
+    pub scene: Option<String>,
+    /// DATASET -: the SHA-256 (hex) that the bytes read from standard input must have; on a
+    /// mismatch the run fails before anything is written
+    #[arg(long, global = true, value_name = "HEX")]
+    pub sha256: Option<String>,
+    /// DATASET -: MiB of state rows held in memory (432 bytes a frame) before the rest spill to
+    /// an unnamed file beside OUT
+    #[arg(long, global = true, default_value_t = 512, value_name = "MIB")]
+    pub stream_memory_mb: u64,
+}
+
+impl Reading {
+    /// Hand the options to the source readers (before any dataset is opened).
+    pub fn apply(&self) -> Result<()> {
+        let scene = match &self.scene {
+            None => None,
+            Some(s) => Some(
+                Scene::from_calvin(&s.to_uppercase())
+                    .ok_or_else(|| Error::msg(format!("--scene {s:?}: expected A, B, C or D")))?,
+            ),
+        };
+        crate::source::calvin::assume_scene(scene);
+        if let Some(h) = &self.sha256 {
+            if h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()) {
+                return Err(Error::msg(format!(
+                    "--sha256 {h:?}: expected 64 hexadecimal digits"
+                )));
+            }
+        }
+        crate::source::zip::expect_sha256(self.sha256.clone());
+        crate::source::zip::stream::set_memory_limit(self.stream_memory_mb.saturating_mul(1 << 20));
+        Ok(())
+    }
+}
+
 /// What every command takes as DATASET (one text for every `--help`).
-pub const DATASET_HELP: &str = "CALVIN root (task_D_D, task_ABC_D, task_ABCD_D, calvin_debug_dataset) or one training/ or validation/ folder, our Parquet output (OUT of convert), or our MCAP (a .mcap file or a folder of them)";
+pub const DATASET_HELP: &str = "CALVIN root (task_D_D, task_ABC_D, task_ABCD_D, calvin_debug_dataset) or one training/ or validation/ folder; one of CALVIN's zip archives as downloaded (complete or truncated, or a folder holding it), or - for one read from standard input; our Parquet output (OUT of convert), or our MCAP (a .mcap file or a folder of them)";
 
 /// clap parser for sizes that must be above 0 (`--lerobot-data-file-mb`).
 pub fn positive_f64(s: &str) -> std::result::Result<f64, String> {

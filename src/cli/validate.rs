@@ -16,8 +16,9 @@ use rayon::prelude::*;
 use crate::derive::defects::{state_key, StateKeys};
 use crate::error::{Error, Result};
 use crate::progress;
-use crate::source::calvin::npz::{frame_file, Npz, KEYS};
-use crate::source::{Dataset, FrameStore};
+use crate::source::calvin::npz::{frame_file, KEYS};
+use crate::source::calvin::Tree;
+use crate::source::{Dataset, FrameStore, Split};
 
 /// Check every frame and side file of a CALVIN dataset.
 #[derive(clap::Args)]
@@ -33,12 +34,16 @@ pub struct Args {
 }
 
 /// A frame's problems, and (decoding, when it has none) its state key for the check across splits.
-fn check_frame(
-    path: &std::path::Path,
-    frame: u64,
-    headers_only: bool,
-) -> (Vec<Error>, Option<u64>) {
-    let mut npz = match Npz::open(path) {
+fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option<u64>) {
+    let path = &frame_file(&s.dir, frame);
+    if let Tree::Stream(_) = s.tree {
+        // From a pipe: the state vectors, parsed as they arrived, are all there is.
+        return match s.tree.read_frame(&s.dir, frame) {
+            Ok(fr) => (Vec::new(), Some(state_key(&fr))),
+            Err(e) => (vec![e], None),
+        };
+    }
+    let mut npz = match s.tree.npz(&s.dir, frame) {
         Ok(n) => n,
         Err(e) => return (vec![e], None),
     };
@@ -79,6 +84,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let mut problems: Vec<String> = Vec::new();
     let mut frames = 0u64;
     let mut keys = StateKeys::default();
+    problems.extend(ds.truncation_error().map(|e| e.to_string()));
     for s in &ds.splits {
         problems.extend(s.problems.iter().map(|p| p.to_string()));
         problems.extend(s.warnings.iter().map(|p| p.to_string()));
@@ -105,8 +111,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let checked: Vec<(u64, Vec<Error>, Option<u64>)> = ids
             .par_iter()
             .map(|&f| {
-                let path = frame_file(&s.dir, f);
-                let (errs, key) = check_frame(&path, f, a.headers_only);
+                let (errs, key) = check_frame(s, f, a.headers_only);
                 pb.inc(1);
                 (f, errs, key)
             })

@@ -107,8 +107,9 @@ fn cuts(sinks: &[Box<dyn Sink>], splits: &[&Split]) -> Cuts {
 pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
     let shard = shard::from_args(req.num_shards, req.shard_index, req.skip_bad)?;
     refuse_out_inside(&req.dataset, &req.out)?;
-    let (ds, problems) =
-        Dataset::open_frames(&req.dataset, req.skip_bad, &keys(&sinks), req.quiet)?;
+    let keys = keys(&sinks);
+    super::before_reading(&req.dataset, &req.out, req.quiet, &keys, shard.is_some())?;
+    let (ds, problems) = Dataset::open_frames(&req.dataset, req.skip_bad, &keys, req.quiet)?;
     let splits = ds.select(&req.splits)?;
     if req.lang_folder != DEFAULT_LANG
         && !splits
@@ -133,10 +134,7 @@ pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
             }
         }
     }
-    let source = std::fs::canonicalize(&ds.root)
-        .unwrap_or(ds.root.clone())
-        .display()
-        .to_string();
+    let source = ds.source_path().display().to_string();
     let plan = shard.map(|sh| Plan::new(&splits, sh, &cuts(&sinks, &splits)));
     let sizes: Option<Vec<u64>> = plan
         .as_ref()

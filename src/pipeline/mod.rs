@@ -41,6 +41,46 @@ pub const STATS: Spec = Spec {
 pub const STATS_VALUES: &str = "stats_values.npy";
 
 /// `problems.json` of a `--skip-bad` run: what was left out and why (empty when nothing was).
+/// DATASET `-` (an archive from a pipe): settled before the run reads it. The stream is read
+/// once and keeps each frame's state vectors only, so outputs needing images are refused here
+/// (before a byte is read), as are shards (each task would read the whole stream again, and
+/// `merge` could not read it back); state rows spill beside OUT.
+pub(crate) fn before_reading(
+    dataset: &Path,
+    out: &Path,
+    quiet: bool,
+    keys: &[crate::source::calvin::npz::Key],
+    sharded: bool,
+) -> Result<()> {
+    if dataset != Path::new("-") {
+        return Ok(());
+    }
+    if sharded {
+        return Err(crate::error::Error::new(
+            dataset,
+            "a stream cannot be sharded (every task would read all of it, and merge could not read it again): shard the .zip file itself",
+        ));
+    }
+    let state = &crate::source::calvin::npz::STATE;
+    let extra: Vec<&str> = keys
+        .iter()
+        .filter(|k| !state.iter().any(|s| s.name == k.name))
+        .map(|k| k.name)
+        .collect();
+    if !extra.is_empty() {
+        return Err(crate::error::Error::new(
+            dataset,
+            format!(
+                "an archive read from a pipe keeps only each frame's state vectors, and this output also needs {}: give the .zip file (seekable), or pass --images none for state-only MCAP or LeRobot",
+                extra.join(", ")
+            ),
+        ));
+    }
+    crate::source::zip::stream::spill_beside(out);
+    crate::source::zip::set_quiet(quiet);
+    Ok(())
+}
+
 pub fn write_problems(path: &Path, problems: &[Problem]) -> Result<Written> {
     let frames: u64 = problems
         .iter()

@@ -39,6 +39,7 @@ pub struct Request {
 /// Describe one split of `a.dataset` into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
     let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
+    super::before_reading(&a.dataset, &a.out, a.quiet, &npz::STATE, shard.is_some())?;
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let s = match &a.split {
         Some(name) => ds.split(name).ok_or_else(|| {
@@ -62,10 +63,7 @@ pub fn run(a: &Request) -> Result<()> {
             format!("split {} has no episodes", s.name),
         ));
     }
-    let source = std::fs::canonicalize(&ds.root)
-        .unwrap_or(ds.root.clone())
-        .display()
-        .to_string();
+    let source = ds.source_path().display().to_string();
     let fields = features::all_fields(a.block_order, a.scene_diff);
     let names: Vec<String> = fields.iter().map(|f| f.name.clone()).collect();
     let plan = shard.map(|sh| Plan::new(&[s], sh, &Cuts::Anywhere));

@@ -26,7 +26,8 @@ use crate::error::{Error, IoContext, Result};
 use crate::model::{Annotation, BlockOrder, Episode, Frame, Scene, COLOURS};
 use crate::msg::{cdr, scene as s3d, topics};
 use crate::schema;
-use crate::source::calvin::npz::{self, Key, Npz};
+use crate::source::calvin::npz::{self, Key};
+use crate::source::calvin::Tree;
 use crate::source::{FrameStore, Split, TaskEmbedding};
 
 /// Nominal time of a frame in ns: CALVIN stores no clock; frames are 30 Hz.
@@ -352,8 +353,14 @@ pub fn npz_keys(images: Images, tactile: bool) -> Vec<Key> {
 
 /// Everything one npz frame contributes, from a single open and one read of the file: the state
 /// vectors and the camera (and tactile) members, encoded.
-fn npz_frame_messages(dir: &Path, frame: u64, scene: Scene, opts: &Options) -> Result<Vec<Msg>> {
-    let z = Npz::open(&npz::frame_file(dir, frame))?;
+fn npz_frame_messages(
+    tree: &Tree,
+    dir: &Path,
+    frame: u64,
+    scene: Scene,
+    opts: &Options,
+) -> Result<Vec<Msg>> {
+    let z = tree.npz(dir, frame)?;
     let keys = npz_keys(Images::Raw, opts.tactile);
     let mut bufs = z.members(&keys)?;
     let f = z.frame_from(frame, &bufs[..4])?;
@@ -748,7 +755,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
     let encode = |i: usize| -> Result<Vec<Msg>> {
         Ok(match &npz_dir {
             Some(d) => crate::error::catch(&npz::frame_file(d, ids[i]), || {
-                npz_frame_messages(d, ids[i], ep.scene, opts)
+                npz_frame_messages(&s.split.tree, d, ids[i], ep.scene, opts)
             })?,
             None => frame_messages(&frames[i], ep.scene, opts, Vec::new()),
         })
@@ -909,9 +916,9 @@ impl super::Sink for McapSink {
         crate::fsx::create_dir_all(&dir)?;
         let lang = s.lang_folder(&self.opts.lang_folder);
         let stats = match &s.store {
-            FrameStore::Npz(d) if s.has_statistics => Some(
-                crate::fsx::read_input(&d.join("statistics.yaml")).at(&d.join("statistics.yaml"))?,
-            ),
+            FrameStore::Npz(d) if s.has_statistics => {
+                Some(s.tree.read(&d.join("statistics.yaml"), 64 << 20)?)
+            }
             _ => None,
         };
         let mut slices = Vec::new();

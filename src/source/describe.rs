@@ -5,11 +5,13 @@ use serde_json::{json, Value};
 
 use crate::error::Result;
 use crate::model::TASKS;
-use crate::source::calvin::npz::{frame_file, Npz};
+use crate::source::calvin::npz::frame_file;
+use crate::source::calvin::Tree;
 use crate::source::{Dataset, FrameStore, Split};
 
 fn npz_keys(split: &Split) -> Result<Value> {
-    if !matches!(split.store, FrameStore::Npz(_)) {
+    // A pipe's frames keep only their state vectors: no npy headers to show.
+    if !matches!(split.store, FrameStore::Npz(_)) || matches!(split.tree, Tree::Stream(_)) {
         return Ok(json!(null));
     }
     let Some(ep) = split
@@ -25,7 +27,7 @@ fn npz_keys(split: &Split) -> Result<Value> {
         .find(|&&f| ep.contains(f))
         .expect("episode has a frame");
     let path = frame_file(&split.dir, frame);
-    let mut npz = Npz::open(&path)?;
+    let mut npz = split.tree.npz(&split.dir, frame)?;
     let mut keys = Vec::new();
     for k in npz.keys() {
         let h = npz.member_header(&k)?;
@@ -93,12 +95,50 @@ pub fn document(ds: &Dataset) -> Result<Value> {
             "gaps": s.gaps(),
             "problems": s.problems.iter().map(|p| p.to_string()).collect::<Vec<_>>(),
             "notes": s.notes,
+            "incomplete": s.incomplete.iter().map(|p| p.to_string()).collect::<Vec<_>>(),
         }));
     }
-    Ok(json!({
+    let mut doc = json!({
         "format": "calvin-tool info 1",
         "calvin_tool_version": env!("CARGO_PKG_VERSION"),
         "root": ds.root.display().to_string(),
         "splits": splits,
-    }))
+    });
+    if let Some(a) = archive(ds) {
+        doc["archive"] = a;
+    }
+    Ok(doc)
+}
+
+/// The archive a dataset was read from (absent for a folder): what `info` on a zip shows.
+fn archive(ds: &Dataset) -> Option<Value> {
+    let tree = &ds.splits.first()?.tree;
+    let trunc = tree
+        .truncation()
+        .map(|t| json!({"complete_bytes": t.at, "bytes": t.len, "detail": t.detail}));
+    match tree {
+        Tree::Disk => None,
+        Tree::Zip(z) => Some(json!({
+            "path": z.path.display().to_string(),
+            "kind": "zip",
+            "bytes": z.len,
+            "members": z.members.len(),
+            "central_directory": z.truncated.is_none(),
+            "index_bytes": z.index.heap_bytes() + 32 * z.members.len() as u64,
+            "truncated": trunc,
+        })),
+        Tree::Stream(st) => {
+            let (held, spilled) = st.held();
+            Some(json!({
+                "path": "-",
+                "kind": "zip from a pipe",
+                "bytes": st.bytes,
+                "sha256": st.sha256,
+                "members": st.entries_len(),
+                "state_rows": held,
+                "state_rows_spilled": spilled,
+                "truncated": trunc,
+            }))
+        }
+    }
 }

@@ -434,6 +434,8 @@ pub fn open(path: &Path) -> Result<Dataset> {
             missing: Vec::new(),
             warnings: Vec::new(),
             notes: vec![],
+            incomplete: vec![],
+            tree: Default::default(),
             store: FrameStore::Mcap(store),
         });
     }

@@ -8,6 +8,7 @@ pub mod describe;
 pub mod mcap;
 pub mod parquet;
 pub mod skip;
+pub mod zip;
 
 use std::path::{Path, PathBuf};
 
@@ -68,7 +69,12 @@ pub struct Split {
     pub warnings: Vec<Error>,
     /// Harmless oddities worth telling (an `ep_lens.npy` that disagrees, ...).
     pub notes: Vec<String>,
+    /// What a truncated archive lacks (a side file that did not arrive, a split whose scene is
+    /// unknown): an error naming `--skip-bad`, and with it a line of `problems.json`.
+    pub incomplete: Vec<Error>,
     pub store: FrameStore,
+    /// Where an npz store's files are (a folder, an archive, a pipe).
+    pub tree: calvin::Tree,
 }
 
 #[derive(Debug)]
@@ -195,6 +201,11 @@ impl Dataset {
     }
 
     fn require_clean(&self, frames_too: bool) -> Result<()> {
+        if frames_too {
+            if let Some(e) = self.truncation_error() {
+                return Err(e);
+            }
+        }
         let missing: Vec<Error> = if frames_too {
             self.splits
                 .iter()
@@ -203,10 +214,19 @@ impl Dataset {
         } else {
             Vec::new()
         };
+        let incomplete: Vec<&Error> = if frames_too {
+            self.splits
+                .iter()
+                .flat_map(|s| s.incomplete.iter())
+                .collect()
+        } else {
+            Vec::new()
+        };
         let mut problems = self
             .splits
             .iter()
             .flat_map(|s| s.problems.iter())
+            .chain(incomplete)
             .chain(missing.iter());
         if let Some(first) = problems.next() {
             let more = problems.count();
@@ -229,8 +249,32 @@ impl Dataset {
     /// Open, collecting side-file problems instead of failing on them: a CALVIN root or split
     /// folder, our Parquet output (`OUT` of `convert`), or our MCAP (a `.mcap` or a folder of them).
     pub fn open_lenient(path: &Path) -> Result<Dataset> {
+        if path == Path::new("-") {
+            let ds = zip::open_stdin()?;
+            ds.check_names()?;
+            return Ok(ds);
+        }
         if std::fs::symlink_metadata(path).is_err() {
+            // A folder inside an archive (`task_D_D.zip/task_D_D/validation`), as our manifests
+            // name an archive's dataset.
+            if let Some(archive) = path.ancestors().skip(1).find(|a| a.is_file()) {
+                if zip::is_zip(archive) {
+                    let ds = zip::open_archive(archive, Some(path))?;
+                    ds.check_names()?;
+                    return Ok(ds);
+                }
+            }
             return Err(Error::new(path, "does not exist"));
+        }
+        let calvin_folder = std::iter::once(path.to_path_buf())
+            .chain(SPLITS.iter().map(|s| path.join(s)))
+            .any(|d| d.join("ep_start_end_ids.npy").is_file());
+        if !calvin_folder {
+            if let Some(archive) = zip::archive_of(path)? {
+                let ds = zip::open_archive(&archive, None)?;
+                ds.check_names()?;
+                return Ok(ds);
+            }
         }
         if path.is_file() && path.extension().is_none_or(|e| e != "mcap") {
             let name = path
@@ -246,7 +290,7 @@ impl Dataset {
                     parent.display()
                 )
             } else {
-                "a file: give a CALVIN dataset root or split folder, our Parquet output, or our MCAP (a .mcap file or a folder of them)".to_string()
+                "a file: give a CALVIN dataset root or split folder, one of its zip archives, our Parquet output, or our MCAP (a .mcap file or a folder of them)".to_string()
             };
             return Err(Error::new(path, format!("is {hint}")));
         }
@@ -267,6 +311,51 @@ impl Dataset {
         Ok(ds)
     }
 
+    /// A truncated archive, told as the user needs it: where it ends, the last complete frame
+    /// of each split, the frames and side files missing, and `--skip-bad`.
+    pub fn truncation_error(&self) -> Option<Error> {
+        let t = self.splits.first()?.tree.truncation()?;
+        let mut parts = vec![format!("truncated: {}", t.detail)];
+        for s in &self.splits {
+            let last = s
+                .frame_files
+                .last()
+                .map_or(String::new(), |f| format!(" (the last episode_{f:07}.npz)"));
+            let missing: u64 = s.missing.iter().map(|&(a, b)| b - a + 1).sum();
+            let mut p = format!("{}: {} frames complete{last}", s.name, s.frame_files.len());
+            if let Some(&(a, b)) = s.missing.first() {
+                p += &format!(
+                    ", {missing} frames of its recordings missing (first episode_{a:07}.npz{})",
+                    if b > a {
+                        format!(" to episode_{b:07}.npz")
+                    } else {
+                        String::new()
+                    }
+                );
+            }
+            for e in &s.incomplete {
+                let name = e
+                    .path
+                    .as_ref()
+                    .and_then(|p| p.strip_prefix(&s.dir).ok())
+                    .map_or(String::new(), |p| p.display().to_string());
+                p += &format!("; {name} {}", e.detail);
+            }
+            parts.push(p);
+        }
+        let root = match &self.splits[0].tree {
+            calvin::Tree::Zip(z) => z.path.clone(),
+            _ => PathBuf::from("<stdin>"),
+        };
+        Some(Error::new(
+            root,
+            format!(
+                "{}. Run with --skip-bad to use the complete members (problems.json lists the rest)",
+                parts.join(". ")
+            ),
+        ))
+    }
+
     /// Split and language-folder names become folders of OUT (`frames/split=NAME`,
     /// `windows/NAME`, `lerobot/NAME`, ...). Our MCAP and Parquet carry them as data, so a
     /// hostile file could name `../../x` or `/etc`: every source's names are checked here, once.
@@ -279,6 +368,20 @@ impl Dataset {
             }
         }
         Ok(())
+    }
+
+    /// The dataset's path as manifests record it (absolute; inside an archive, the archive's
+    /// real path and the folder in it): what `merge` opens again.
+    pub fn source_path(&self) -> PathBuf {
+        let abs = |p: &Path| std::fs::canonicalize(p).unwrap_or(p.to_path_buf());
+        match self.splits.first().map(|s| &s.tree) {
+            Some(calvin::Tree::Zip(z)) => {
+                let inner = self.root.strip_prefix(&z.path).unwrap_or(Path::new(""));
+                abs(&z.path).join(inner)
+            }
+            Some(calvin::Tree::Stream(_)) => self.root.clone(),
+            _ => abs(&self.root),
+        }
     }
 
     pub fn split(&self, name: &str) -> Option<&Split> {
@@ -376,7 +479,7 @@ impl Split {
                         // A bug tripped by one frame is an error naming that frame's file.
                         .map(|i| {
                             let p = calvin::npz::frame_file(dir, i);
-                            crate::error::catch(&p, || calvin::npz::read_frame(dir, i))
+                            crate::error::catch(&p, || self.tree.read_frame(dir, i))
                         })
                         .collect::<Result<_>>()?;
                     f(&frames)?;
@@ -429,6 +532,11 @@ impl Split {
             h.write(&c.to_le_bytes());
         };
         let files: Vec<PathBuf> = match &self.store {
+            // An archive: its size and modification time stand for every member.
+            FrameStore::Npz(_) if self.tree.is_archive() => match &self.tree {
+                calvin::Tree::Zip(z) => vec![z.path.clone()],
+                _ => Vec::new(),
+            },
             FrameStore::Npz(dir) => {
                 let mut side: Vec<PathBuf> = std::fs::read_dir(dir)
                     .into_iter()

@@ -265,6 +265,8 @@ pub fn open(path: &Path) -> Result<Dataset> {
             missing: Vec::new(),
             warnings: Vec::new(),
             notes: vec![],
+            incomplete: vec![],
+            tree: Default::default(),
             store: FrameStore::Parquet(parts),
         });
     }

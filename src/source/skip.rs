@@ -12,7 +12,7 @@
 use rayon::prelude::*;
 use serde::Serialize;
 
-use super::calvin::npz::{self, Key, Npz};
+use super::calvin::npz::{self, Key};
 use super::{Dataset, FrameStore, Split};
 use crate::error::Result;
 use crate::model::Episode;
@@ -31,8 +31,12 @@ pub struct Problem {
     pub reason: String,
 }
 
-fn check_frame(dir: &std::path::Path, frame: u64, keys: &[Key]) -> Result<()> {
-    let mut z = Npz::open(&npz::frame_file(dir, frame))?;
+fn check_frame(s: &Split, dir: &std::path::Path, frame: u64, keys: &[Key]) -> Result<()> {
+    if let super::calvin::Tree::Stream(_) = s.tree {
+        // Parsed (state only) as it arrived; `convert` refused other keys before.
+        return s.tree.read_frame(dir, frame).map(|_| ());
+    }
+    let mut z = s.tree.npz(dir, frame)?;
     for &k in keys {
         z.check_key(k)?;
     }
@@ -42,6 +46,51 @@ fn check_frame(dir: &std::path::Path, frame: u64, keys: &[Key]) -> Result<()> {
 /// Check every frame, cut the episodes, drop the annotations that lost their frames.
 pub fn cut_bad(ds: &mut Dataset, keys: &[Key], quiet: bool) -> Result<Vec<Problem>> {
     let mut problems = Vec::new();
+    // A truncated archive: where it ends, and what it lacks (side files, a split's scene).
+    if let Some(t) = ds.splits.first().and_then(|s| s.tree.truncation()) {
+        let file = match &ds.splits[0].tree {
+            super::calvin::Tree::Zip(z) => z.path.display().to_string(),
+            _ => "<stdin>".to_string(),
+        };
+        problems.push(Problem {
+            split: String::new(),
+            kind: "archive",
+            file,
+            first_frame: 0,
+            last_frame: 0,
+            reason: format!("truncated: {}", t.detail),
+        });
+    }
+    for s in &ds.splits {
+        for e in &s.incomplete {
+            problems.push(Problem {
+                split: s.name.clone(),
+                kind: "side file",
+                file: e
+                    .path
+                    .as_ref()
+                    .map_or(String::new(), |p| p.display().to_string()),
+                first_frame: 0,
+                last_frame: 0,
+                reason: e.detail.clone(),
+            });
+        }
+    }
+    // A split none of whose recordings has a scene is left out (said above).
+    let (kept, left): (Vec<Split>, Vec<Split>) = std::mem::take(&mut ds.splits)
+        .into_iter()
+        .partition(|s| !s.episodes.is_empty() || s.incomplete.is_empty());
+    ds.splits = kept;
+    if ds.splits.is_empty() {
+        let why: Vec<String> = left
+            .iter()
+            .flat_map(|s| s.incomplete.iter().map(|e| e.to_string()))
+            .collect();
+        return Err(crate::error::Error::new(
+            &ds.root,
+            format!("no split is left to read: {}", why.join("; ")),
+        ));
+    }
     for s in &mut ds.splits {
         let bad = match &s.store {
             FrameStore::Npz(dir) => npz_bad_frames(s, dir, keys, quiet, &mut problems)?,
@@ -79,7 +128,7 @@ fn npz_bad_frames(
     let mut failed: Vec<(u64, String)> = ids
         .par_iter()
         .filter_map(|&f| {
-            let r = check_frame(dir, f, keys);
+            let r = check_frame(s, dir, f, keys);
             pb.inc(1);
             r.err().map(|e| (f, e.detail))
         })

@@ -25,7 +25,7 @@ use crate::model::{BlockOrder, Frame};
 use crate::schema;
 use crate::sink::parquet::TableWriter;
 use crate::sink::{write_json, Written};
-use crate::source::calvin::npz::{self, Key, Npz};
+use crate::source::calvin::npz::{self, Key};
 use crate::source::{FrameStore, Split};
 use episodes::{Layout, Plan, TaskText};
 use video::{Encoder, VideoOptions};
@@ -455,7 +455,7 @@ fn read_episodes(
                     let FrameStore::Npz(dir) = &s.store else {
                         unreachable!("checked by write_split")
                     };
-                    read_images(dir, ep.first, ep.last, |frames, images| {
+                    read_images(&s.tree, dir, ep.first, ep.last, |frames, images| {
                         tx.send(Ok(Chunk {
                             episode: k,
                             frames,
@@ -553,6 +553,7 @@ impl FrameCache {
 
 /// Frames `first..=last` with both cameras, one open and one read of each npz.
 fn read_images(
+    tree: &crate::source::calvin::Tree,
     dir: &Path,
     first: u64,
     last: u64,
@@ -572,7 +573,7 @@ fn read_images(
             .map(|i| {
                 let p = npz::frame_file(dir, i);
                 crate::error::catch(&p, || {
-                    let z = Npz::open(&p)?;
+                    let z = tree.npz(dir, i)?;
                     let mut bufs = z.members(&keys)?;
                     let fr = z.frame_from(i, &bufs[..4])?;
                     let mut cams = [Vec::new(), Vec::new()];

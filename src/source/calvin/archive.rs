@@ -12,6 +12,7 @@
 use std::fs::File;
 use std::os::unix::fs::FileExt;
 use std::path::Path;
+use std::sync::Arc;
 
 use flate2::{Decompress, FlushDecompress};
 
@@ -43,9 +44,16 @@ pub struct Entry {
 }
 
 pub struct Archive {
-    file: File,
+    src: Bytes,
     len: u64,
     pub entries: Vec<Entry>,
+}
+
+/// Where an npz's bytes are: a file of its own, a STORED member of an outer zip (a window of
+/// that file, shared between threads: `pread` needs no lock), or memory (an inflated member).
+pub enum Bytes {
+    File { file: Arc<File>, base: u64 },
+    Mem(Vec<u8>),
 }
 
 fn u16_at(b: &[u8], i: usize) -> u16 {
@@ -72,14 +80,26 @@ impl Archive {
             .metadata()
             .map_err(|e| Error::new(path, format!("cannot stat: {e}")))?
             .len();
+        Archive::over(
+            Bytes::File {
+                file: Arc::new(file),
+                base: 0,
+            },
+            len,
+        )
+        .map_err(|e| Error::new(path, e))
+    }
+
+    /// An npz in `src` of `len` bytes; the error is the user's message without a file name.
+    pub fn over(src: Bytes, len: u64) -> ZResult<Archive> {
         let mut a = Archive {
-            file,
+            src,
             len,
             entries: Vec::new(),
         };
         a.entries = a
             .central_directory()
-            .map_err(|e| Error::new(path, format!("not a readable npz (zip): {e}")))?;
+            .map_err(|e| format!("not a readable npz (zip): {e}"))?;
         Ok(a)
     }
 
@@ -90,11 +110,15 @@ impl Archive {
                 self.len
             ));
         }
-        let mut buf = vec![0u8; n as usize];
-        self.file
-            .read_exact_at(&mut buf, offset)
-            .map_err(|e| format!("read failed: {e}"))?;
-        Ok(buf)
+        match &self.src {
+            Bytes::File { file, base } => {
+                let mut buf = vec![0u8; n as usize];
+                file.read_exact_at(&mut buf, base + offset)
+                    .map_err(|e| format!("read failed: {e}"))?;
+                Ok(buf)
+            }
+            Bytes::Mem(m) => Ok(m[offset as usize..(offset + n) as usize].to_vec()),
+        }
     }
 
     fn central_directory(&self) -> ZResult<Vec<Entry>> {
@@ -348,7 +372,7 @@ thread_local! {
 /// Raw DEFLATE of a whole member into exactly `size` bytes (the central directory's claim,
 /// already bounded): libdeflate decodes a buffer whole, ~30% less CPU than a streaming zlib
 /// (docs/BENCHMARKS.md), and refuses output beyond the buffer.
-fn inflate(data: &[u8], size: u64) -> std::result::Result<Vec<u8>, String> {
+pub(crate) fn inflate(data: &[u8], size: u64) -> std::result::Result<Vec<u8>, String> {
     let mut out = vec![0u8; size as usize];
     let n = INFLATER
         .with(|d| d.borrow_mut().deflate_decompress(data, &mut out))

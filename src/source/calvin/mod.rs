@@ -11,12 +11,14 @@ pub mod npy;
 pub mod npz;
 pub mod pickle;
 pub mod side;
+pub mod tree;
 
 use std::path::Path;
 
-use super::{Dataset, FrameStore, LangFolder, Split, DEFAULT_LANG, SPLITS};
-use crate::error::{Error, IoContext, Result};
+use super::{zip, Dataset, FrameStore, LangFolder, Split, DEFAULT_LANG, SPLITS};
+use crate::error::{Error, Result};
 use crate::model::{task_id, Annotation, Episode, Scene};
+pub use tree::Tree;
 
 /// Open a CALVIN root or split folder.
 pub fn open(path: &Path) -> Result<Dataset> {
@@ -26,19 +28,30 @@ pub fn open(path: &Path) -> Result<Dataset> {
             "not a folder (expected a CALVIN dataset root or split folder)",
         ));
     }
+    open_in(&Tree::Disk, path)
+}
+
+/// Open the CALVIN layout at `path` of `tree` (a folder, or the root inside an archive).
+pub fn open_in(tree: &Tree, path: &Path) -> Result<Dataset> {
     let mut splits = Vec::new();
-    if path.join("ep_start_end_ids.npy").is_file() {
+    // In an archive, a split is a folder with frames or ep_start_end_ids.npy (a truncated
+    // one may lack the side file); on disk, the side file marks it.
+    let is_split = |d: &Path| {
+        tree.is_file(&d.join("ep_start_end_ids.npy"))
+            || (tree.is_archive() && !tree.frame_ids(d).unwrap_or_default().is_empty())
+    };
+    if is_split(path) {
         let name = match path.file_name().and_then(|n| n.to_str()) {
             Some(n @ ("training" | "validation")) => n.to_string(),
             _ => "training".to_string(),
         };
-        splits.push(open_split(path, &name)?);
+        splits.push(open_split(tree, path, &name)?);
     } else {
         for name in SPLITS {
             let dir = path.join(name);
-            if dir.join("ep_start_end_ids.npy").is_file() {
-                splits.push(open_split(&dir, name)?);
-            } else if dir.is_dir() {
+            if is_split(&dir) {
+                splits.push(open_split(tree, &dir, name)?);
+            } else if tree.is_dir(&dir) && !tree.is_archive() {
                 return Err(Error::new(dir.join("ep_start_end_ids.npy"), "missing"));
             }
         }
@@ -55,15 +68,55 @@ pub fn open(path: &Path) -> Result<Dataset> {
     })
 }
 
-fn open_split(dir: &Path, name: &str) -> Result<Split> {
+/// The scene a user names for training splits whose `scene_info.npy` is missing (`--scene`).
+static ASSUMED_SCENE: std::sync::Mutex<Option<Scene>> = std::sync::Mutex::new(None);
+
+pub fn assume_scene(scene: Option<Scene>) {
+    *ASSUMED_SCENE.lock().unwrap_or_else(|e| e.into_inner()) = scene;
+}
+
+fn assumed_scene() -> Option<Scene> {
+    *ASSUMED_SCENE.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Recordings of a split whose `ep_start_end_ids.npy` did not arrive: runs of consecutive
+/// frame numbers.
+fn runs_of(frames: &[u64]) -> Vec<(u64, u64)> {
+    let mut out: Vec<(u64, u64)> = Vec::new();
+    for &f in frames {
+        match out.last_mut() {
+            Some((_, e)) if *e + 1 == f => *e = f,
+            _ => out.push((f, f)),
+        }
+    }
+    out
+}
+
+fn open_split(tree: &Tree, dir: &Path, name: &str) -> Result<Split> {
     let ids_path = dir.join("ep_start_end_ids.npy");
-    let rows = side::ep_start_end_ids(&ids_path)?;
     let mut problems = Vec::new();
     let mut notes = Vec::new();
+    let mut incomplete = Vec::new();
+    let read = |p: &Path| tree.read(p, zip::SIDE_LIMIT);
+    // One listing of the folder (500k entries in CALVIN on disk): frame files and the rest.
+    let (frame_files, listed) = tree.listing(dir)?;
+    let rows = if tree.is_file(&ids_path) {
+        side::ep_start_end_ids(&ids_path, read(&ids_path)?)?
+    } else {
+        let runs = runs_of(&frame_files);
+        incomplete.push(Error::new(
+            &ids_path,
+            format!(
+                "not in the archive: its {} recordings are taken from runs of consecutive frame numbers",
+                runs.len()
+            ),
+        ));
+        runs
+    };
 
     let lens_path = dir.join("ep_lens.npy");
-    let ep_lens = if lens_path.is_file() {
-        match side::ep_lens(&lens_path) {
+    let ep_lens = if tree.is_file(&lens_path) {
+        match read(&lens_path).and_then(|b| side::ep_lens(&lens_path, b)) {
             Ok(l) => {
                 let computed: Vec<i64> = rows.iter().map(|&(s, e)| (e - s + 1) as i64).collect();
                 if l != computed {
@@ -86,11 +139,13 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
     };
 
     let si_path = dir.join("scene_info.npy");
-    let scene_info = if si_path.is_file() {
-        Some(side::scene_info(&si_path)?)
+    let scene_info = if tree.is_file(&si_path) {
+        Some(side::scene_info(&si_path, read(&si_path)?)?)
     } else {
         None
     };
+    let assumed = assumed_scene();
+    let scene_missing = scene_info.is_none() && name != "validation" && assumed.is_none();
 
     // Episodes sorted by start, each with its scene.
     let mut sorted = rows.clone();
@@ -135,6 +190,9 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
             }
             // CALVIN's validation folders are scene D and ship no scene_info.npy.
             None if name == "validation" => Some(Scene::D),
+            // The user says which (a truncated archive whose scene_info.npy did not arrive).
+            None if assumed.is_some() => assumed,
+            None if tree.truncation().is_some() => None,
             None => {
                 problems.push(Error::new(
                     &si_path,
@@ -154,32 +212,46 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
         }
     }
 
-    // One listing of the folder (500k entries in CALVIN): frame files and language folders.
-    let mut frame_files = Vec::new();
-    let mut lang_names = Vec::new();
-    for entry in std::fs::read_dir(dir).at(dir)? {
-        let entry = entry.at(dir)?;
-        let name = entry.file_name();
-        let Some(name) = name.to_str() else { continue };
-        if let Some(id) = npz::frame_id(name) {
-            frame_files.push(id);
-        } else if name.starts_with("lang_") && entry.path().join("auto_lang_ann.npy").is_file() {
-            lang_names.push(name.to_string());
-        }
+    if scene_missing && tree.truncation().is_some() {
+        incomplete.push(Error::new(
+            &si_path,
+            format!(
+                "not in the archive: the scene of the {} recordings is unknown, so the split is left out (name it with --scene A|B|C|D)",
+                sorted.len()
+            ),
+        ));
     }
-    frame_files.sort_unstable();
+    if let (Some(sc), None, true) = (assumed, &scene_info, name != "validation") {
+        notes.push(format!(
+            "{}: missing; every recording is taken to be scene {} (--scene)",
+            si_path.display(),
+            sc.letter()
+        ));
+    }
+    let mut lang_names: Vec<String> = listed
+        .into_iter()
+        .filter(|(n, d)| *d && n.starts_with("lang_"))
+        .map(|(n, _)| n)
+        .filter(|n| tree.is_file(&dir.join(n).join("auto_lang_ann.npy")))
+        .collect();
+    lang_names.sort();
+    if tree.truncation().is_some() && !lang_names.iter().any(|n| n == DEFAULT_LANG) {
+        incomplete.push(Error::new(
+            dir.join(DEFAULT_LANG).join("auto_lang_ann.npy"),
+            "not in the archive: the split has no language annotations",
+        ));
+    }
     let missing = missing_ranges(&episodes, &frame_files);
 
     // statistics.yaml: checked (validate reports a bad one), never needed to convert.
     let stats_path = dir.join("statistics.yaml");
     let mut warnings = Vec::new();
-    if stats_path.is_file() {
-        let r = match std::fs::metadata(&stats_path) {
-            Ok(m) if m.len() > 64 << 20 => Err(format!("{} bytes: not a statistics file", m.len())),
-            _ => crate::fsx::read_input(&stats_path)
-                .map_err(|e| e.to_string())
-                .and_then(|b| side::statistics_yaml(&b)),
-        };
+    let has_statistics = tree.is_file(&stats_path);
+    if has_statistics {
+        let r = tree
+            .read(&stats_path, 64 << 20)
+            .map_err(|e| e.detail)
+            .and_then(|b| side::statistics_yaml(&b));
         if let Err(e) = r {
             warnings.push(Error::new(
                 &stats_path,
@@ -196,13 +268,15 @@ fn open_split(dir: &Path, name: &str) -> Result<Split> {
         ep_lens,
         scene_info,
         lang: Vec::new(),
-        has_statistics: dir.join("statistics.yaml").is_file(),
+        has_statistics,
         frame_files,
         problems,
         missing,
         warnings,
         notes,
+        incomplete,
         store: FrameStore::Npz(dir.to_path_buf()),
+        tree: tree.clone(),
     };
     split.lang = lang_folders(&mut split, lang_names)?;
     Ok(split)
@@ -236,7 +310,11 @@ fn lang_folders(split: &mut Split, mut names: Vec<String>) -> Result<Vec<LangFol
     for name in names {
         let folder = split.dir.join(&name);
         let path = folder.join("auto_lang_ann.npy");
-        let la = match side::auto_lang_ann(&path) {
+        let la = match split
+            .tree
+            .read(&path, zip::SIDE_LIMIT)
+            .and_then(|b| side::auto_lang_ann(&path, b))
+        {
             Ok(la) => la,
             Err(e) => {
                 split.problems.push(e);
@@ -277,8 +355,9 @@ fn lang_folders(split: &mut Split, mut names: Vec<String>) -> Result<Vec<LangFol
             });
         }
         let emb_path = folder.join("embeddings.npy");
-        let task_embeddings = if emb_path.is_file() {
-            Some(side::task_embeddings(&emb_path)?)
+        let task_embeddings = if split.tree.is_file(&emb_path) {
+            let b = split.tree.read(&emb_path, zip::SIDE_LIMIT)?;
+            Some(side::task_embeddings(&emb_path, b)?)
         } else {
             None
         };

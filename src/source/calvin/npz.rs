@@ -159,6 +159,14 @@ impl Npz {
         })
     }
 
+    /// An npz read from elsewhere (a member of an archive); `path` names it in errors.
+    pub fn with(path: &Path, zip: Archive) -> Npz {
+        Npz {
+            path: path.to_path_buf(),
+            zip,
+        }
+    }
+
     /// Member names without `.npy`, in archive order.
     pub fn keys(&self) -> Vec<String> {
         self.zip

@@ -5,20 +5,15 @@ use std::path::Path;
 
 use super::npy::Npy;
 use super::pickle::{self, NdArray, Py};
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::model::Scene;
-
-fn read(path: &Path) -> Result<Vec<u8>> {
-    crate::fsx::read_input(path).at(path)
-}
 
 fn npy<'a>(path: &Path, buf: &'a [u8]) -> Result<Npy<'a>> {
     Npy::parse(buf).map_err(|e| e.in_file(path))
 }
 
 /// `ep_start_end_ids.npy`: int (N, 2), inclusive ends, rows as stored (not sorted).
-pub fn ep_start_end_ids(path: &Path) -> Result<Vec<(u64, u64)>> {
-    let buf = read(path)?;
+pub fn ep_start_end_ids(path: &Path, buf: Vec<u8>) -> Result<Vec<(u64, u64)>> {
     let n = npy(path, &buf)?;
     let shape = n.header.shape.clone();
     let v = n.to_i64().map_err(|e| e.in_file(path))?;
@@ -43,8 +38,7 @@ pub fn ep_start_end_ids(path: &Path) -> Result<Vec<(u64, u64)>> {
 }
 
 /// `ep_lens.npy`: 0-d or 1-d int.
-pub fn ep_lens(path: &Path) -> Result<Vec<i64>> {
-    let buf = read(path)?;
+pub fn ep_lens(path: &Path, buf: Vec<u8>) -> Result<Vec<i64>> {
     let n = npy(path, &buf)?;
     if n.header.shape.len() > 1 {
         return Err(Error::new(
@@ -56,8 +50,7 @@ pub fn ep_lens(path: &Path) -> Result<Vec<i64>> {
 }
 
 /// Decode a pickled 0-d object `.npy` to the object it holds.
-pub fn object_npy(path: &Path) -> Result<Py> {
-    let buf = read(path)?;
+pub fn object_npy(path: &Path, buf: Vec<u8>) -> Result<Py> {
     let n = npy(path, &buf)?;
     let body = n.pickle_body().map_err(|e| e.in_file(path))?;
     let (u, len) = (
@@ -110,8 +103,8 @@ fn strings(path: &Path, v: Option<&Py>, what: &str) -> Result<Vec<String>> {
 }
 
 /// `scene_info.npy`: `{'calvin_scene_X': [first, last]}`, both inclusive.
-pub fn scene_info(path: &Path) -> Result<Vec<(Scene, u64, u64)>> {
-    let v = object_npy(path)?;
+pub fn scene_info(path: &Path, buf: Vec<u8>) -> Result<Vec<(Scene, u64, u64)>> {
+    let v = object_npy(path, buf)?;
     let Py::Dict(kv) = &v else {
         return Err(Error::new(
             path,
@@ -199,8 +192,8 @@ pub struct LangAnn {
     pub emb: Option<Embeddings>,
 }
 
-pub fn auto_lang_ann(path: &Path) -> Result<LangAnn> {
-    let v = object_npy(path)?;
+pub fn auto_lang_ann(path: &Path, buf: Vec<u8>) -> Result<LangAnn> {
+    let v = object_npy(path, buf)?;
     let lang = v
         .get("language")
         .ok_or_else(|| Error::new(path, "no 'language' key"))?;
@@ -261,8 +254,8 @@ pub struct TaskEmbedding {
     pub embedding: Vec<f32>,
 }
 
-pub fn task_embeddings(path: &Path) -> Result<(usize, Vec<TaskEmbedding>)> {
-    let v = object_npy(path)?;
+pub fn task_embeddings(path: &Path, buf: Vec<u8>) -> Result<(usize, Vec<TaskEmbedding>)> {
+    let v = object_npy(path, buf)?;
     let Py::Dict(kv) = &v else {
         return Err(Error::new(
             path,

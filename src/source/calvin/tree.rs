@@ -1,0 +1,257 @@
+//! Where a CALVIN layout's files are: a folder on disk, a zip archive read in place, or an
+//! archive that arrived through a pipe. The CALVIN reader asks this for every file it reads, so
+//! one reader serves all three. Paths keep the archive's path as their first part
+//! (`task_D_D.zip/task_D_D/training/episode_0000000.npz`): errors name the member that way.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use super::npz::{self, Npz};
+use crate::error::{Error, IoContext, Result};
+use crate::model::Frame;
+use crate::source::zip::{stream::Streamed, Truncation, Zip, SIDE_LIMIT};
+
+/// A folder's frame ids (sorted) and its other entries as (name, is_folder).
+pub type Listing = (Vec<u64>, Vec<(String, bool)>);
+
+#[derive(Debug, Clone, Default)]
+pub enum Tree {
+    #[default]
+    Disk,
+    Zip(Arc<Zip>),
+    Stream(Arc<Streamed>),
+}
+
+impl Tree {
+    /// The archive's own path (every path of the tree starts with it).
+    fn root(&self) -> &Path {
+        match self {
+            Tree::Disk => Path::new(""),
+            Tree::Zip(z) => &z.path,
+            Tree::Stream(s) => &s.root,
+        }
+    }
+
+    fn index(&self) -> Option<&crate::source::zip::Index> {
+        match self {
+            Tree::Disk => None,
+            Tree::Zip(z) => Some(&z.index),
+            Tree::Stream(s) => Some(&s.index),
+        }
+    }
+
+    /// A path of the tree as a member name (`a/b/c`, no leading slash).
+    fn name(&self, p: &Path) -> Option<String> {
+        let rel = p.strip_prefix(self.root()).ok()?;
+        let parts: Vec<&str> = rel.iter().map(|c| c.to_str()).collect::<Option<_>>()?;
+        Some(parts.join("/"))
+    }
+
+    pub fn is_archive(&self) -> bool {
+        !matches!(self, Tree::Disk)
+    }
+
+    /// A truncated archive's end (none for a folder or a complete archive).
+    pub fn truncation(&self) -> Option<&Truncation> {
+        match self {
+            Tree::Disk => None,
+            Tree::Zip(z) => z.truncated.as_ref(),
+            Tree::Stream(s) => s.truncated.as_ref(),
+        }
+    }
+
+    pub fn is_file(&self, p: &Path) -> bool {
+        match (self.index(), self.name(p)) {
+            (None, _) => p.is_file(),
+            (Some(i), Some(n)) => i.file(&n).is_some(),
+            (Some(_), None) => false,
+        }
+    }
+
+    pub fn is_dir(&self, p: &Path) -> bool {
+        match (self.index(), self.name(p)) {
+            (None, _) => p.is_dir(),
+            (Some(i), Some(n)) => i.is_dir(&n),
+            (Some(_), None) => false,
+        }
+    }
+
+    /// A whole file (a side file), refused above `limit` bytes before it is read.
+    pub fn read(&self, p: &Path, limit: u64) -> Result<Vec<u8>> {
+        let member = |i: &crate::source::zip::Index| {
+            self.name(p)
+                .and_then(|n| i.file(&n))
+                .ok_or_else(|| Error::new(p, "missing"))
+        };
+        match self {
+            Tree::Disk => {
+                if let Ok(m) = std::fs::metadata(p) {
+                    if m.len() > limit {
+                        return Err(Error::new(
+                            p,
+                            format!("{} bytes: more than a CALVIN side file ({limit})", m.len()),
+                        ));
+                    }
+                }
+                crate::fsx::read_input(p).at(p)
+            }
+            Tree::Zip(z) => z
+                .read(member(&z.index)?, limit.min(SIDE_LIMIT))
+                .map_err(|e| Error::new(p, e)),
+            Tree::Stream(s) => s.file(member(&s.index)?).map_err(|e| Error::new(p, e)),
+        }
+    }
+
+    /// What `dir` holds: the frame ids of its `episode_*.npz` (sorted), and its other files and
+    /// folders as (name, is_folder). On disk one listing of the folder (500k entries in CALVIN)
+    /// gives both.
+    pub fn listing(&self, dir: &Path) -> Result<Listing> {
+        let (mut ids, other) = match self.index() {
+            None => {
+                let (mut ids, mut other) = (Vec::new(), Vec::new());
+                for entry in std::fs::read_dir(dir).at(dir)? {
+                    let entry = entry.at(dir)?;
+                    let Some(name) = entry.file_name().to_str().map(str::to_string) else {
+                        continue;
+                    };
+                    match npz::frame_id(&name) {
+                        Some(id) => ids.push(id),
+                        None => {
+                            let d = entry.file_type().is_ok_and(|t| t.is_dir());
+                            other.push((name, d));
+                        }
+                    }
+                }
+                (ids, other)
+            }
+            Some(i) => match self.name(dir) {
+                None => (Vec::new(), Vec::new()),
+                Some(n) => (
+                    i.frames(&n).iter().map(|&(f, _)| f as u64).collect(),
+                    i.children(&n),
+                ),
+            },
+        };
+        ids.sort_unstable();
+        ids.dedup();
+        Ok((ids, other))
+    }
+
+    /// Frame ids of the `episode_*.npz` in `dir`, sorted.
+    pub fn frame_ids(&self, dir: &Path) -> Result<Vec<u64>> {
+        Ok(self.listing(dir)?.0)
+    }
+
+    fn member(&self, dir: &Path, frame: u64) -> Result<u32> {
+        let i = self.index().expect("an archive");
+        self.name(dir)
+            .and_then(|n| i.frame(&n, frame))
+            .ok_or_else(|| Error::new(npz::frame_file(dir, frame), "missing frame file"))
+    }
+
+    /// One frame file opened for its members (images, depth, headers).
+    pub fn npz(&self, dir: &Path, frame: u64) -> Result<Npz> {
+        let path = npz::frame_file(dir, frame);
+        match self {
+            Tree::Disk => Npz::open(&path),
+            Tree::Zip(z) => {
+                crate::cancel::check()?;
+                let m = self.member(dir, frame)?;
+                let a = z.npz(m).map_err(|e| Error::new(&path, e))?;
+                Ok(Npz::with(&path, a))
+            }
+            Tree::Stream(_) => Err(Error::new(
+                &path,
+                "an archive read from a pipe keeps only the state vectors: images, depth and npz members need a seekable archive (give the .zip file)",
+            )),
+        }
+    }
+
+    /// The state vectors of one frame.
+    pub fn read_frame(&self, dir: &Path, frame: u64) -> Result<Frame> {
+        match self {
+            Tree::Stream(s) => {
+                let m = self.member(dir, frame)?;
+                s.frame(m, frame)
+                    .map_err(|e| Error::new(npz::frame_file(dir, frame), e))
+            }
+            _ => self.npz(dir, frame)?.frame(frame),
+        }
+    }
+
+    /// The path a split folder's frames would be extracted to, for `describe`.
+    pub fn describe(&self) -> String {
+        match self {
+            Tree::Disk => "folder".into(),
+            Tree::Zip(z) if z.truncated.is_some() => "zip archive (truncated)".into(),
+            Tree::Zip(_) => "zip archive".into(),
+            Tree::Stream(_) => "zip archive from a pipe".into(),
+        }
+    }
+}
+
+/// The dataset root inside an archive: the folder holding `training/` and/or `validation/` (or
+/// a split folder's own contents), whatever the top folder is called. Found from the folders
+/// that hold frames or `ep_start_end_ids.npy`, so a truncated archive without side files works.
+pub fn archive_root(tree: &Tree) -> Result<PathBuf> {
+    let i = tree.index().expect("an archive");
+    let root = tree.root().to_path_buf();
+    let mut split_dirs: Vec<String> = i
+        .frame_dirs()
+        .into_iter()
+        .map(|(d, _)| d.to_string())
+        .chain(
+            i.file_names()
+                .filter_map(|n| n.strip_suffix("ep_start_end_ids.npy"))
+                .map(|d| d.trim_end_matches('/').to_string()),
+        )
+        .collect();
+    split_dirs.sort();
+    split_dirs.dedup();
+    let parent = |d: &str| {
+        d.rsplit_once('/')
+            .map_or(String::new(), |(p, _)| p.to_string())
+    };
+    let leaf = |d: &str| {
+        d.rsplit_once('/')
+            .map_or(d.to_string(), |(_, l)| l.to_string())
+    };
+    let named: Vec<&String> = split_dirs
+        .iter()
+        .filter(|d| matches!(leaf(d).as_str(), "training" | "validation"))
+        .collect();
+    let at = |rel: &str| {
+        if rel.is_empty() {
+            root.clone()
+        } else {
+            root.join(rel)
+        }
+    };
+    if let Some(first) = named.first() {
+        let p = parent(first);
+        if let Some(other) = named.iter().find(|d| parent(d) != p) {
+            return Err(Error::new(
+                &root,
+                format!(
+                    "holds CALVIN splits under two roots ({first} and {other}): one dataset per archive"
+                ),
+            ));
+        }
+        return Ok(at(&p));
+    }
+    match split_dirs.as_slice() {
+        [one] => Ok(at(one)),
+        [] => Err(Error::new(
+            &root,
+            "no CALVIN split in this archive: no episode_*.npz and no ep_start_end_ids.npy",
+        )),
+        more => Err(Error::new(
+            &root,
+            format!(
+                "holds frames in {} folders, none called training or validation ({}): not one CALVIN dataset",
+                more.len(),
+                more.join(", ")
+            ),
+        )),
+    }
+}
