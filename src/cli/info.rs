@@ -42,7 +42,24 @@ fn human(doc: &Value) -> String {
     use std::fmt::Write;
     let mut o = String::new();
     let splits = doc["splits"].as_array().unwrap();
-    let _ = writeln!(o, "CALVIN dataset {}\n", doc["root"].as_str().unwrap());
+    let _ = writeln!(o, "CALVIN dataset {}", doc["root"].as_str().unwrap());
+    if let Some(a) = doc.get("archive") {
+        let _ = writeln!(
+            o,
+            "read from {} ({}, {} bytes, {} members)",
+            a["path"].as_str().unwrap_or(""),
+            a["kind"].as_str().unwrap_or(""),
+            a["bytes"],
+            a["members"]
+        );
+        if let Some(d) = a["truncated"]["detail"].as_str() {
+            let _ = writeln!(
+                o,
+                "TRUNCATED: {d} (commands that read frames need --skip-bad)"
+            );
+        }
+    }
+    let _ = writeln!(o);
     let _ = writeln!(
         o,
         "{:<11} {:>8} {:>9} {:>9} {:>6} {:>5} {:>11}",
@@ -148,6 +165,9 @@ fn human(doc: &Value) -> String {
         }
         for p in s["problems"].as_array().unwrap() {
             let _ = writeln!(o, "  PROBLEM: {}", p.as_str().unwrap());
+        }
+        for p in s["incomplete"].as_array().into_iter().flatten() {
+            let _ = writeln!(o, "  INCOMPLETE: {}", p.as_str().unwrap_or(""));
         }
     }
     // Annotations per task, one column per split, for the default language folder.

@@ -418,6 +418,8 @@ def test_truncated_archive_error_names_offset_and_missing_frames(tool, tmp_path)
     assert info["archive"]["truncated"]["bytes"] == cut
     assert info["archive"]["truncated"]["complete_bytes"] == victim.header_offset
     assert info["archive"]["central_directory"] is False
+    human = tool("info", part).stdout
+    assert f"TRUNCATED: the archive ends" in human and "--skip-bad" in human, human
     # With --skip-bad: frames 70..119 of the first recording, nothing after.
     tool("convert", part, "--to", "parquet", "--out", tmp_path / "ok", "-q", "--skip-bad")
     import pyarrow.parquet as pq
@@ -493,6 +495,8 @@ def test_verify(tool, tmp_path, archives):
     (d / "sha256sum.txt").write_text(f"{digest}  task_D_D.zip\n{'1' * 64}  task_ABC_D.zip\n")
     p = tool("verify", good, "-q")
     assert p.returncode == 0 and "SHA-256 OK" in p.stdout and "structure OK" in p.stdout, p.stdout
+    # The download folder itself is a DATASET: the one zip in it (beside its sha256sum.txt).
+    assert json.loads(tool("info", d, "--json").stdout)["archive"]["path"] == str(good)
     # A flipped byte inside a member's data: the CRC failure names the member.
     with zipfile.ZipFile(good) as z:
         victim = [i for i in z.infolist() if i.filename.endswith("episode_0000100.npz")][0]
@@ -510,6 +514,10 @@ def test_verify(tool, tmp_path, archives):
     (d / "sha256sum.txt").write_text(f"{'2' * 64}  task_D_D.zip\n")
     p = tool("verify", good, "-q", check=False)
     assert p.returncode == 1 and str(good) in p.stdout and "MISMATCH" in p.stdout, p.stdout
+    # Two zips in one folder: which one is meant is asked, not guessed.
+    shutil.copy(zp, d / "task_ABC_D.zip")
+    p = tool("info", d, check=False)
+    assert p.returncode == 2 and "holds 2 zip archives" in p.stderr and "task_ABC_D.zip" in p.stderr, p.stderr
     # Truncated: non-zero, saying so.
     cut = d / "cut" / "task_D_D.zip"
     cut.parent.mkdir()
