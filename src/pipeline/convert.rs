@@ -47,6 +47,7 @@ struct SplitFeed<'a> {
     pieces: Vec<Piece>,
     quiet: bool,
     source: &'a str,
+    shard: Option<shard::Shard>,
 }
 
 impl Feed for SplitFeed<'_> {
@@ -64,6 +65,10 @@ impl Feed for SplitFeed<'_> {
 
     fn source(&self) -> &str {
         self.source
+    }
+
+    fn shard(&self) -> Option<shard::Shard> {
+        self.shard
     }
 
     fn rows(&self, order: BlockOrder, diff: DiffDirection, f: &mut RowsFn) -> Result<()> {
@@ -174,6 +179,7 @@ pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
             pieces: shard::pieces(plan.as_ref(), k, s),
             quiet: req.quiet,
             source: &source,
+            shard: plan.as_ref().map(|p| p.shard),
         };
         for sink in sinks.iter_mut() {
             written.extend(sink.split(&feed, &out)?);

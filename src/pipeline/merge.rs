@@ -452,6 +452,23 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
                 listed.push(file_entry(out, &dst, rows_of(l, rel))?);
             }
         }
+        // LeRobot: each shard's share of the split's episodes joined (src/sink/lerobot/merge.rs).
+        let lr_prefix = format!("lerobot/{split}/");
+        let lr: Vec<(PathBuf, Vec<String>)> = shards
+            .iter()
+            .map(|l| {
+                let f = files(&l.doc).into_iter().map(|(r, _, _)| r);
+                (
+                    l.shard.dir.clone(),
+                    f.filter(|r| r.starts_with(&lr_prefix)).collect(),
+                )
+            })
+            .collect();
+        if lr.iter().any(|(_, f)| !f.is_empty()) {
+            for w in crate::sink::lerobot::merge::merge_split(&lr, split, &dir)? {
+                listed.push(file_entry(out, Path::new(&w.path), w.rows)?);
+            }
+        }
         let pq_prefix = format!("parquet/frames/split={split}/");
         let mut part = 0;
         for l in shards {

@@ -37,6 +37,8 @@ pub trait Feed: Sync {
     fn bar(&self, total: u64, what: &str) -> indicatif::ProgressBar;
     /// The source as outputs record it (its canonical path).
     fn source(&self) -> &str;
+    /// The shard this run is, if any (a sink that cuts by its own units, LeRobot's episodes).
+    fn shard(&self) -> Option<crate::pipeline::shard::Shard>;
     /// The pieces' frames in order with their feature rows, a chunk at a time, read ahead in
     /// parallel (`crate::pipeline::stream::rows`).
     fn rows(&self, order: BlockOrder, diff: DiffDirection, f: &mut RowsFn) -> Result<()>;

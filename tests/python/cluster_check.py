@@ -23,6 +23,46 @@ from mcap.reader import make_reader
 CONVERT = ["--mcap-max-frames", "256", "--rows-per-file", "700"]
 WINDOWS = ["--unlabeled-len", "128", "--stride", "64", "--keep-tail"]
 STATS = ["--calvin-yaml"]
+# The Slurm test's convert also exports LeRobot (lossless videos, segments small enough to shard).
+LEROBOT = ["--to", "parquet,mcap,lerobot", "--video-codec", "libx264rgb", "--video-crf", "0",
+           "--video-pix-fmt", "rgb24", "--lerobot-segment-frames", "256"]
+
+
+def tree(root):
+    return sorted(str(p.relative_to(root)) for p in Path(root).rglob("*") if p.is_file())
+
+
+def decoded(path):
+    """Every frame of an mp4 as Debian's ffmpeg decodes it, and each frame's pts."""
+    raw = subprocess.run(["ffmpeg", "-v", "error", "-i", str(path), "-f", "rawvideo", "-pix_fmt", "rgb24", "-"],
+                         capture_output=True, check=True).stdout
+    pts = subprocess.run(["ffprobe", "-v", "error", "-select_streams", "v:0", "-show_entries", "packet=pts_time",
+                          "-of", "csv=p=0", str(path)], capture_output=True, text=True, check=True).stdout.split()
+    return raw, sorted(float(t) for t in pts)
+
+
+def assert_same_lerobot(single, merged):
+    """A merged LeRobot split equals the single run's: the same files, every Parquet row, the
+    meta JSON bytes, and videos decoding to the same frames at exact multiples of 1/30 s."""
+    single, merged = Path(single), Path(merged)
+    assert tree(merged) == tree(single), f"{merged}: other files than {single}"
+    for rel in tree(single):
+        a, b = single / rel, merged / rel
+        if rel.endswith(".parquet"):
+            ta, tb = pq.read_table(a), pq.read_table(b)
+            assert ta.schema == tb.schema, rel
+            assert ta.equals(tb), rel
+        elif rel.endswith(".mp4"):
+            # the same bytes decode to the same frames; other bytes are decoded and compared
+            fb, pb = decoded(b)
+            if a.read_bytes() != b.read_bytes():
+                fa, pa = decoded(a)
+                assert fa == fb and pa == pb, rel
+            assert len(fb) > 0, rel
+            # LeRobot finds a frame by its timestamp within 1e-4 s: exact multiples of 1/30
+            assert np.allclose(pb, np.arange(len(pb)) / 30, atol=1e-6, rtol=0), rel
+        else:
+            assert a.read_bytes() == b.read_bytes(), rel
 
 
 def frames_table(root, split):
@@ -57,6 +97,9 @@ def assert_same(single, merged, tool=None, kinds=("convert", "windows", "stats")
             p = single / "parquet" / f"{t}.parquet"
             if p.exists():
                 assert pq.read_table(p).equals(pq.read_table(merged / "parquet" / f"{t}.parquet")), t
+        if (single / "lerobot").is_dir():
+            for d in sorted((single / "lerobot").iterdir()):
+                assert_same_lerobot(d, merged / "lerobot" / d.name)
         names = rel_files(single, "mcap/*/*.mcap")
         assert names and names == rel_files(merged, "mcap/*/*.mcap"), "MCAP file names"
         for n in names:
@@ -107,7 +150,9 @@ def main():
     except AssertionError as e:
         print(f"cluster_check: merged output differs from the single run: {e}", file=sys.stderr)
         sys.exit(1)
-    print(f"cluster_check: {sys.argv[2]} equals {sys.argv[1]}")
+    lerobot = Path(sys.argv[1], "lerobot")
+    also = f" (LeRobot splits too: {', '.join(sorted(p.name for p in lerobot.iterdir()))})" if lerobot.is_dir() else ""
+    print(f"cluster_check: {sys.argv[2]} equals {sys.argv[1]}{also}")
 
 
 if __name__ == "__main__":

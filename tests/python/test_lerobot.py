@@ -204,7 +204,9 @@ def test_rolled_files_and_chunks_cluster(tool, tmp_path, cluster_data):
 @needs_ffmpeg
 def test_videos_lossless_and_default_mini_d(tool, tmp_path):
     src = FIXTURES / "mini_D"
-    out = export(tool, src, tmp_path / "lossless", *LOSSLESS, "--lerobot-video-file-mb", "0.3")
+    # files roll between segments: segments of one episode each (64 frames) to roll at 0.3 MB
+    out = export(tool, src, tmp_path / "lossless", *LOSSLESS, "--lerobot-video-file-mb", "0.3",
+                 "--lerobot-segment-frames", "1")
     root = out / "training"
     assert len(list((root / "videos" / "observation.images.static").glob("*/*.mp4"))) >= 2
     check_dataset(root, src / "training", "annotations", videos="lossless", cache=tmp_path / "cache")
@@ -295,10 +297,6 @@ def test_bad_input_never_leaves_a_half_written_dataset(tool, tmp_path):
     r = tool("convert", src, "--out", out, "--to", "lerobot", "--tactile", "--force", check=False)
     assert r.returncode == 2 and "leaves depth and tactile images out" in r.stderr
     assert_untouched(out, before)
-    # no sharding yet
-    r = tool("convert", src, "--out", tmp_path / "sh", "--to", "lerobot", "--num-shards", "2", "--shard-index", "0",
-             check=False)
-    assert r.returncode == 2 and "does not shard" in r.stderr and not (tmp_path / "sh" / "lerobot").exists()
 
 
 def run_with_path(tool, path_dirs, *args):

@@ -100,7 +100,8 @@ echo "slurm: node $HOST idle ($(sinfo -V))"
 DATA="$DIR/data"
 "$PY" fixtures/make_fixtures.py --cluster "$DATA" 2>/dev/null
 opts() { "$PY" -c "import sys; sys.path.insert(0, 'tests/python'); import cluster_check as c; print(' '.join(c.$1))"; }
-export CONVERT_OPTS="$(opts CONVERT)" WINDOWS_OPTS="$(opts WINDOWS)" STATS_OPTS="$(opts STATS)"
+# convert exports LeRobot too (the sharded LeRobot export and its merge, lossless videos)
+export CONVERT_OPTS="$(opts CONVERT) $(opts LEROBOT)" WINDOWS_OPTS="$(opts WINDOWS)" STATS_OPTS="$(opts STATS)"
 # shellcheck disable=SC2086
 {
   "$EXE" convert "$DATA" --out "$DIR/single" --quiet $CONVERT_OPTS

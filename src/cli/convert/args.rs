@@ -99,6 +99,15 @@ pub struct Args {
     /// LeRobot videos: encoder preset (default: 12 for libsvtav1, as LeRobot; ffmpeg's otherwise)
     #[arg(long)]
     pub video_preset: Option<String>,
+    /// LeRobot videos: consecutive episodes are encoded together in segments of at least this
+    /// many frames (the unit of parallel encoding, of shards and of a video file's roll)
+    #[arg(long, default_value_t = crate::sink::lerobot::segments::DEFAULT_FRAMES,
+          value_parser = clap::value_parser!(u64).range(1..))]
+    pub lerobot_segment_frames: u64,
+    /// LeRobot videos: segments encoded at once, one ffmpeg per camera each (0: one per core);
+    /// the output is the same for any value
+    #[arg(long, default_value_t = 0)]
+    pub jobs: usize,
     /// Replace the files an earlier convert wrote into OUT (per its manifest; other files are
     /// never touched), once the new output is complete
     #[arg(long)]

@@ -40,12 +40,6 @@ pub fn run(a: Args) -> Result<ExitCode> {
             "--tactile is for MCAP: the LeRobot export leaves depth and tactile images out (docs/lerobot.md)",
         ));
     }
-    if has(Target::Lerobot) && a.num_shards.is_some() {
-        return Err(Error::msg(
-            "--to lerobot does not shard yet: run it without --num-shards (LeRobot's episode and \
-             frame indices run across the whole dataset)",
-        ));
-    }
     let video = (has(Target::Lerobot) && a.images == mcap_sink::Images::Raw).then(|| {
         lerobot::video::VideoOptions {
             codec: a.video_codec.clone(),
@@ -85,6 +79,11 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 chunks_size: a.lerobot_chunk_size,
                 data_files_size_in_mb: a.lerobot_data_file_mb,
                 video_files_size_in_mb: a.lerobot_video_file_mb,
+                segment_frames: a.lerobot_segment_frames,
+                jobs: match a.jobs {
+                    0 => rayon::current_num_threads(),
+                    n => n,
+                },
                 source: String::new(),
             },
         }));
@@ -168,5 +167,15 @@ fn fingerprint(a: &Args) -> Value {
         "mcap_max_frames": mcap_max(a),
         "mcap_compression": format!("{:?}", a.mcap_compression).to_lowercase(),
         "mcap_zstd_level": a.mcap_zstd_level,
+        "lerobot": {
+            "episodes": a.lerobot_episodes,
+            "task": a.lerobot_task,
+            "action": a.lerobot_action,
+            "chunk_size": a.lerobot_chunk_size,
+            "data_file_mb": a.lerobot_data_file_mb,
+            "video_file_mb": a.lerobot_video_file_mb,
+            "segment_frames": a.lerobot_segment_frames,
+            "video": [&a.video_codec, &a.video_pix_fmt, a.video_crf, a.video_gop, &a.video_preset],
+        },
     })
 }

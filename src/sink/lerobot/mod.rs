@@ -5,9 +5,13 @@
 //! `meta/episodes/chunk-XXX/file-XXX.parquet`, `data/chunk-XXX/file-XXX.parquet` and, with cameras,
 //! `videos/<key>/chunk-XXX/file-XXX.mp4`. Episodes are written in order, frames read in parallel by
 //! a reader thread while this one writes; files roll between episodes at the size limits, as
-//! LeRobot's writer rolls them.
+//! LeRobot's writer rolls them. With videos, episodes are encoded in segments, several at once
+//! (`segments`); a shard writes its share of the episodes numbered as in the whole dataset, and
+//! `merge` joins the shards into the single run's dataset.
 
 pub mod episodes;
+pub mod merge;
+pub mod segments;
 pub mod stats;
 mod tables;
 pub mod video;
@@ -22,13 +26,14 @@ use serde_json::{json, Value};
 
 use crate::error::{Error, IoContext, Result};
 use crate::model::{BlockOrder, Frame};
+use crate::pipeline::shard::Shard;
 use crate::schema;
 use crate::sink::parquet::TableWriter;
 use crate::sink::{write_json, Written};
 use crate::source::calvin::npz::{self, Key};
 use crate::source::{FrameStore, Split};
 use episodes::{Layout, Plan, TaskText};
-use video::{Encoder, VideoOptions};
+use video::VideoOptions;
 
 pub const CODEBASE_VERSION: &str = "v3.0";
 pub const FPS: u32 = 30;
@@ -36,7 +41,9 @@ pub const ROBOT_TYPE: &str = "franka";
 const CHUNK_FILE: &str = "chunk-{chunk_index:03d}/file-{file_index:03d}";
 
 /// `--lerobot-action`
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "lowercase")]
 pub enum Action {
     /// CALVIN's rel_actions (scaled, clipped relative TCP motion + gripper)
@@ -57,6 +64,10 @@ pub struct Options {
     /// MB (2^20 bytes); fractions allowed (tests roll files on small data).
     pub data_files_size_in_mb: f64,
     pub video_files_size_in_mb: f64,
+    /// Video segments hold at least this many frames (docs/lerobot.md).
+    pub segment_frames: u64,
+    /// Segments encoded at once (each by one ffmpeg per camera).
+    pub jobs: usize,
     pub source: String,
 }
 
@@ -87,8 +98,12 @@ struct Feature {
 /// Every feature of the dataset in info.json's order: the one list the data columns, the stats
 /// and info.json are made from.
 fn features(o: &Options) -> Vec<Feature> {
+    features_of(o.action, o.video.is_some())
+}
+
+fn features_of(action: Action, video: bool) -> Vec<Feature> {
     let names = |v: Vec<schema::Field>| Some(v.into_iter().map(|f| f.name).collect());
-    let action = match o.action {
+    let action = match action {
         Action::Relative => schema::rel_action(),
         Action::Absolute => schema::action(),
     };
@@ -109,7 +124,7 @@ fn features(o: &Options) -> Vec<Feature> {
             names: names(action),
         },
     ];
-    if o.video.is_some() {
+    if video {
         for (i, (name, _)) in CAMERAS.iter().enumerate() {
             v.push(Feature {
                 name,
@@ -174,8 +189,8 @@ fn frame_values(o: &Options, fr: &Frame, scene: crate::model::Scene) -> [Vec<f32
 }
 
 /// `(chunk, file)` of a rolled file series.
-#[derive(Debug, Clone, Copy, Default)]
-struct At {
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct At {
     chunk: u64,
     file: u64,
 }
@@ -201,92 +216,67 @@ impl At {
     }
 }
 
-/// The data files: rolled between episodes when the next episode would pass the size limit
-/// (estimated from the uncompressed row width, as LeRobot estimates from its files).
+/// The file number `n` of a rolled series as `(chunk, file)`.
+fn nth(n: u64, chunks_size: u64) -> At {
+    At {
+        chunk: n / chunks_size.max(1),
+        file: n % chunks_size.max(1),
+    }
+}
+
+/// The data file of every episode: a file rolls before the episode that would take it past
+/// `max_rows` (LeRobot's rule), so it depends on the episode lengths alone and a shard knows
+/// where each of its episodes goes.
+fn data_files_of(lengths: &[u64], max_rows: u64, chunks_size: u64) -> Vec<At> {
+    let (mut n, mut rows) = (0u64, 0u64);
+    lengths
+        .iter()
+        .enumerate()
+        .map(|(k, &len)| {
+            if k > 0 && rows + len > max_rows {
+                n += 1;
+                rows = 0;
+            }
+            rows += len;
+            nth(n, chunks_size)
+        })
+        .collect()
+}
+
+/// The data files; a shard writes its rows of each file it touches under the file's name.
 struct DataFiles {
     base: PathBuf,
     schema: SchemaRef,
-    at: At,
-    rows: u64,
-    max_rows: u64,
-    chunks_size: u64,
-    writer: Option<TableWriter>,
+    at: Vec<At>,
+    open: Option<(At, TableWriter)>,
     written: Vec<Written>,
 }
 
 impl DataFiles {
-    fn start_episode(&mut self, len: u64) -> Result<At> {
-        if self.writer.is_some() && self.rows + len > self.max_rows {
-            self.written
-                .push(self.writer.take().expect("open").finish()?);
-            self.at = self.at.next(self.chunks_size);
-            self.rows = 0;
+    fn start_episode(&mut self, e: usize) -> Result<At> {
+        let at = self.at[e];
+        if self.open.as_ref().is_some_and(|(a, _)| *a != at) {
+            let (_, w) = self.open.take().expect("open");
+            self.written.push(w.finish()?);
         }
-        if self.writer.is_none() {
-            let p = self.at.path(&self.base, "parquet");
+        if self.open.is_none() {
+            let p = at.path(&self.base, "parquet");
             let dir = p.parent().expect("chunk folder");
             crate::fsx::create_dir_all(dir)?;
-            self.writer = Some(TableWriter::create(&p, self.schema.clone(), 1 << 16)?);
+            self.open = Some((at, TableWriter::create(&p, self.schema.clone(), 1 << 16)?));
         }
-        self.rows += len;
-        Ok(self.at)
+        Ok(at)
+    }
+
+    fn writer(&mut self) -> &mut TableWriter {
+        &mut self.open.as_mut().expect("open").1
     }
 
     fn finish(mut self) -> Result<Vec<Written>> {
-        if let Some(w) = self.writer.take() {
+        if let Some((_, w)) = self.open.take() {
             self.written.push(w.finish()?);
         }
         Ok(self.written)
-    }
-}
-
-/// One camera's video files, rolled between episodes at the size limit.
-struct VideoFiles {
-    base: PathBuf,
-    at: At,
-    width: u32,
-    height: u32,
-    limit: f64,
-    chunks_size: u64,
-    enc: Option<Encoder>,
-    written: Vec<Written>,
-    info: Option<Value>,
-}
-
-impl VideoFiles {
-    /// Where the episode starts: its file and the time of its first frame in it.
-    fn start_episode(&mut self, len: u64, o: &VideoOptions) -> Result<(At, f64)> {
-        if let Some(e) = &self.enc {
-            let per_frame = e.bytes_so_far() as f64 / e.frames.max(1) as f64;
-            if e.bytes_so_far() as f64 + per_frame * len as f64 >= self.limit {
-                self.close(o)?;
-                self.at = self.at.next(self.chunks_size);
-            }
-        }
-        if self.enc.is_none() {
-            let p = self.at.path(&self.base, "mp4");
-            let dir = p.parent().expect("chunk folder");
-            crate::fsx::create_dir_all(dir)?;
-            self.enc = Some(Encoder::start(&p, self.width, self.height, FPS, o)?);
-        }
-        let frames = self.enc.as_ref().expect("open").frames;
-        Ok((self.at, frames as f64 / FPS as f64))
-    }
-
-    fn close(&mut self, o: &VideoOptions) -> Result<()> {
-        if let Some(e) = self.enc.take() {
-            let (path, frames) = (e.path().to_path_buf(), e.frames);
-            let bytes = e.finish()?;
-            if self.info.is_none() {
-                self.info = Some(video::probe(&path, o, self.width, self.height, FPS));
-            }
-            self.written.push(Written {
-                path: path.display().to_string(),
-                rows: frames,
-                bytes,
-            });
-        }
-        Ok(())
     }
 }
 
@@ -382,6 +372,50 @@ impl Totals {
             .collect()
     }
 
+    /// A shard's totals for the merge: per column its exact sums and how many (value, count)
+    /// runs follow in the values file; the runs of every column in order.
+    fn shard_record(&mut self) -> (Vec<Value>, Vec<(f64, u64)>) {
+        let mut all = Vec::new();
+        let cols = self
+            .columns
+            .iter_mut()
+            .map(|(p, set)| {
+                let runs = set.runs();
+                let n = runs.len();
+                all.extend(runs);
+                json!({"partial": p.to_json(), "runs": n})
+            })
+            .collect();
+        (cols, all)
+    }
+
+    /// Shards' totals joined: sums merged exactly, values as one multiset.
+    fn absorb_shard(&mut self, cols: &[Value], runs: &[(f64, u64)]) -> Result<()> {
+        if cols.len() != self.columns.len() {
+            return Err(Error::msg(format!(
+                "a shard has statistics of {} columns, this dataset has {}",
+                cols.len(),
+                self.columns.len()
+            )));
+        }
+        let mut at = 0usize;
+        for ((p, set), c) in self.columns.iter_mut().zip(cols) {
+            // (an empty shard's min and max are infinite: null in JSON)
+            if c["partial"]["count"].as_u64() != Some(0) {
+                let q = crate::derive::stats::Partial::from_json(&c["partial"])
+                    .ok_or_else(|| Error::msg("a shard's column statistics are not readable"))?;
+                crate::derive::stats::Partial::merge(p, &q);
+            }
+            let n = c["runs"].as_u64().unwrap_or(0) as usize;
+            let part = runs
+                .get(at..at + n)
+                .ok_or_else(|| Error::msg("a shard's values file is shorter than its record"))?;
+            set.absorb_runs(part);
+            at += n;
+        }
+        Ok(())
+    }
+
     /// The dataset's summary per feature.
     fn finish(mut self, feats: &[Feature], img: &[stats::Image]) -> Vec<Summary> {
         let cols: Vec<stats::Stats> = self
@@ -423,22 +457,21 @@ fn width(f: &Feature) -> usize {
     }
 }
 
-/// A chunk of one episode's frames as read: state, and the camera frames when videos are on.
+/// A chunk of one episode's state frames as read.
 struct Chunk {
     episode: usize,
     frames: Vec<Frame>,
-    images: Vec<[Vec<u8>; 2]>,
 }
 
 /// Frames read per parallel batch (the camera frames of 128 frames are ~17 MB).
 const READ_CHUNK: u64 = 128;
 
-/// Read every episode's frames in order on a thread of its own (inflating in parallel on the
-/// rayon pool), handing chunks to `f` on this thread.
+/// Read the state frames of episodes `range` in order on a thread of its own (inflating in
+/// parallel on the rayon pool), handing chunks to `f` on this thread.
 fn read_episodes(
     s: &Split,
     plan: &Plan,
-    images: bool,
+    range: std::ops::Range<usize>,
     mut f: impl FnMut(Chunk) -> Result<()>,
 ) -> Result<()> {
     let stopped = || Error::msg("the writer stopped");
@@ -449,41 +482,22 @@ fn read_episodes(
         let overlapping = plan.episodes.iter().any(|e| e.annotation.is_some());
         let mut cache = FrameCache::default();
         scope.spawn(move || {
-            for (k, ep) in plan.episodes.iter().enumerate() {
+            for k in range {
+                let ep = &plan.episodes[k];
                 let rec = &s.episodes[ep.recording];
-                let r = if images {
-                    let FrameStore::Npz(dir) = &s.store else {
-                        unreachable!("checked by write_split")
-                    };
-                    read_images(&s.tree, dir, ep.first, ep.last, |frames, images| {
-                        tx.send(Ok(Chunk {
-                            episode: k,
-                            frames,
-                            images,
-                        }))
-                        .map_err(|_| stopped())
-                    })
-                } else if overlapping {
+                let send = |frames: &[Frame]| {
+                    tx.send(Ok(Chunk {
+                        episode: k,
+                        frames: frames.to_vec(),
+                    }))
+                    .map_err(|_| stopped())
+                };
+                let r = if overlapping {
                     cache.frames(s, ep).and_then(|frames| {
-                        for c in frames.chunks((READ_CHUNK * 4) as usize) {
-                            tx.send(Ok(Chunk {
-                                episode: k,
-                                frames: c.to_vec(),
-                                images: Vec::new(),
-                            }))
-                            .map_err(|_| stopped())?;
-                        }
-                        Ok(())
+                        frames.chunks((READ_CHUNK * 4) as usize).try_for_each(send)
                     })
                 } else {
-                    s.for_each_chunk_in(rec, ep.first, ep.last, READ_CHUNK * 4, |c| {
-                        tx.send(Ok(Chunk {
-                            episode: k,
-                            frames: c.to_vec(),
-                            images: Vec::new(),
-                        }))
-                        .map_err(|_| stopped())
-                    })
+                    s.for_each_chunk_in(rec, ep.first, ep.last, READ_CHUNK * 4, send)
                 };
                 if let Err(e) = r {
                     let _ = tx.send(Err(e));
@@ -615,28 +629,193 @@ fn fixed_list(values: Vec<f32>, n: usize) -> ArrayRef {
     ))
 }
 
-/// Write one split as a LeRobot dataset into `root`; returns every file written.
+/// What a shard writes of a split beside its rows (`meta/calvin_shard.json`, read by merge).
+pub const SHARD_JSON: &str = "calvin_shard.json";
+/// Its values for the exact quantiles: float64 `[n, 2]` (value, count) runs per column.
+pub const SHARD_VALUES: &str = "calvin_shard_values.npy";
+/// A shard's encoded segments: `segments/<camera>/segment-NNNNNN.mp4`.
+pub const SEGMENTS: &str = "segments";
+
+/// Write one split as a LeRobot dataset into `root` (a shard: its share of the episodes, to be
+/// merged); returns every file written.
 pub fn write_split(
     s: &Split,
     o: &Options,
     root: &Path,
+    shard: Option<Shard>,
     progress: &dyn Fn(u64),
     warn: &dyn Fn(String),
 ) -> Result<Vec<Written>> {
     let plan = plan_split(s, o, warn)?;
-    let mut w = SplitWriter::open(s, o, root, &plan);
-    read_episodes(s, &plan, o.video.is_some(), |c| {
-        if w.rows.len() == c.episode {
-            w.end_episode()?;
-            w.start_episode(c.episode)?;
+    let lengths: Vec<u64> = plan.episodes.iter().map(|e| e.len()).collect();
+    // The units a shard takes whole: segments with videos, episodes without.
+    let units: Vec<(usize, usize)> = match o.video {
+        Some(_) => segments::segments(&lengths, o.segment_frames),
+        None => (0..lengths.len()).map(|k| (k, k + 1)).collect(),
+    };
+    let (u0, u1) = match shard {
+        Some(sh) => {
+            let w: Vec<u64> = units
+                .iter()
+                .map(|&(a, b)| lengths[a..b].iter().sum())
+                .collect();
+            segments::share(&w, sh)
         }
-        w.write_data(&c)?;
-        w.encode_images(&c)?;
-        progress(c.frames.len() as u64);
-        Ok(())
-    })?;
-    w.end_episode()?;
-    w.finish()
+        None => (0, units.len()),
+    };
+    // (an empty share sits where the next shard's starts)
+    let at = |u: usize| units.get(u).map_or(plan.episodes.len(), |x| x.0);
+    let eps = at(u0)..at(u1);
+    let mut w = SplitWriter::open(s, o, root, &plan, &lengths, eps.start, shard.is_some());
+    if o.video.is_some() {
+        encode_segments(s, o, &plan, &units, u0..u1, &w.segment_dirs(), |seg| {
+            w.segment(seg, progress)
+        })?;
+    } else {
+        read_episodes(s, &plan, eps.clone(), |c| {
+            if w.rows.len() == c.episode - w.first_episode {
+                w.end_episode()?;
+                w.start_episode(c.episode, Vec::new())?;
+            }
+            w.write_data(&c)?;
+            progress(c.frames.len() as u64);
+            Ok(())
+        })?;
+        w.end_episode()?;
+    }
+    w.finish(&units[u0..u1])
+}
+
+/// One episode of an encoded segment: its state frames and per-camera pixel histograms.
+struct EpisodeFrames {
+    frames: Vec<Frame>,
+    hist: Vec<stats::Image>,
+}
+
+/// One segment, encoded: its episodes (plan indices from `first`) and its files per camera.
+struct Segment {
+    index: usize,
+    first: usize,
+    episodes: Vec<EpisodeFrames>,
+    files: Vec<segments::Encoded>,
+}
+
+/// Encode segments `range` of `units`, up to `o.jobs` at once (each: read its frames, both
+/// cameras into their own ffmpeg), handing each finished segment to `f` in order.
+fn encode_segments(
+    s: &Split,
+    o: &Options,
+    plan: &Plan,
+    units: &[(usize, usize)],
+    range: std::ops::Range<usize>,
+    dirs: &[PathBuf],
+    mut f: impl FnMut(Segment) -> Result<()>,
+) -> Result<()> {
+    let FrameStore::Npz(dir) = &s.store else {
+        unreachable!("checked by plan_split")
+    };
+    let vo = o.video.as_ref().expect("videos");
+    let sizes: Vec<(u32, u32)> = CAMERAS
+        .iter()
+        .map(|(_, k)| (k.shape[1] as u32, k.shape[0] as u32))
+        .collect();
+    let next = std::sync::atomic::AtomicUsize::new(range.start);
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    let one = |i: usize| -> Result<Segment> {
+        let (a, b) = units[i];
+        let mut enc = segments::start(dirs, i, &sizes, vo)?;
+        let mut episodes = Vec::with_capacity(b - a);
+        for ep in &plan.episodes[a..b] {
+            let mut e = EpisodeFrames {
+                frames: Vec::with_capacity(ep.len() as usize),
+                hist: vec![stats::Image::default(); CAMERAS.len()],
+            };
+            read_images(&s.tree, dir, ep.first, ep.last, |frames, images| {
+                for (cam, en) in enc.iter_mut().enumerate() {
+                    let h = images
+                        .par_iter()
+                        .map(|im| {
+                            let mut h = stats::Image::default();
+                            h.add(&im[cam]);
+                            h
+                        })
+                        .reduce(stats::Image::default, |mut x, y| {
+                            x.absorb(&y);
+                            x
+                        });
+                    e.hist[cam].absorb(&h);
+                    for im in &images {
+                        // A signal stops the run within a frame's encoding.
+                        crate::cancel::check()?;
+                        en.push(&im[cam])?;
+                    }
+                }
+                e.frames.extend(frames);
+                Ok(())
+            })?;
+            episodes.push(e);
+        }
+        let frames: u64 = plan.episodes[a..b].iter().map(|e| e.len()).sum();
+        let files = enc
+            .into_iter()
+            .map(|en| {
+                let path = en.path().to_path_buf();
+                en.finish().map(|bytes| segments::Encoded {
+                    path,
+                    bytes,
+                    frames,
+                })
+            })
+            .collect::<Result<_>>()?;
+        Ok(Segment {
+            index: i,
+            first: a,
+            episodes,
+            files,
+        })
+    };
+    let jobs = o.jobs.max(1).min(range.len().max(1));
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::channel::<Result<Segment>>();
+        for _ in 0..jobs {
+            let tx = tx.clone();
+            let (next, stop, one) = (&next, &stop, &one);
+            scope.spawn(move || loop {
+                use std::sync::atomic::Ordering::SeqCst;
+                let i = next.fetch_add(1, SeqCst);
+                if i >= range.end || stop.load(SeqCst) {
+                    return;
+                }
+                let r = one(i);
+                let failed = r.is_err();
+                if tx.send(r).is_err() || failed {
+                    stop.store(true, SeqCst);
+                    return;
+                }
+            });
+        }
+        drop(tx);
+        // Segments finish out of order: each is handed on when all before it are.
+        let mut waiting = std::collections::BTreeMap::new();
+        let mut want = range.start;
+        let r = (|| {
+            for seg in &rx {
+                let seg = seg?;
+                waiting.insert(seg.index, seg);
+                while let Some(seg) = waiting.remove(&want) {
+                    f(seg)?;
+                    want += 1;
+                }
+            }
+            Ok(())
+        })();
+        if r.is_err() {
+            stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        }
+        // (the workers end: they see `stop`, or the receiver is dropped with the scope)
+        drop(rx);
+        r
+    })
 }
 
 /// The split's LeRobot episodes, refusing videos from a source without camera frames and
@@ -663,18 +842,51 @@ fn plan_split(s: &Split, o: &Options, warn: &dyn Fn(String)) -> Result<Plan> {
     Ok(plan)
 }
 
+/// The skeleton of every episode's row (no statistics, no videos): what the annotations table
+/// needs of the episodes, the same in every shard.
+fn skeleton_rows(s: &Split, plan: &Plan) -> Vec<EpisodeRow> {
+    let mut from = 0;
+    plan.episodes
+        .iter()
+        .map(|ep| {
+            let r = EpisodeRow {
+                length: ep.len(),
+                tasks: Vec::new(),
+                data: At::default(),
+                from,
+                videos: Vec::new(),
+                recording: ep.recording,
+                scene: s.episodes[ep.recording].scene.letter(),
+                first_frame: ep.first,
+                last_frame: ep.last,
+                annotation: ep.annotation,
+                stats: Vec::new(),
+            };
+            from += ep.len();
+            r
+        })
+        .collect()
+}
+
 /// One split's dataset as it is written: the data and video files, the episodes so far, and
 /// the statistics of the current episode and of the whole split.
 struct SplitWriter<'a> {
     s: &'a Split,
     o: &'a Options,
     plan: &'a Plan,
+    root: PathBuf,
     meta: PathBuf,
     feats: Vec<Feature>,
     schema: SchemaRef,
     data: DataFiles,
-    videos: Vec<VideoFiles>,
+    /// A single run's video files per camera (a shard keeps its segments for the merge).
+    placers: Vec<segments::Placer>,
+    sharded: bool,
+    /// The plan index of `rows[0]`.
+    first_episode: usize,
     rows: Vec<EpisodeRow>,
+    /// Rows whose statistics are done.
+    ended: usize,
     /// The dataset's frame index of the next frame.
     index: u64,
     /// The current episode's stored values per non-video column, in row order; at its end
@@ -685,10 +897,21 @@ struct SplitWriter<'a> {
     hist: Vec<stats::Image>,
     all_images: Vec<stats::Image>,
     table: tables::EpisodesTable,
+    /// Per camera, the shard's segments as encoded (index, frames, bytes).
+    segs: Vec<(usize, u64, Vec<u64>)>,
 }
 
 impl<'a> SplitWriter<'a> {
-    fn open(s: &'a Split, o: &'a Options, root: &Path, plan: &'a Plan) -> SplitWriter<'a> {
+    #[allow(clippy::too_many_arguments)]
+    fn open(
+        s: &'a Split,
+        o: &'a Options,
+        root: &Path,
+        plan: &'a Plan,
+        lengths: &[u64],
+        first_episode: usize,
+        sharded: bool,
+    ) -> SplitWriter<'a> {
         let feats = features(o);
         let schema = data_schema(&feats);
         // Uncompressed bytes of a data row: 4 per float32, 8 per int64.
@@ -701,63 +924,115 @@ impl<'a> SplitWriter<'a> {
                 Kind::Video(_) => 0,
             })
             .sum();
+        let max_rows = ((mib(o.data_files_size_in_mb) / row_bytes as f64) as u64).max(1);
         let data = DataFiles {
             base: root.join("data"),
             schema: schema.clone(),
-            at: At::default(),
-            rows: 0,
-            max_rows: ((mib(o.data_files_size_in_mb) / row_bytes as f64) as u64).max(1),
-            chunks_size: o.chunks_size,
-            writer: None,
+            at: data_files_of(lengths, max_rows, o.chunks_size),
+            open: None,
             written: Vec::new(),
         };
-        let videos: Vec<VideoFiles> = match &o.video {
-            None => Vec::new(),
-            Some(_) => CAMERAS
+        let placers = match (&o.video, sharded) {
+            (Some(_), false) => CAMERAS
                 .iter()
-                .map(|(name, key)| VideoFiles {
-                    base: root.join("videos").join(name),
-                    at: At::default(),
-                    width: key.shape[1] as u32,
-                    height: key.shape[0] as u32,
-                    limit: mib(o.video_files_size_in_mb),
-                    chunks_size: o.chunks_size,
-                    enc: None,
-                    written: Vec::new(),
-                    info: None,
+                .map(|(name, _)| {
+                    segments::Placer::new(
+                        &root.join("videos").join(name),
+                        mib(o.video_files_size_in_mb),
+                        o.chunks_size,
+                        true,
+                    )
                 })
                 .collect(),
+            _ => Vec::new(),
         };
         let meta = root.join("meta");
         let ncols = feats.iter().map(width).sum();
+        let ncams = if o.video.is_some() { CAMERAS.len() } else { 0 };
         SplitWriter {
             s,
             o,
             plan,
-            table: tables::EpisodesTable::new(&meta.join("episodes"), &feats, o),
+            root: root.to_path_buf(),
+            table: tables::EpisodesTable::new(&meta.join("episodes"), &feats, o, first_episode),
             meta,
             values: vec![Vec::new(); ncols],
             totals: Totals::new(&feats),
-            hist: vec![stats::Image::default(); videos.len()],
-            all_images: vec![stats::Image::default(); videos.len()],
-            rows: Vec::with_capacity(plan.episodes.len()),
-            index: 0,
+            hist: vec![stats::Image::default(); ncams],
+            all_images: vec![stats::Image::default(); ncams],
+            rows: Vec::new(),
+            ended: 0,
+            index: lengths[..first_episode].iter().sum(),
+            first_episode,
             feats,
             schema,
             data,
-            videos,
+            placers,
+            sharded,
+            segs: Vec::new(),
         }
     }
 
+    /// Where segments are encoded: a shard's own folder, or a hidden one a single run empties.
+    fn segment_dirs(&self) -> Vec<PathBuf> {
+        let base = if self.sharded {
+            self.root.join(SEGMENTS)
+        } else {
+            self.root.join(".segments")
+        };
+        CAMERAS.iter().map(|(name, _)| base.join(name)).collect()
+    }
+
+    /// A finished segment: placed in its video files (a single run) and its episodes written.
+    fn segment(&mut self, seg: Segment, progress: &dyn Fn(u64)) -> Result<()> {
+        let mut placed = Vec::new();
+        for (cam, file) in seg.files.iter().enumerate() {
+            placed.push(match self.placers.get_mut(cam) {
+                Some(p) => p.add(file)?,
+                // a shard: the segment itself stands for its file, merge places it
+                None => (
+                    At {
+                        chunk: 0,
+                        file: seg.index as u64,
+                    },
+                    0,
+                ),
+            });
+        }
+        if self.sharded {
+            self.segs.push((
+                seg.index,
+                seg.files.first().map_or(0, |f| f.frames),
+                seg.files.iter().map(|f| f.bytes).collect(),
+            ));
+        }
+        let mut within = 0u64;
+        for (k, ep) in seg.episodes.into_iter().enumerate() {
+            let e = seg.first + k;
+            let vids = placed
+                .iter()
+                .map(|&(at, before)| (at, (before + within) as f64 / FPS as f64))
+                .collect();
+            self.start_episode(e, vids)?;
+            for c in ep.frames.chunks((READ_CHUNK * 4) as usize) {
+                self.write_data(&Chunk {
+                    episode: e,
+                    frames: c.to_vec(),
+                })?;
+            }
+            self.hist = ep.hist;
+            progress(ep.frames.len() as u64);
+            within += self.plan.episodes[e].len();
+            self.end_episode()?;
+        }
+        Ok(())
+    }
+
     /// Episode `e` of the plan begins: its place in the data and video files.
-    fn start_episode(&mut self, e: usize) -> Result<()> {
+    fn start_episode(&mut self, e: usize, videos: Vec<(At, f64)>) -> Result<()> {
         let ep = &self.plan.episodes[e];
         let rec = &self.s.episodes[ep.recording];
-        let at = self.data.start_episode(ep.len())?;
-        let mut vids = Vec::new();
-        for v in &mut self.videos {
-            vids.push(v.start_episode(ep.len(), self.o.video.as_ref().expect("videos"))?);
-        }
+        let at = self.data.start_episode(e)?;
         self.rows.push(EpisodeRow {
             length: ep.len(),
             tasks: ep
@@ -767,7 +1042,7 @@ impl<'a> SplitWriter<'a> {
                 .collect(),
             data: at,
             from: self.index,
-            videos: vids,
+            videos,
             recording: ep.recording,
             scene: rec.scene.letter(),
             first_frame: ep.first,
@@ -780,6 +1055,10 @@ impl<'a> SplitWriter<'a> {
 
     /// The last episode of `rows` is complete: its statistics, then the episodes table.
     fn end_episode(&mut self) -> Result<()> {
+        if self.ended == self.rows.len() {
+            return Ok(());
+        }
+        self.ended = self.rows.len();
         if let Some(r) = self.rows.last_mut() {
             r.stats = self
                 .totals
@@ -841,47 +1120,28 @@ impl<'a> SplitWriter<'a> {
         }
         let batch = RecordBatch::try_new(self.schema.clone(), arrays)
             .map_err(|e| Error::msg(format!("internal error: data batch: {e}")))?;
-        self.data.writer.as_mut().expect("open").write(&batch)
-    }
-
-    /// A chunk's camera frames into each camera's encoder, and into its pixel histogram.
-    fn encode_images(&mut self, c: &Chunk) -> Result<()> {
-        for (cam, v) in self.videos.iter_mut().enumerate() {
-            let h = c
-                .images
-                .par_iter()
-                .map(|im| {
-                    let mut h = stats::Image::default();
-                    h.add(&im[cam]);
-                    h
-                })
-                .reduce(stats::Image::default, |mut a, b| {
-                    a.absorb(&b);
-                    a
-                });
-            self.hist[cam].absorb(&h);
-            let enc = v.enc.as_mut().expect("open");
-            for im in &c.images {
-                // A signal stops the run within a frame's encoding, not after the queued chunks.
-                crate::cancel::check()?;
-                enc.push(&im[cam])?;
-            }
-        }
-        Ok(())
+        self.data.writer().write(&batch)
     }
 
     /// Close the data and video files, then the meta folder: episodes, tasks, annotations,
-    /// stats.json, info.json and calvin.json.
-    fn finish(mut self) -> Result<Vec<Written>> {
+    /// and a single run's stats.json and info.json, or a shard's record for the merge.
+    fn finish(mut self, units: &[(usize, usize)]) -> Result<Vec<Written>> {
         drop(std::mem::take(&mut self.values));
         let (s, o, meta) = (self.s, self.o, self.meta.clone());
-        let total = self.totals.finish(&self.feats, &self.all_images);
         let mut written = self.data.finish()?;
         let mut video_info = Vec::new();
-        for v in &mut self.videos {
-            v.close(o.video.as_ref().expect("videos"))?;
-            written.append(&mut v.written);
-            video_info.push(v.info.take().unwrap_or(Value::Null));
+        for (p, (_, key)) in self.placers.iter_mut().zip(CAMERAS) {
+            p.close()?;
+            written.extend(p.written.iter().cloned());
+            let vo = o.video.as_ref().expect("videos");
+            let (w, h) = (key.shape[1] as u32, key.shape[0] as u32);
+            video_info.push(match p.first_file() {
+                Some(f) => video::probe(&f, vo, w, h, FPS),
+                None => Value::Null,
+            });
+        }
+        if !self.sharded && o.video.is_some() {
+            let _ = std::fs::remove_dir_all(self.root.join(".segments"));
         }
         written.extend(self.table.finish(&self.feats, &mut self.rows, o)?);
         crate::fsx::create_dir_all(&meta)?;
@@ -893,26 +1153,50 @@ impl<'a> SplitWriter<'a> {
             &meta.join("calvin_annotations.parquet"),
             s,
             self.plan,
-            &self.rows,
+            &skeleton_rows(s, self.plan),
         )?);
-        let mut st = serde_json::Map::new();
-        for (f, sum) in self.feats.iter().zip(&total) {
-            let image = matches!(f.kind, Kind::Video(_));
-            st.insert(f.name.to_string(), stats::to_json(sum, image));
+        let episodes = self.plan.episodes.len();
+        let frames: u64 = self.plan.episodes.iter().map(|e| e.len()).sum();
+        let mut json_files = vec!["calvin.json"];
+        if self.sharded {
+            // The merge probes the files it makes for each camera's codec.
+            let vi = vec![Value::Null; self.hist.len()];
+            let info = info_json(s, o, &self.feats, &vi, episodes, frames, self.plan);
+            let (cols, runs) = self.totals.shard_record();
+            let mut npy = crate::sink::npy::NpyWriter::create(
+                &meta.join(SHARD_VALUES),
+                "<f8",
+                &[runs.len() as u64, 2],
+            )?;
+            for (v, c) in runs {
+                npy.push_f64(&[v, c as f64])?;
+            }
+            written.push(npy.finish()?);
+            let rec = json!({
+                "episodes": [self.first_episode, self.first_episode + self.rows.len()],
+                "total_episodes": episodes,
+                "total_frames": frames,
+                "units": [units.first().map_or(0, |u| u.0), units.last().map_or(0, |u| u.1)],
+                "segments": self.segs.iter().map(|(i, f, b)| json!({"index": i, "frames": f, "bytes": b})).collect::<Vec<_>>(),
+                "action": o.action,
+                "video": o.video.is_some(),
+                "chunks_size": o.chunks_size,
+                "video_files_size_in_mb": o.video_files_size_in_mb,
+                "info": info,
+                "columns": cols,
+                "images": self.all_images.iter().map(|i| json!({"frames": i.frames, "hist": i.hist.iter().map(|h| h.to_vec()).collect::<Vec<_>>()})).collect::<Vec<_>>(),
+            });
+            write_json(&meta.join(SHARD_JSON), &rec)?;
+            json_files.push(SHARD_JSON);
+        } else {
+            let total = self.totals.finish(&self.feats, &self.all_images);
+            write_json(&meta.join("stats.json"), &stats_json(&self.feats, &total))?;
+            let info = info_json(s, o, &self.feats, &video_info, episodes, frames, self.plan);
+            write_json(&meta.join("info.json"), &info)?;
+            json_files.extend(["stats.json", "info.json"]);
         }
-        write_json(&meta.join("stats.json"), &Value::Object(st))?;
-        let info = info_json(
-            s,
-            o,
-            &self.feats,
-            &video_info,
-            self.rows.len(),
-            self.index,
-            self.plan,
-        );
-        write_json(&meta.join("info.json"), &info)?;
         write_json(&meta.join("calvin.json"), &calvin_json(s, o, self.plan))?;
-        for f in ["stats.json", "info.json", "calvin.json"] {
+        for f in json_files {
             let p = meta.join(f);
             let bytes = std::fs::metadata(&p).at(&p)?.len();
             written.push(Written {
@@ -921,8 +1205,34 @@ impl<'a> SplitWriter<'a> {
                 bytes,
             });
         }
+        if self.sharded {
+            let d = self.root.join(SEGMENTS);
+            {
+                if d.is_dir() {
+                    for f in crate::sink::output::files_below(&d, &d)? {
+                        let p = d.join(f);
+                        let bytes = std::fs::metadata(&p).at(&p)?.len();
+                        written.push(Written {
+                            path: p.display().to_string(),
+                            rows: 0,
+                            bytes,
+                        });
+                    }
+                }
+            }
+        }
         Ok(written)
     }
+}
+
+/// meta/stats.json from every feature's summary.
+fn stats_json(feats: &[Feature], total: &[Summary]) -> Value {
+    let mut st = serde_json::Map::new();
+    for (f, sum) in feats.iter().zip(total) {
+        let image = matches!(f.kind, Kind::Video(_));
+        st.insert(f.name.to_string(), stats::to_json(sum, image));
+    }
+    Value::Object(st)
 }
 
 /// meta/info.json: LeRobot's description of the dataset and its features.
@@ -1036,7 +1346,7 @@ impl crate::sink::Sink for LerobotSink {
             source: feed.source().to_string(),
             ..self.opts.clone()
         };
-        let w = write_split(s, &opts, &root, &|n| pb.inc(n), &|m| {
+        let w = write_split(s, &opts, &root, feed.shard(), &|n| pb.inc(n), &|m| {
             pb.suspend(|| eprintln!("warning: {m}"));
         });
         pb.finish_and_clear();

@@ -119,6 +119,30 @@ impl Multiset {
         }
     }
 
+    /// Every value as ascending (value, count) runs.
+    pub fn runs(&mut self) -> Vec<(f64, u64)> {
+        self.compact();
+        merged(
+            self.singles.iter().map(|&x| (x, 1)),
+            self.runs.iter().copied(),
+        )
+        .collect()
+    }
+
+    /// Another multiset's ascending runs joined in (a shard's, at a merge).
+    pub fn absorb_runs(&mut self, other: &[(f64, u64)]) {
+        self.compact();
+        let (singles, runs) = (
+            std::mem::take(&mut self.singles),
+            std::mem::take(&mut self.runs),
+        );
+        let old = merged(singles.into_iter().map(|x| (x, 1)), runs.into_iter());
+        let all: Vec<(f64, u64)> = merged(old, other.iter().copied()).collect();
+        for r in all {
+            self.push(r);
+        }
+    }
+
     pub fn count(&mut self) -> u64 {
         self.compact();
         self.singles.len() as u64 + self.runs.iter().map(|r| r.1).sum::<u64>()

@@ -59,6 +59,8 @@ pub(super) struct EpisodesTable {
     base: PathBuf,
     per_file: usize,
     at: At,
+    /// The dataset's episode index of `rows[0]` (a shard's first episode).
+    offset: usize,
     /// Rows before this one are written.
     first: usize,
     /// Rows in the open file.
@@ -68,10 +70,10 @@ pub(super) struct EpisodesTable {
 }
 
 /// Episode rows per row group of the episodes table.
-const EPISODE_BATCH: usize = 1024;
+pub(super) const EPISODE_BATCH: usize = 1024;
 
 impl EpisodesTable {
-    pub fn new(base: &Path, feats: &[Feature], o: &Options) -> EpisodesTable {
+    pub fn new(base: &Path, feats: &[Feature], o: &Options, offset: usize) -> EpisodesTable {
         // Uncompressed bytes per row: the stats dominate (10 values per dimension, 8 bytes each).
         let dims: usize = feats
             .iter()
@@ -81,13 +83,16 @@ impl EpisodesTable {
                 _ => 1,
             })
             .sum();
+        let per_file =
+            ((mib(o.data_files_size_in_mb) / (dims as f64 * 80.0 + 400.0)) as usize).max(1);
+        // Files hold `per_file` episodes each, so a shard knows the file of its first one.
         EpisodesTable {
             base: base.to_path_buf(),
-            per_file: ((mib(o.data_files_size_in_mb) / (dims as f64 * 80.0 + 400.0)) as usize)
-                .max(1),
-            at: At::default(),
+            per_file,
+            at: super::nth((offset / per_file) as u64, o.chunks_size),
+            offset,
             first: 0,
-            in_file: 0,
+            in_file: offset % per_file,
             writer: None,
             written: Vec::new(),
         }
@@ -132,7 +137,7 @@ impl EpisodesTable {
     }
 
     fn write(&mut self, feats: &[Feature], part: &mut [EpisodeRow], o: &Options) -> Result<()> {
-        let (first, at, base) = (self.first, self.at, &self.base);
+        let (first, at, base) = (self.offset + self.first, self.at, &self.base);
         let mut fields: Vec<Field> = Vec::new();
         let mut cols: Vec<ArrayRef> = Vec::new();
         let mut push = |name: String, a: ArrayRef| {

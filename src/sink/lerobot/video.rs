@@ -75,7 +75,10 @@ impl Encoder {
             }
             _ => {}
         }
-        cmd.args(["-f", "mp4"]).arg(&tmp);
+        // One tick a frame: segments joined by the concat demuxer keep exact k / 30 s timestamps
+        // (at ffmpeg's default 1/15360 each join drifts by ~10 ticks, past LeRobot's 1e-4 s).
+        cmd.args(["-video_track_timescale", &fps.to_string(), "-f", "mp4"])
+            .arg(&tmp);
         // Its own process group: a Ctrl-C in the terminal reaches calvin-tool alone, which stops
         // cleanly (src/cancel.rs) and then ends ffmpeg itself (Drop), instead of ffmpeg dying first.
         std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
@@ -180,6 +183,57 @@ impl Drop for Encoder {
         }
         let _ = std::fs::remove_file(&self.tmp);
     }
+}
+
+/// Join mp4 segments of one stream (same codec and size) into `dst` without re-encoding:
+/// ffmpeg's concat demuxer, stream copy; deterministic for the same segments.
+pub fn concat(parts: &[PathBuf], dst: &Path) -> Result<()> {
+    let tmp = temp_name(dst);
+    let list = temp_name(&dst.with_extension("txt"));
+    let mut text = String::new();
+    for p in parts {
+        let abs = std::path::absolute(p).at(p)?;
+        // the concat list's quoting: ' closes, \' is a literal quote
+        text += &format!(
+            "file '{}'\n",
+            abs.display().to_string().replace('\'', "'\\''")
+        );
+    }
+    crate::fsx::write_new(&list, text.as_bytes())?;
+    let mut cmd = Command::new("ffmpeg");
+    cmd.args(["-hide_banner", "-loglevel", "error", "-y"])
+        .args(["-f", "concat", "-safe", "0", "-i"])
+        .arg(&list)
+        .args(["-map", "0:v", "-c", "copy", "-video_track_timescale", "30"])
+        .args(["-f", "mp4"])
+        .arg(&tmp);
+    std::os::unix::process::CommandExt::process_group(&mut cmd, 0);
+    let child = cmd
+        .stdin(Stdio::null())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .map_err(|_| Error::new(dst, MISSING))?;
+    crate::cancel::register_child(child.id());
+    let pid = child.id();
+    let out = child.wait_with_output();
+    crate::cancel::unregister_child(pid);
+    let _ = std::fs::remove_file(&list);
+    let out = out.at(dst)?;
+    if !out.status.success() {
+        let _ = std::fs::remove_file(&tmp);
+        let err = String::from_utf8_lossy(&out.stderr);
+        return Err(Error::new(
+            dst,
+            format!(
+                "ffmpeg could not join {} segments ({}): {}",
+                parts.len(),
+                out.status,
+                err.trim().lines().last().unwrap_or("")
+            ),
+        ));
+    }
+    std::fs::rename(&tmp, dst).at(dst)
 }
 
 /// What `ffprobe` reports of a finished file's video stream: LeRobot's `info` block.

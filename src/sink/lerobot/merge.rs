@@ -1,0 +1,393 @@
+//! LeRobot shards back into the single run's dataset (`calvin-tool merge`, docs/cluster.md).
+//!
+//! A shard holds its share of a split's episodes, numbered as in the whole dataset: its rows of
+//! each data and episodes file under that file's name, its encoded video segments, and
+//! `meta/calvin_shard.json` with its exact sums and, in `calvin_shard_values.npy`, its values.
+//! Merging joins the pieces of each file in shard order, places the segments into video files
+//! by the single run's rule ([`super::segments::Placer`]) and writes the episodes' video columns
+//! from it, and computes stats.json from the joined sums and values: the single run's dataset.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use arrow::array::{Array, ArrayRef, Float64Array, Int64Array, RecordBatch};
+use serde_json::Value;
+
+use super::segments::{segment_path, Encoded, Placer};
+use super::{
+    features_of, mib, stats, stats_json, video, Action, At, Totals, CAMERAS, FPS, SEGMENTS,
+    SHARD_JSON, SHARD_VALUES,
+};
+use crate::error::{Error, IoContext, Result};
+use crate::sink::parquet::TableWriter;
+use crate::sink::{write_json, Written};
+
+/// One shard's part of one split.
+struct Part {
+    root: PathBuf,
+    rec: Value,
+    /// Its files, relative to `root`.
+    files: Vec<String>,
+}
+
+fn read_json(p: &Path) -> Result<Value> {
+    let text = crate::fsx::read_input_text(p).at(p)?;
+    serde_json::from_str(&text).map_err(|e| Error::new(p, format!("not valid JSON: {e}")))
+}
+
+/// A float64 `.npy` of `[n, 2]` rows as written by [`crate::sink::npy::NpyWriter`].
+fn read_runs(p: &Path) -> Result<Vec<(f64, u64)>> {
+    let b = std::fs::read(p).at(p)?;
+    let bad = || Error::new(p, "is not the float64 .npy a LeRobot shard writes");
+    if b.len() < 12 || &b[..6] != b"\x93NUMPY" {
+        return Err(bad());
+    }
+    let (start, hl) = match b[6] {
+        1 => (10, u16::from_le_bytes([b[8], b[9]]) as usize),
+        _ => (12, u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize),
+    };
+    let header =
+        std::str::from_utf8(b.get(start..start + hl).ok_or_else(bad)?).map_err(|_| bad())?;
+    if !header.contains("'<f8'") {
+        return Err(bad());
+    }
+    let data = &b[start + hl..];
+    if data.len() % 16 != 0 {
+        return Err(bad());
+    }
+    Ok(data
+        .chunks_exact(16)
+        .map(|c| {
+            let v = f64::from_le_bytes(c[..8].try_into().expect("8"));
+            let n = f64::from_le_bytes(c[8..].try_into().expect("8"));
+            (v, n as u64)
+        })
+        .collect())
+}
+
+/// Each file's pieces in shard order, by the file's path below `prefix` (names sort in file
+/// order: `chunk-NNN/file-NNN`).
+fn pieces(parts: &[Part], prefix: &str) -> BTreeMap<String, Vec<PathBuf>> {
+    let mut m: BTreeMap<String, Vec<PathBuf>> = BTreeMap::new();
+    for p in parts {
+        for f in p.files.iter().filter(|f| f.starts_with(prefix)) {
+            m.entry(f.clone()).or_default().push(p.root.join(f));
+        }
+    }
+    m
+}
+
+fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
+    crate::fsx::create_dir_all(dst.parent().expect("a folder"))?;
+    if std::fs::hard_link(src, dst).is_err() {
+        std::fs::copy(src, dst).at(dst)?;
+    }
+    Ok(())
+}
+
+/// A Parquet file from its pieces' rows in order, each batch through `patch`.
+fn join(
+    srcs: &[PathBuf],
+    dst: &Path,
+    row_group: usize,
+    patch: &dyn Fn(&Path, RecordBatch) -> Result<RecordBatch>,
+) -> Result<Written> {
+    crate::fsx::create_dir_all(dst.parent().expect("a folder"))?;
+    let schema = crate::source::parquet::read_schema(&srcs[0])?;
+    let mut w = TableWriter::create(dst, schema, row_group)?;
+    for src in srcs {
+        crate::cancel::check()?;
+        for b in crate::source::parquet::read_all(src)? {
+            w.write(&patch(src, b)?)?;
+        }
+    }
+    w.finish()
+}
+
+fn int_column<'a>(p: &Path, b: &'a RecordBatch, name: &str) -> Result<&'a Int64Array> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<Int64Array>())
+        .ok_or_else(|| Error::new(p, format!("has no int64 column {name}")))
+}
+
+fn float_column<'a>(p: &Path, b: &'a RecordBatch, name: &str) -> Result<&'a Float64Array> {
+    b.column_by_name(name)
+        .and_then(|c| c.as_any().downcast_ref::<Float64Array>())
+        .ok_or_else(|| Error::new(p, format!("has no float64 column {name}")))
+}
+
+/// Merge split `split` of the shards (`(shard folder, its files relative to it)`, in shard
+/// order) into `out` (the merge's staging folder); returns the files written.
+pub fn merge_split(
+    shards: &[(PathBuf, Vec<String>)],
+    split: &str,
+    out: &Path,
+) -> Result<Vec<Written>> {
+    let rel = format!("lerobot/{split}/");
+    let mut parts = Vec::new();
+    for (dir, files) in shards {
+        let root = dir.join("lerobot").join(split);
+        let p = root.join("meta").join(SHARD_JSON);
+        if !p.is_file() {
+            return Err(Error::new(
+                &root,
+                format!("has no meta/{SHARD_JSON}: not a sharded LeRobot export (or from an older calvin-tool); rerun that shard with --force"),
+            ));
+        }
+        parts.push(Part {
+            rec: read_json(&p)?,
+            files: files
+                .iter()
+                .filter_map(|f| f.strip_prefix(&rel).map(str::to_string))
+                .collect(),
+            root,
+        });
+    }
+    // The shards' episodes follow each other and make up the dataset.
+    let total = parts[0].rec["total_episodes"].as_u64();
+    let mut next = 0u64;
+    let mut next_segment = None;
+    for p in &parts {
+        let e = &p.rec["episodes"];
+        let (a, b) = (e[0].as_u64(), e[1].as_u64());
+        if a != Some(next) || p.rec["total_episodes"].as_u64() != total {
+            return Err(Error::new(
+                &p.root,
+                format!("holds LeRobot episodes {e} of {}, but the shards before it end at episode {next}: shards of different runs", p.rec["total_episodes"]),
+            ));
+        }
+        next = b.unwrap_or(next);
+        for s in p.rec["segments"].as_array().into_iter().flatten() {
+            let i = s["index"].as_u64();
+            if next_segment.is_some_and(|n| Some(n) != i) {
+                return Err(Error::new(
+                    &p.root,
+                    "its video segments do not follow the previous shard's",
+                ));
+            }
+            next_segment = i.map(|i| i + 1);
+        }
+    }
+    if Some(next) != total {
+        return Err(Error::new(
+            &parts[parts.len() - 1].root,
+            format!(
+                "the shards hold {next} of {} LeRobot episodes",
+                total.unwrap_or(0)
+            ),
+        ));
+    }
+    let first = &parts[0].rec;
+    let video = first["video"].as_bool().unwrap_or(false);
+    let action: Action = serde_json::from_value(first["action"].clone())
+        .map_err(|_| Error::new(&parts[0].root, "its shard record names no action"))?;
+    let feats = features_of(action, video);
+    let dst = out.join("lerobot").join(split);
+    let mut written = Vec::new();
+
+    // Videos: every segment placed by the single run's rule.
+    let mut placed: Vec<BTreeMap<u64, (At, u64)>> = Vec::new();
+    let mut video_info = Vec::new();
+    if video {
+        let limit = mib(first["video_files_size_in_mb"].as_f64().unwrap_or(200.0));
+        let chunks = first["chunks_size"].as_u64().unwrap_or(1000);
+        for (name, key) in CAMERAS.iter() {
+            let mut placer = Placer::new(&dst.join("videos").join(name), limit, chunks, false);
+            let mut at = BTreeMap::new();
+            for p in &parts {
+                for s in p.rec["segments"].as_array().into_iter().flatten() {
+                    let i = s["index"].as_u64().unwrap_or(0);
+                    let path = segment_path(&p.root.join(SEGMENTS).join(name), i as usize);
+                    let bytes = std::fs::metadata(&path)
+                        .map_err(|_| {
+                            Error::new(
+                                &path,
+                                "is missing: the shard is incomplete; rerun it with --force",
+                            )
+                        })?
+                        .len();
+                    let seg = Encoded {
+                        path,
+                        bytes,
+                        frames: s["frames"].as_u64().unwrap_or(0),
+                    };
+                    at.insert(i, placer.add(&seg)?);
+                }
+            }
+            placer.close()?;
+            let (w, h) = (key.shape[1] as u32, key.shape[0] as u32);
+            video_info.push(match placer.first_file() {
+                Some(f) => {
+                    let vo = video::VideoOptions {
+                        codec: String::new(),
+                        pix_fmt: String::new(),
+                        crf: 0,
+                        gop: 0,
+                        preset: None,
+                    };
+                    let mut v = video::probe(&f, &vo, w, h, FPS);
+                    // ffprobe unreadable: the shard's own record of the codec
+                    if v["video.codec"] == "" {
+                        v = first["info"]["features"][name]["info"].clone();
+                    }
+                    v
+                }
+                None => Value::Null,
+            });
+            written.append(&mut placer.written);
+            placed.push(at);
+        }
+    }
+
+    for (f, srcs) in pieces(&parts, "data/") {
+        let d = dst.join(&f);
+        if srcs.len() == 1 {
+            link_or_copy(&srcs[0], &d)?;
+            let rows = crate::source::parquet::read_all(&d)?
+                .iter()
+                .map(|b| b.num_rows() as u64)
+                .sum();
+            let bytes = std::fs::metadata(&d).at(&d)?.len();
+            written.push(Written {
+                path: d.display().to_string(),
+                rows,
+                bytes,
+            });
+        } else {
+            written.push(join(&srcs, &d, 1 << 16, &|_, b| Ok(b))?);
+        }
+    }
+    // The episodes' video columns: a shard wrote each episode's segment and its offset in it.
+    let patch = |src: &Path, b: RecordBatch| -> Result<RecordBatch> {
+        if !video {
+            return Ok(b);
+        }
+        let len = int_column(src, &b, "length")?.clone();
+        let mut cols: Vec<ArrayRef> = b.columns().to_vec();
+        for (cam, (name, _)) in CAMERAS.iter().enumerate() {
+            let seg = int_column(src, &b, &format!("videos/{name}/file_index"))?.clone();
+            let within = float_column(src, &b, &format!("videos/{name}/from_timestamp"))?.clone();
+            let mut chunk = Vec::with_capacity(b.num_rows());
+            let mut file = Vec::with_capacity(b.num_rows());
+            let mut from = Vec::with_capacity(b.num_rows());
+            let mut to = Vec::with_capacity(b.num_rows());
+            for r in 0..b.num_rows() {
+                let (at, before) = placed[cam]
+                    .get(&(seg.value(r) as u64))
+                    .copied()
+                    .ok_or_else(|| {
+                        Error::new(
+                            src,
+                            format!(
+                                "an episode's segment {} is in no shard's record",
+                                seg.value(r)
+                            ),
+                        )
+                    })?;
+                let k = (within.value(r) * FPS as f64).round() as u64;
+                let t = (before + k) as f64 / FPS as f64;
+                chunk.push(at.chunk as i64);
+                file.push(at.file as i64);
+                from.push(t);
+                to.push(t + len.value(r) as f64 / FPS as f64);
+            }
+            let schema = b.schema();
+            let mut set = |col: &str, a: ArrayRef| -> Result<()> {
+                let i = schema
+                    .index_of(&format!("videos/{name}/{col}"))
+                    .map_err(|e| Error::new(src, e.to_string()))?;
+                cols[i] = a;
+                Ok(())
+            };
+            set("chunk_index", Arc::new(Int64Array::from(chunk)))?;
+            set("file_index", Arc::new(Int64Array::from(file)))?;
+            set("from_timestamp", Arc::new(Float64Array::from(from)))?;
+            set("to_timestamp", Arc::new(Float64Array::from(to)))?;
+        }
+        RecordBatch::try_new(b.schema(), cols).map_err(|e| Error::new(src, e.to_string()))
+    };
+    for (f, srcs) in pieces(&parts, "meta/episodes/") {
+        written.push(join(
+            &srcs,
+            &dst.join(&f),
+            super::tables::EPISODE_BATCH,
+            &patch,
+        )?);
+    }
+    // The dataset-wide tables: every shard wrote the same ones.
+    for f in [
+        "meta/tasks.parquet",
+        "meta/calvin_annotations.parquet",
+        "meta/calvin.json",
+    ] {
+        let src = parts[0].root.join(f);
+        let want = std::fs::read(&src).at(&src)?;
+        for p in &parts[1..] {
+            let other = p.root.join(f);
+            if std::fs::read(&other).at(&other)? != want {
+                return Err(Error::new(
+                    &other,
+                    format!(
+                        "differs from {}: the shards saw different side files or options",
+                        src.display()
+                    ),
+                ));
+            }
+        }
+        let d = dst.join(f);
+        link_or_copy(&src, &d)?;
+        written.push(Written {
+            path: d.display().to_string(),
+            rows: 0,
+            bytes: want.len() as u64,
+        });
+    }
+    // stats.json from the joined exact sums and values.
+    let mut totals = Totals::new(&feats);
+    let mut images = vec![stats::Image::default(); if video { CAMERAS.len() } else { 0 }];
+    for p in &parts {
+        let runs = read_runs(&p.root.join("meta").join(SHARD_VALUES))?;
+        let cols = p.rec["columns"].as_array().cloned().unwrap_or_default();
+        totals
+            .absorb_shard(&cols, &runs)
+            .map_err(|e| Error::new(&p.root, e.detail))?;
+        for (img, j) in images
+            .iter_mut()
+            .zip(p.rec["images"].as_array().into_iter().flatten())
+        {
+            let mut o = stats::Image {
+                frames: j["frames"].as_u64().unwrap_or(0),
+                ..Default::default()
+            };
+            for (h, jh) in o
+                .hist
+                .iter_mut()
+                .zip(j["hist"].as_array().into_iter().flatten())
+            {
+                for (x, v) in h.iter_mut().zip(jh.as_array().into_iter().flatten()) {
+                    *x = v.as_u64().unwrap_or(0);
+                }
+            }
+            img.absorb(&o);
+        }
+    }
+    let total = totals.finish(&feats, &images);
+    let meta = dst.join("meta");
+    write_json(&meta.join("stats.json"), &stats_json(&feats, &total))?;
+    let mut info = first["info"].clone();
+    for ((name, _), vi) in CAMERAS.iter().zip(video_info) {
+        info["features"][name]["info"] = vi;
+    }
+    write_json(&meta.join("info.json"), &info)?;
+    for f in ["stats.json", "info.json"] {
+        let p = meta.join(f);
+        let bytes = std::fs::metadata(&p).at(&p)?.len();
+        written.push(Written {
+            path: p.display().to_string(),
+            rows: 0,
+            bytes,
+        });
+    }
+    Ok(written)
+}
