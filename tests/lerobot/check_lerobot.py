@@ -28,6 +28,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 import lerobot_ref as ref  # noqa: E402
 
 LOSSLESS = ["--video-codec", "libx264rgb", "--video-crf", "0", "--video-pix-fmt", "rgb24"]
+# lerobot 0.3.x reads the v2.1 layout, 0.4 and later v3.0: every export here is made for the one installed.
+VERSION = "2.1" if tuple(int(x) for x in lerobot.__version__.split(".")[:2]) < (0, 4) else "3.0"
 DELTAS = [-2, -1, 0, 1, 3]
 
 
@@ -102,7 +104,7 @@ def main():
     tool = sys.argv[1]
     sim = Path(sys.argv[2]) if len(sys.argv) > 2 else None
     from lerobot.datasets.video_utils import get_safe_default_codec
-    print(f"lerobot {lerobot.__version__}, codebase v3.0, video backend {get_safe_default_codec()}")
+    print(f"lerobot {lerobot.__version__}, codebase v{VERSION}, video backend {get_safe_default_codec()}")
     cases = [(REPO / "fixtures" / "mini_D", s) for s in ("training", "validation")]
     if sim and sim.is_dir():
         cases.append((sim, "training"))
@@ -115,19 +117,30 @@ def main():
                         continue
                     out = tmp / f"{n}-{layout}-{videos}"
                     subprocess.run([tool, "convert", src, "--out", out, "--to", "lerobot", "--splits", split,
-                                    "--lerobot-episodes", layout, "--quiet", *flags], check=True)
+                                    "--lerobot-episodes", layout, "--lerobot-version", VERSION, "--quiet", *flags],
+                                   check=True)
                     check(out / "lerobot" / split, src / split, layout, videos)
         # files rolled small, two per chunk folder: LeRobot finds every episode's file and offset
         out = tmp / "rolled"
         subprocess.run([tool, "convert", cases[0][0], "--out", out, "--to", "lerobot", "--quiet", *LOSSLESS,
                         "--lerobot-data-file-mb", "0.02", "--lerobot-video-file-mb", "0.3",
-                        "--lerobot-chunk-size", "2"], check=True)
+                        "--lerobot-segment-frames", "64", "--lerobot-chunk-size", "2",
+                        "--lerobot-version", VERSION], check=True)
         root = out / "lerobot" / "training"
         n_data = len(list((root / "data").glob("*/*.parquet")))
         n_vid = len(list((root / "videos").glob("*/*/*.mp4")))
         assert n_data >= 3 and n_vid >= 3, (n_data, n_vid)
         print(f"  rolled: {n_data} data files, {n_vid} video files in chunk folders of 2")
         check(root, cases[0][0] / "training", "annotations", "lossless")
+        # a sharded export (3 shards, as a Slurm array makes it) joined by merge
+        for layout in ("annotations", "recordings"):
+            sh = tmp / f"shards-{layout}"
+            for i in range(3):
+                subprocess.run([tool, "convert", cases[0][0], "--out", sh, "--to", "lerobot", "--quiet", *LOSSLESS,
+                                "--lerobot-segment-frames", "64", "--lerobot-episodes", layout, "--num-shards", "3",
+                                "--shard-index", str(i), "--lerobot-version", VERSION], check=True)
+            subprocess.run([tool, "merge", sh, "--out", tmp / f"merged-{layout}", "--quiet"], check=True)
+            check(tmp / f"merged-{layout}" / "lerobot" / "training", cases[0][0] / "training", layout, "lossless")
     print("LeRobot's loader read every export")
 
 

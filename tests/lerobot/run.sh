@@ -10,6 +10,14 @@ if [ ! -x "$PY" ] || ! "$PY" -c "import lerobot, yaml" 2>/dev/null; then
   python3 -m venv .venv-lerobot
   "$PY" -m pip install --quiet --disable-pip-version-check "lerobot==0.4.4" pyyaml
 fi
+# lerobot 0.3.3, the last release that reads the v2.1 layout, in a venv of its own.
+PY21=.venv-lerobot-0.3/bin/python
+if [ ! -x "$PY21" ] || ! "$PY21" -c "import lerobot, yaml" 2>/dev/null; then
+  echo "tests/lerobot/run.sh: creating .venv-lerobot-0.3 with lerobot 0.3.3 (the v2.1 layout)" >&2
+  python3 -m venv .venv-lerobot-0.3
+  "$PY21" -m pip install --quiet --disable-pip-version-check "lerobot==0.3.3" pyyaml
+fi
 [ -x target/release/calvin-tool ] || cargo build --release --locked
 SAMPLE="${CALVIN_SIM_SAMPLE:-$(cd .. && pwd)/shared/data/calvin_sim_sample}"
 HF_HUB_OFFLINE=1 "$PY" tests/lerobot/check_lerobot.py "$PWD/target/release/calvin-tool" "$SAMPLE"
+HF_HUB_OFFLINE=1 "$PY21" tests/lerobot/check_lerobot.py "$PWD/target/release/calvin-tool" "$SAMPLE"

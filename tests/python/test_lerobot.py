@@ -365,3 +365,75 @@ def test_skip_bad_cuts_around_a_truncated_frame(tool, tmp_path):
         ca, cb = c["dataset_from_index"], c["dataset_to_index"]
         assert np.array_equal(tab["observation.state"][a:b], ctab["observation.state"][ca:cb])
         assert np.array_equal(tab["calvin_frame"][a:b], ctab["calvin_frame"][ca:cb])
+
+
+def check_dataset_v21(root, folder, layout, videos=None, cache=None, chunks_size=1000):
+    """The v2.1 layout (lerobot 0.3.3) of one split, with pyarrow, pandas and `datasets`: a data file
+    and a video per episode, episodes.jsonl, tasks.jsonl and episodes_stats.jsonl, against numpy."""
+    exp = ref.expected_episodes(folder, layout)
+    inf = ref.info(root)
+    lengths = [e[2] - e[1] + 1 for e in exp]
+    n = sum(lengths)
+    assert inf["codebase_version"] == "v2.1" and inf["fps"] == 30 and inf["chunks_size"] == chunks_size
+    assert inf["total_episodes"] == len(exp) and inf["total_frames"] == n
+    assert inf["total_chunks"] == -(-len(exp) // chunks_size)
+    assert inf["total_videos"] == (0 if videos is None else 2 * len(exp))
+    assert inf["data_path"] == "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    assert (inf["video_path"] is None) == (videos is None)
+    # one data file per episode, at LeRobot's path for it; LeRobot loads them all, cast by its features
+    paths = [root / inf["data_path"].format(episode_chunk=k // chunks_size, episode_index=k) for k in range(len(exp))]
+    assert sorted((root / "data").glob("*/*.parquet")) == sorted(paths)
+    for k, p in enumerate(paths):
+        assert pq.read_table(p, columns=["episode_index"]).column(0).to_pylist() == [k] * lengths[k]
+    tab = datasets.Dataset.from_parquet([str(p) for p in paths], features=hf_features(inf["features"]),
+                                        cache_dir=str(cache)).with_format("numpy")[:]
+    st, env, act, ids = ref.expected_frames(folder, exp, "relative")
+    assert np.array_equal(tab["index"], np.arange(n)) and np.array_equal(tab["calvin_frame"], ids)
+    assert np.array_equal(tab["observation.state"], st) and np.array_equal(tab["action"], act)
+    assert np.array_equal(tab["observation.environment_state"], env)
+    fi = np.concatenate([np.arange(m) for m in lengths])
+    assert np.array_equal(tab["frame_index"], fi) and np.array_equal(tab["timestamp"], (fi / 30).astype(np.float32))
+    # episodes.jsonl and tasks.jsonl, as lerobot 0.3.3 loads them
+    eps = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines()]
+    assert [e["episode_index"] for e in eps] == list(range(len(exp)))
+    assert [e["length"] for e in eps] == lengths
+    assert [e["tasks"] for e in eps] == [ref.first_appearance(e[4]) for e in exp]
+    tasks = [json.loads(line) for line in (root / "meta" / "tasks.jsonl").read_text().splitlines()]
+    assert [t["task_index"] for t in tasks] == list(range(len(tasks))) == list(range(inf["total_tasks"]))
+    text = {t["task_index"]: t["task"] for t in tasks}
+    want_text = [t for e in exp for t in e[4]]
+    assert [text[i] for i in tab["task_index"]] == want_text
+    # episodes_stats.jsonl: each episode's exact statistics (LeRobot aggregates them)
+    es = [json.loads(line) for line in (root / "meta" / "episodes_stats.jsonl").read_text().splitlines()]
+    assert [e["episode_index"] for e in es] == list(range(len(exp)))
+    lo = 0
+    for k, e in enumerate(es):
+        x = tab["observation.state"][lo:lo + lengths[k]].astype(np.float64)
+        s = e["stats"]["observation.state"]
+        assert s["min"] == x.min(0).tolist() and s["max"] == x.max(0).tolist() and s["count"] == [lengths[k]]
+        assert s["q50"] == np.quantile(x, 0.5, axis=0).tolist()
+        np.testing.assert_allclose(s["mean"], x.mean(0), rtol=1e-12, atol=1e-15)
+        for key, npz_key in (ref.CAMERAS if videos else []):
+            assert np.array(e["stats"][key]["mean"]).shape == (3, 1, 1)
+            mp4 = root / inf["video_path"].format(episode_chunk=k // chunks_size, video_key=key, episode_index=k)
+            px = ref.npz_pixels(folder, npz_key, ids[lo:lo + lengths[k]])
+            ref.compare_pixels(ref.decode(mp4), px, videos == "lossless")
+        lo += lengths[k]
+    ref.check_vector_stats(ref.stats(root)["action"], tab["action"])
+
+
+def test_v21_layout_for_lerobot_0_3(tool, tmp_path):
+    """--lerobot-version 2.1: both layouts, state only and with lossless videos, chunk folders."""
+    src = FIXTURES / "mini_D"
+    for layout in ["annotations", "recordings"]:
+        out = export(tool, src, tmp_path / layout, "--images", "none", "--lerobot-episodes", layout,
+                     "--lerobot-version", "2.1", "--lerobot-chunk-size", "2")
+        for split in ["training", "validation"]:
+            check_dataset_v21(out / split, src / split, layout, cache=tmp_path / "cache", chunks_size=2)
+    if shutil.which("ffmpeg"):
+        out = export(tool, src, tmp_path / "videos", *LOSSLESS, "--lerobot-version", "2.1")
+        check_dataset_v21(out / "training", src / "training", "annotations", videos="lossless", cache=tmp_path / "c")
+        sim = dataset_path("sim_sample")
+        out = export(tool, sim, tmp_path / "sim", *LOSSLESS, "--lerobot-version", "2.1", "--lerobot-episodes",
+                     "recordings")
+        check_dataset_v21(out / "training", sim / "training", "recordings", videos="lossless", cache=tmp_path / "c")

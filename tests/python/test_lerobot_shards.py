@@ -11,7 +11,7 @@ import pytest
 import cluster_check as cc
 from cluster_check import decoded, tree
 from conftest import FIXTURES, dataset_path
-from test_lerobot import LOSSLESS, check_dataset, needs_ffmpeg
+from test_lerobot import LOSSLESS, check_dataset, check_dataset_v21, needs_ffmpeg
 
 
 assert_same_dataset = cc.assert_same_lerobot
@@ -34,11 +34,12 @@ SMALL = ["--lerobot-segment-frames", "64", "--lerobot-data-file-mb", "0.02", "--
 
 
 @needs_ffmpeg
+@pytest.mark.parametrize("version", ["3.0", "2.1"])
 @pytest.mark.parametrize("name", ["mini_D", "sim_sample"])
 @pytest.mark.parametrize("layout", ["annotations", "recordings"])
-def test_sharded_videos_merge_into_the_single_run(tool, tmp_path, name, layout):
+def test_sharded_videos_merge_into_the_single_run(tool, tmp_path, name, layout, version):
     src = FIXTURES / "mini_D" if name == "mini_D" else dataset_path("sim_sample")
-    opts = [*LOSSLESS, *SMALL, "--lerobot-episodes", layout]
+    opts = [*LOSSLESS, *SMALL, "--lerobot-episodes", layout, "--lerobot-version", version]
     export(tool, src, tmp_path / "single", *opts)
     single = tmp_path / "single" / "lerobot"
     for n in [1, 3, 7]:
@@ -48,22 +49,30 @@ def test_sharded_videos_merge_into_the_single_run(tool, tmp_path, name, layout):
     # the merged dataset also holds every invariant against numpy (tests/python/test_lerobot.py)
     for split in sorted(p.name for p in single.iterdir()):
         if (src / split / "lang_annotations").is_dir() or layout == "recordings":
-            check_dataset(merged / split, src / split, layout, videos="lossless", cache=tmp_path / "cache")
+            if version == "3.0":
+                check_dataset(merged / split, src / split, layout, videos="lossless", cache=tmp_path / "cache")
+            else:
+                check_dataset_v21(merged / split, src / split, layout, videos="lossless", cache=tmp_path / "cache",
+                                  chunks_size=2)
 
 
+@pytest.mark.parametrize("version", ["3.0", "2.1"])
 @pytest.mark.parametrize("layout", ["annotations", "recordings"])
-def test_sharded_state_only_cluster_merges_into_the_single_run(tool, tmp_path, cluster_data, layout):
+def test_sharded_state_only_cluster_merges_into_the_single_run(tool, tmp_path, cluster_data, layout, version):
     """~3,000 frames with gaps and overlapping windows, data files rolled small into chunks."""
     opts = ["--images", "none", "--lerobot-episodes", layout, "--lerobot-data-file-mb", "0.05",
-            "--lerobot-chunk-size", "2"]
+            "--lerobot-chunk-size", "2", "--lerobot-version", version]
     export(tool, cluster_data, tmp_path / "single", *opts)
     single = tmp_path / "single" / "lerobot"
     for n in [1, 3, 7]:
         merged = sharded(tool, cluster_data, tmp_path / f"n{n}", n, *opts)
         for split in sorted(p.name for p in single.iterdir()):
             assert_same_dataset(single / split, merged / split)
-            if n == 7:
+            if n == 7 and version == "3.0":
                 check_dataset(merged / split, cluster_data / split, layout, cache=tmp_path / "cache")
+            elif n == 7:
+                check_dataset_v21(merged / split, cluster_data / split, layout, cache=tmp_path / "cache",
+                                  chunks_size=2)
 
 
 @needs_ffmpeg

@@ -104,6 +104,10 @@ pub struct Args {
     #[arg(long, default_value_t = crate::sink::lerobot::segments::DEFAULT_FRAMES,
           value_parser = clap::value_parser!(u64).range(1..))]
     pub lerobot_segment_frames: u64,
+    /// LeRobot: the dataset layout, v3.0 (lerobot 0.4+) or v2.1 (lerobot 0.3.3: a file per
+    /// episode; what openpi and GR00T pipelines load)
+    #[arg(long, default_value = "3.0")]
+    pub lerobot_version: crate::sink::lerobot::Version,
     /// LeRobot videos: segments encoded at once, one ffmpeg per camera each (0: one per core);
     /// the output is the same for any value
     #[arg(long, default_value_t = 0)]

@@ -80,6 +80,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 data_files_size_in_mb: a.lerobot_data_file_mb,
                 video_files_size_in_mb: a.lerobot_video_file_mb,
                 segment_frames: a.lerobot_segment_frames,
+                version: a.lerobot_version,
                 jobs: match a.jobs {
                     0 => rayon::current_num_threads(),
                     n => n,
@@ -175,6 +176,7 @@ fn fingerprint(a: &Args) -> Value {
             "data_file_mb": a.lerobot_data_file_mb,
             "video_file_mb": a.lerobot_video_file_mb,
             "segment_frames": a.lerobot_segment_frames,
+            "version": a.lerobot_version,
             "video": [&a.video_codec, &a.video_pix_fmt, a.video_crf, a.video_gop, &a.video_preset],
         },
     })

@@ -16,8 +16,8 @@ use serde_json::Value;
 
 use super::segments::{segment_path, Encoded, Placer};
 use super::{
-    features_of, mib, stats, stats_json, video, Action, At, Totals, CAMERAS, FPS, SEGMENTS,
-    SHARD_JSON, SHARD_VALUES,
+    features_of, mib, stats, stats_json, video, Action, At, Totals, Version, CAMERAS, FPS,
+    SEGMENTS, SHARD_JSON, SHARD_VALUES,
 };
 use crate::error::{Error, IoContext, Result};
 use crate::sink::parquet::TableWriter;
@@ -183,6 +183,8 @@ pub fn merge_split(
     let action: Action = serde_json::from_value(first["action"].clone())
         .map_err(|_| Error::new(&parts[0].root, "its shard record names no action"))?;
     let feats = features_of(action, video);
+    let version: Version = serde_json::from_value(first["version"].clone())
+        .map_err(|_| Error::new(&parts[0].root, "its shard record names no LeRobot version"))?;
     let dst = out.join("lerobot").join(split);
     let mut written = Vec::new();
 
@@ -193,7 +195,7 @@ pub fn merge_split(
         let limit = mib(first["video_files_size_in_mb"].as_f64().unwrap_or(200.0));
         let chunks = first["chunks_size"].as_u64().unwrap_or(1000);
         for (name, key) in CAMERAS.iter() {
-            let mut placer = Placer::new(&dst.join("videos").join(name), limit, chunks, false);
+            let mut placer = Placer::new(&dst, name, version, limit, chunks, false);
             let mut at = BTreeMap::new();
             for p in &parts {
                 for s in p.rec["segments"].as_array().into_iter().flatten() {
@@ -211,6 +213,7 @@ pub fn merge_split(
                         path,
                         bytes,
                         frames: s["frames"].as_u64().unwrap_or(0),
+                        index: i as usize,
                     };
                     at.insert(i, placer.add(&seg)?);
                 }
@@ -315,12 +318,35 @@ pub fn merge_split(
             &patch,
         )?);
     }
+    // v2.1's episode lines: the shards' in order.
+    for f in ["meta/episodes.jsonl", "meta/episodes_stats.jsonl"] {
+        if version != Version::V21 {
+            break;
+        }
+        let mut text = Vec::new();
+        let mut rows = 0u64;
+        for p in &parts {
+            let src = p.root.join(f);
+            let b = std::fs::read(&src).at(&src)?;
+            rows += b.iter().filter(|&&c| c == b'\n').count() as u64;
+            text.extend(b);
+        }
+        let d = dst.join(f);
+        crate::fsx::create_dir_all(d.parent().expect("meta"))?;
+        let text = String::from_utf8(text).map_err(|_| Error::new(&d, "not UTF-8"))?;
+        crate::sink::write_text(&d, &text)?;
+        written.push(Written {
+            path: d.display().to_string(),
+            rows,
+            bytes: text.len() as u64,
+        });
+    }
     // The dataset-wide tables: every shard wrote the same ones.
-    for f in [
-        "meta/tasks.parquet",
-        "meta/calvin_annotations.parquet",
-        "meta/calvin.json",
-    ] {
+    let tasks = match version {
+        Version::V30 => "meta/tasks.parquet",
+        Version::V21 => "meta/tasks.jsonl",
+    };
+    for f in [tasks, "meta/calvin_annotations.parquet", "meta/calvin.json"] {
         let src = parts[0].root.join(f);
         let want = std::fs::read(&src).at(&src)?;
         for p in &parts[1..] {

@@ -36,6 +36,51 @@ use episodes::{Layout, Plan, TaskText};
 use video::VideoOptions;
 
 pub const CODEBASE_VERSION: &str = "v3.0";
+
+/// `--lerobot-version`: the layout LeRobot reads. v3.0 (lerobot 0.4 and later) keeps many episodes
+/// per file; v2.1 (lerobot 0.3.3, what openpi and GR00T pipelines load) one file per episode.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+pub enum Version {
+    #[value(name = "3.0")]
+    #[serde(rename = "v3.0")]
+    V30,
+    #[value(name = "2.1")]
+    #[serde(rename = "v2.1")]
+    V21,
+}
+
+impl Version {
+    pub fn codebase(self) -> &'static str {
+        match self {
+            Version::V30 => "v3.0",
+            Version::V21 => "v2.1",
+        }
+    }
+}
+
+/// v2.1's paths (lerobot 0.3.3 `DEFAULT_PARQUET_PATH`, `DEFAULT_VIDEO_PATH`).
+const V21_DATA: &str = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet";
+const V21_VIDEO: &str =
+    "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4";
+
+/// v2.1's file of episode `e` below `root`: `data/chunk-CCC/episode_EEEEEE.parquet`, or a
+/// camera's `videos/chunk-CCC/<key>/episode_EEEEEE.mp4`.
+pub fn v21_path(root: &Path, e: usize, chunks_size: u64, video_key: Option<&str>) -> PathBuf {
+    let chunk = format!("chunk-{:03}", e as u64 / chunks_size.max(1));
+    match video_key {
+        None => root
+            .join("data")
+            .join(chunk)
+            .join(format!("episode_{e:06}.parquet")),
+        Some(k) => root
+            .join("videos")
+            .join(chunk)
+            .join(k)
+            .join(format!("episode_{e:06}.mp4")),
+    }
+}
 pub const FPS: u32 = 30;
 pub const ROBOT_TYPE: &str = "franka";
 const CHUNK_FILE: &str = "chunk-{chunk_index:03d}/file-{file_index:03d}";
@@ -68,6 +113,7 @@ pub struct Options {
     pub segment_frames: u64,
     /// Segments encoded at once (each by one ffmpeg per camera).
     pub jobs: usize,
+    pub version: Version,
     pub source: String,
 }
 
@@ -247,7 +293,9 @@ fn data_files_of(lengths: &[u64], max_rows: u64, chunks_size: u64) -> Vec<At> {
 struct DataFiles {
     base: PathBuf,
     schema: SchemaRef,
+    /// Each episode's file (v3.0: rolled; v2.1: its own, numbered by the episode).
     at: Vec<At>,
+    v21: Option<u64>,
     open: Option<(At, TableWriter)>,
     written: Vec<Written>,
 }
@@ -260,7 +308,15 @@ impl DataFiles {
             self.written.push(w.finish()?);
         }
         if self.open.is_none() {
-            let p = at.path(&self.base, "parquet");
+            let p = match self.v21 {
+                Some(chunks) => v21_path(
+                    self.base.parent().expect("root"),
+                    at.file as usize,
+                    chunks,
+                    None,
+                ),
+                None => at.path(&self.base, "parquet"),
+            };
             let dir = p.parent().expect("chunk folder");
             crate::fsx::create_dir_all(dir)?;
             self.open = Some((at, TableWriter::create(&p, self.schema.clone(), 1 << 16)?));
@@ -650,6 +706,8 @@ pub fn write_split(
     let lengths: Vec<u64> = plan.episodes.iter().map(|e| e.len()).collect();
     // The units a shard takes whole: segments with videos, episodes without.
     let units: Vec<(usize, usize)> = match o.video {
+        // v2.1 has a video file per episode: a segment per episode
+        Some(_) if o.version == Version::V21 => segments::segments(&lengths, 1),
         Some(_) => segments::segments(&lengths, o.segment_frames),
         None => (0..lengths.len()).map(|k| (k, k + 1)).collect(),
     };
@@ -764,6 +822,7 @@ fn encode_segments(
                     path,
                     bytes,
                     frames,
+                    index: i,
                 })
             })
             .collect::<Result<_>>()?;
@@ -896,7 +955,7 @@ struct SplitWriter<'a> {
     /// The current episode's pixel histograms per camera, and the dataset's.
     hist: Vec<stats::Image>,
     all_images: Vec<stats::Image>,
-    table: tables::EpisodesTable,
+    table: tables::Table,
     /// Per camera, the shard's segments as encoded (index, frames, bytes).
     segs: Vec<(usize, u64, Vec<u64>)>,
 }
@@ -928,7 +987,16 @@ impl<'a> SplitWriter<'a> {
         let data = DataFiles {
             base: root.join("data"),
             schema: schema.clone(),
-            at: data_files_of(lengths, max_rows, o.chunks_size),
+            at: match o.version {
+                Version::V30 => data_files_of(lengths, max_rows, o.chunks_size),
+                Version::V21 => (0..lengths.len() as u64)
+                    .map(|e| At {
+                        chunk: e / o.chunks_size,
+                        file: e,
+                    })
+                    .collect(),
+            },
+            v21: (o.version == Version::V21).then_some(o.chunks_size),
             open: None,
             written: Vec::new(),
         };
@@ -937,7 +1005,9 @@ impl<'a> SplitWriter<'a> {
                 .iter()
                 .map(|(name, _)| {
                     segments::Placer::new(
-                        &root.join("videos").join(name),
+                        root,
+                        name,
+                        o.version,
                         mib(o.video_files_size_in_mb),
                         o.chunks_size,
                         true,
@@ -954,7 +1024,17 @@ impl<'a> SplitWriter<'a> {
             o,
             plan,
             root: root.to_path_buf(),
-            table: tables::EpisodesTable::new(&meta.join("episodes"), &feats, o, first_episode),
+            table: match o.version {
+                Version::V30 => tables::Table::V30(tables::EpisodesTable::new(
+                    &meta.join("episodes"),
+                    &feats,
+                    o,
+                    first_episode,
+                )),
+                Version::V21 => {
+                    tables::Table::V21(tables::EpisodesJsonl::new(&meta, first_episode))
+                }
+            },
             meta,
             values: vec![Vec::new(); ncols],
             totals: Totals::new(&feats),
@@ -1145,10 +1225,10 @@ impl<'a> SplitWriter<'a> {
         }
         written.extend(self.table.finish(&self.feats, &mut self.rows, o)?);
         crate::fsx::create_dir_all(&meta)?;
-        written.push(tables::write_tasks(
-            &meta.join("tasks.parquet"),
-            &self.plan.tasks,
-        )?);
+        written.push(match o.version {
+            Version::V30 => tables::write_tasks(&meta.join("tasks.parquet"), &self.plan.tasks)?,
+            Version::V21 => tables::write_tasks_jsonl(&meta.join("tasks.jsonl"), &self.plan.tasks)?,
+        });
         written.push(tables::write_annotations(
             &meta.join("calvin_annotations.parquet"),
             s,
@@ -1179,6 +1259,7 @@ impl<'a> SplitWriter<'a> {
                 "units": [units.first().map_or(0, |u| u.0), units.last().map_or(0, |u| u.1)],
                 "segments": self.segs.iter().map(|(i, f, b)| json!({"index": i, "frames": f, "bytes": b})).collect::<Vec<_>>(),
                 "action": o.action,
+                "version": o.version,
                 "video": o.video.is_some(),
                 "chunks_size": o.chunks_size,
                 "video_files_size_in_mb": o.video_files_size_in_mb,
@@ -1267,6 +1348,24 @@ fn info_json(
     } else {
         s.name.as_str()
     };
+    if o.version == Version::V21 {
+        let cams = if o.video.is_some() { CAMERAS.len() } else { 0 };
+        return json!({
+            "codebase_version": Version::V21.codebase(),
+            "robot_type": ROBOT_TYPE,
+            "total_episodes": episodes,
+            "total_frames": frames,
+            "total_tasks": plan.tasks.len(),
+            "total_videos": episodes * cams,
+            "total_chunks": (episodes as u64).div_ceil(o.chunks_size),
+            "chunks_size": o.chunks_size,
+            "fps": FPS,
+            "splits": {split_key: format!("0:{episodes}")},
+            "data_path": V21_DATA,
+            "video_path": o.video.as_ref().map(|_| V21_VIDEO),
+            "features": fj,
+        });
+    }
     json!({
         "codebase_version": CODEBASE_VERSION,
         "robot_type": ROBOT_TYPE,
@@ -1297,6 +1396,7 @@ fn calvin_json(s: &Split, o: &Options, plan: &Plan) -> Value {
         "action": o.action,
         "lang_folder": o.lang_folder,
         "video": o.video,
+        "lerobot_version": o.version,
         "block_order": "colour",
         "play_task": episodes::PLAY_TASK,
         "unannotated_recordings": plan.unannotated,
@@ -1363,7 +1463,7 @@ impl crate::sink::Sink for LerobotSink {
         Some((
             "lerobot",
             serde_json::json!({
-                "codebase_version": CODEBASE_VERSION,
+                "codebase_version": self.opts.version.codebase(),
                 "episodes": self.opts.layout,
                 "task_text": self.opts.task_text,
                 "action": self.opts.action,

@@ -12,7 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use super::video::{self, Encoder, VideoOptions};
-use super::{At, FPS};
+use super::{At, Version, FPS};
 use crate::error::{IoContext, Result};
 use crate::pipeline::shard::Shard;
 use crate::sink::Written;
@@ -75,6 +75,8 @@ pub struct Encoded {
     pub path: PathBuf,
     pub bytes: u64,
     pub frames: u64,
+    /// The segment's index (in v2.1, where a segment is an episode, the episode's).
+    pub index: usize,
 }
 
 /// Where a segment's file goes: `<dir>/segment-NNNNNN.mp4`.
@@ -102,6 +104,8 @@ pub fn start(
 /// before the one that would bring it to the limit.
 pub struct Placer {
     base: PathBuf,
+    /// v2.1: no rolling, each segment (an episode) is its own file here: (root, camera key).
+    v21: Option<(PathBuf, String)>,
     limit: f64,
     chunks_size: u64,
     /// Segments are moved (a single run's own) or left in place (a shard's, when merging).
@@ -114,9 +118,17 @@ pub struct Placer {
 }
 
 impl Placer {
-    pub fn new(base: &Path, limit_bytes: f64, chunks_size: u64, consume: bool) -> Placer {
+    pub fn new(
+        root: &Path,
+        key: &str,
+        version: Version,
+        limit_bytes: f64,
+        chunks_size: u64,
+        consume: bool,
+    ) -> Placer {
         Placer {
-            base: base.to_path_buf(),
+            base: root.join("videos").join(key),
+            v21: (version == Version::V21).then(|| (root.to_path_buf(), key.to_string())),
             limit: limit_bytes,
             chunks_size,
             consume,
@@ -130,6 +142,17 @@ impl Placer {
 
     /// The segment's file and its first frame's position in it.
     pub fn add(&mut self, seg: &Encoded) -> Result<(At, u64)> {
+        if let Some((root, key)) = &self.v21 {
+            let dst = super::v21_path(root, seg.index, self.chunks_size, Some(key));
+            self.parts.push(seg.path.clone());
+            self.frames = seg.frames;
+            self.put(&dst)?;
+            let at = At {
+                chunk: seg.index as u64 / self.chunks_size.max(1),
+                file: seg.index as u64,
+            };
+            return Ok((at, 0));
+        }
         if !self.parts.is_empty() && (self.bytes + seg.bytes) as f64 >= self.limit {
             self.close()?;
             self.at = self.at.next(self.chunks_size);
@@ -147,6 +170,12 @@ impl Placer {
             return Ok(());
         }
         let dst = self.at.path(&self.base, "mp4");
+        self.put(&dst)
+    }
+
+    /// The parts joined under `dst`.
+    fn put(&mut self, dst: &Path) -> Result<()> {
+        let dst = dst.to_path_buf();
         crate::fsx::create_dir_all(dst.parent().expect("chunk folder"))?;
         if self.parts.len() == 1 {
             let src = &self.parts[0];

@@ -389,3 +389,126 @@ pub(super) fn write_annotations(
     .map_err(|e| Error::msg(format!("internal error: annotations batch: {e}")))?;
     write_table(path, batch)
 }
+
+/// The episodes' table in either layout.
+pub(super) enum Table {
+    V30(EpisodesTable),
+    V21(EpisodesJsonl),
+}
+
+impl Table {
+    pub fn add(&mut self, feats: &[Feature], rows: &mut [EpisodeRow], o: &Options) -> Result<()> {
+        match self {
+            Table::V30(t) => t.add(feats, rows, o),
+            Table::V21(t) => t.add(feats, rows),
+        }
+    }
+
+    pub fn finish(
+        self,
+        feats: &[Feature],
+        rows: &mut [EpisodeRow],
+        o: &Options,
+    ) -> Result<Vec<Written>> {
+        match self {
+            Table::V30(t) => t.finish(feats, rows, o),
+            Table::V21(t) => t.finish(feats, rows),
+        }
+    }
+}
+
+/// v2.1's `meta/episodes.jsonl` (`episode_index`, `tasks`, `length`) and
+/// `meta/episodes_stats.jsonl` (`episode_index`, `stats`: each feature's statistics, which
+/// lerobot 0.3.3 aggregates into the dataset's): a line per episode, written as episodes end.
+pub(super) struct EpisodesJsonl {
+    /// (final path, temporary path, file) of each.
+    files: Vec<(PathBuf, PathBuf, std::io::BufWriter<std::fs::File>)>,
+    meta: PathBuf,
+    offset: usize,
+    first: usize,
+}
+
+impl EpisodesJsonl {
+    pub fn new(meta: &Path, offset: usize) -> EpisodesJsonl {
+        EpisodesJsonl {
+            files: Vec::new(),
+            meta: meta.to_path_buf(),
+            offset,
+            first: 0,
+        }
+    }
+
+    fn open(&mut self) -> Result<()> {
+        if self.files.is_empty() {
+            crate::fsx::create_dir_all(&self.meta)?;
+            for name in ["episodes.jsonl", "episodes_stats.jsonl"] {
+                let path = self.meta.join(name);
+                let tmp = crate::sink::temp_name(&path);
+                let f = crate::fsx::create_new(&tmp)?;
+                self.files
+                    .push((path, tmp, std::io::BufWriter::with_capacity(1 << 16, f)));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn add(&mut self, feats: &[Feature], rows: &mut [EpisodeRow]) -> Result<()> {
+        use std::io::Write;
+        self.open()?;
+        for r in rows[self.first..].iter_mut() {
+            let e = self.offset + self.first;
+            let ep = json!({"episode_index": e, "tasks": r.tasks, "length": r.length});
+            let mut st = serde_json::Map::new();
+            for (fi, f) in feats.iter().enumerate() {
+                let image = matches!(f.kind, Kind::Video(_));
+                let summary: Vec<(&str, Vec<f64>)> = stats::STATS
+                    .iter()
+                    .enumerate()
+                    .map(|(si, name)| (*name, r.stats[fi].get(si).to_vec()))
+                    .collect();
+                st.insert(f.name.to_string(), stats::to_json(&summary, image));
+            }
+            let line = json!({"episode_index": e, "stats": st});
+            for ((_, tmp, w), v) in self.files.iter_mut().zip([ep, line]) {
+                writeln!(w, "{v}").map_err(|err| Error::new(&*tmp, err.to_string()))?;
+            }
+            r.stats = Vec::new();
+            self.first += 1;
+        }
+        Ok(())
+    }
+
+    pub fn finish(mut self, feats: &[Feature], rows: &mut [EpisodeRow]) -> Result<Vec<Written>> {
+        use std::io::Write;
+        self.add(feats, rows)?;
+        let mut out = Vec::new();
+        for (path, tmp, mut w) in self.files {
+            w.flush().map_err(|e| Error::new(&tmp, e.to_string()))?;
+            drop(w);
+            std::fs::rename(&tmp, &path).map_err(|e| Error::new(&path, e.to_string()))?;
+            out.push(Written {
+                path: path.display().to_string(),
+                rows: self.first as u64,
+                bytes: std::fs::metadata(&path)
+                    .map_err(|e| Error::new(&path, e.to_string()))?
+                    .len(),
+            });
+        }
+        Ok(out)
+    }
+}
+
+/// v2.1's `meta/tasks.jsonl`: `{"task_index": i, "task": text}` a line.
+pub(super) fn write_tasks_jsonl(path: &Path, tasks: &[String]) -> Result<Written> {
+    let mut text = String::new();
+    for (i, t) in tasks.iter().enumerate() {
+        text += &json!({"task_index": i, "task": t}).to_string();
+        text.push('\n');
+    }
+    crate::sink::write_text(path, &text)?;
+    Ok(Written {
+        path: path.display().to_string(),
+        rows: tasks.len() as u64,
+        bytes: text.len() as u64,
+    })
+}
