@@ -5,9 +5,10 @@ and its merge, and from them the wall time of task_ABCD_D as a 64-task Slurm arr
     .venv/bin/python bench/lerobot_shards.py [--frames 3000] [--write docs/BENCHMARKS.md]
 
 Data: bench/make_data.py (CALVIN-sized frames with the simulator sample's real renders, recordings of
-1,000 frames). LeRobot's default encoding (AV1 `libsvtav1` preset 12, crf 30), the recordings layout (every
-frame encoded once), one run each (minutes of encoding). The shards run one after another here; on a
-cluster they run side by side, so a task's time is its share of the frames at the measured rate.
+300 frames). LeRobot's default encoding (AV1 `libsvtav1` preset 12, crf 30), the recordings layout (every
+frame encoded once), segments of 256 frames (one recording each, so that 4 shards have units to share),
+one run each (minutes of encoding). The shards run one after another here; on a cluster they run side by
+side, so a task's time is its share of the frames at the measured rate.
 """
 import argparse
 import json
@@ -25,6 +26,8 @@ BEGIN, END = "<!-- lerobot-shards:begin (written by bench/lerobot_shards.py) -->
 # annotations (64-frame windows) for the annotations layout.
 ABCD_FRAMES = 2_307_122
 ABCD_ANNOTATION_FRAMES = 22_966 * 64
+# Its longest recording: a shard of the recordings layout holds whole recordings.
+ABCD_LONGEST = 44_087
 TASKS = 64
 
 
@@ -45,9 +48,10 @@ def main():
     work = tempfile.mkdtemp(prefix="calvin-bench-lrshards-")
     n = a.frames
     try:
-        data = os.path.join(a.data_root, f"calvin-bench-{n}-1000")
-        bench.ensure_data(data, n, 1000)
-        base = [tool, "convert", data, "--quiet", "--to", "lerobot", "--lerobot-episodes", "recordings"]
+        data = os.path.join(a.data_root, f"calvin-bench-{n}-300")
+        bench.ensure_data(data, n, 300)
+        base = [tool, "convert", data, "--quiet", "--to", "lerobot", "--lerobot-episodes", "recordings",
+                "--lerobot-segment-frames", "256"]
         rows = {}
         for jobs in ("1", "2"):
             out = f"{work}/j{jobs}"
@@ -71,10 +75,10 @@ def main():
     per_byte = tm / max(merged_bytes, 1)
     kb = rows["2"][2] / n / 1024
     lines = [
-        f"{n:,} frames (bench/make_data.py: the simulator sample's renders, recordings of 1,000 frames), "
-        "`--lerobot-episodes recordings`, LeRobot's default AV1 (`libsvtav1` preset 12, crf 30), default "
-        "segments (1,024 frames), 2 cores, one run each. Rerun: `.venv/bin/python bench/lerobot_shards.py "
-        "--write docs/BENCHMARKS.md`.",
+        f"{n:,} frames (bench/make_data.py: the simulator sample's renders, recordings of 300 frames), "
+        "`--lerobot-episodes recordings`, LeRobot's default AV1 (`libsvtav1` preset 12, crf 30), segments of "
+        "256 frames (a recording each), 2 cores, one run each. Rerun: `.venv/bin/python "
+        "bench/lerobot_shards.py --write docs/BENCHMARKS.md`.",
         "",
         "| run | time | frames/s | peak RSS | ratio |",
         "|---|---:|---:|---:|---:|",
@@ -82,7 +86,8 @@ def main():
         f"{rows['1'][1]:.0f} MiB | 1.00x |",
         f"| `--jobs 2` (two segments at once) | {t2:.1f} s | {n / t2:,.0f} | {rows['2'][1]:.0f} MiB | "
         f"{t2 / t1:.2f}x |",
-        f"| {a.shards} shards (`--jobs 2`), run one after another | {sum(shard_t):.1f} s | "
+        f"| {a.shards} shards (`--jobs 2`), run one after another (each: "
+        f"{', '.join(f'{t:.1f} s' for t in shard_t)}) | {sum(shard_t):.1f} s | "
         f"{n / sum(shard_t):,.0f} | | {sum(shard_t) / t1:.2f}x |",
         f"| `merge` of the {a.shards} shards | {tm:.2f} s | {n / tm:,.0f} | {mm:.0f} MiB | |",
         "",
@@ -97,13 +102,16 @@ def main():
         "|---|---:|---:|---:|---:|---:|",
     ]
     for name, frames in (("recordings", ABCD_FRAMES), ("annotations (default)", ABCD_ANNOTATION_FRAMES)):
-        per = frames / TASKS
+        # whole recordings per shard: the longest one bounds a task; segments of 1,024 frames balance
+        per = max(frames / TASKS, ABCD_LONGEST) if name == "recordings" else frames / TASKS
         merge = per_byte * frames * kb * 1024
         lines.append(f"| {name} | {frames:,} | {per:,.0f} | {per / rate / 60:.0f} min | "
                      f"{per / (rate * 4) / 60:.0f} min | {merge / 60:.1f} min |")
     single = ABCD_FRAMES / rate / 3600
-    lines += ["", f"One 2-core run of the recordings layout: {single:.1f} h; as {TASKS} tasks of 8 cores, the array's "
-              "wall time is one task's plus the merge, when the cluster runs the tasks side by side."]
+    lines += ["", f"One 2-core run of the recordings layout: {single:.1f} h. A shard of the recordings layout holds "
+              f"whole recordings, so its {TASKS}-task array is bounded by the longest ({ABCD_LONGEST:,} frames); the "
+              "annotations layout's segments of 1,024 frames share evenly. The array's wall time is one task's plus "
+              "the merge, when the cluster runs the tasks side by side."]
     bench.publish(lines, a.write, BEGIN, END)
 
 

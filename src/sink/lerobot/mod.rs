@@ -1025,12 +1025,12 @@ impl<'a> SplitWriter<'a> {
             plan,
             root: root.to_path_buf(),
             table: match o.version {
-                Version::V30 => tables::Table::V30(tables::EpisodesTable::new(
+                Version::V30 => tables::Table::V30(Box::new(tables::EpisodesTable::new(
                     &meta.join("episodes"),
                     &feats,
                     o,
                     first_episode,
-                )),
+                ))),
                 Version::V21 => {
                     tables::Table::V21(tables::EpisodesJsonl::new(&meta, first_episode))
                 }

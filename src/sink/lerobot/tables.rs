@@ -392,7 +392,7 @@ pub(super) fn write_annotations(
 
 /// The episodes' table in either layout.
 pub(super) enum Table {
-    V30(EpisodesTable),
+    V30(Box<EpisodesTable>),
     V21(EpisodesJsonl),
 }
 
