@@ -2,15 +2,15 @@
 //!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]
 //!  [--images raw|none] [--tactile] [--mcap-max-frames N] [--mcap-compression zstd|lz4|none]
 //!  [--lerobot-episodes annotations|recordings] [--lerobot-task instruction|name]
-//!  [--lerobot-action relative|absolute] [--video-codec C --video-crf N --video-pix-fmt F ...]
-//!  [--num-shards N --shard-index I]`
+//!  [--lerobot-action relative|absolute] [--lerobot-version 3.0|2.1] [--lerobot-segment-frames N]
+//!  [--jobs N] [--video-codec C --video-crf N --video-pix-fmt F ...] [--num-shards N --shard-index I]`
 //!
 //! DATASET is a CALVIN root or split folder, or our MCAP (a file or a folder of them). Writes:
 //! - `mcap/<split>/episode_<first>_<last>.mcap`: one file per recording (or slice), for Foxglove
 //!   and Rerun, and as the interchange format (docs/mcap.md)
 //! - `parquet/frames/split=<split>/part-NNNNN.parquet`: one row per frame, (episode, frame) order
 //! - `parquet/episodes.parquet`, `parquet/annotations.parquet`, `parquet/task_embeddings.parquet`
-//! - `lerobot/<split>/`: a LeRobot v3.0 dataset per split (`--to lerobot`, docs/lerobot.md)
+//! - `lerobot/<split>/`: a LeRobot v3.0 (or v2.1) dataset per split (`--to lerobot`, docs/lerobot.md)
 //! - `manifest.json`: source, splits, counts, conventions, every file written (written last)
 //!
 //! This module parses the flags into sinks and calls the convert pipeline
