@@ -36,34 +36,22 @@ fn read_json(p: &Path) -> Result<Value> {
     serde_json::from_str(&text).map_err(|e| Error::new(p, format!("not valid JSON: {e}")))
 }
 
-/// A float64 `.npy` of `[n, 2]` rows as written by [`crate::sink::npy::NpyWriter`].
+/// The (value, count) runs of a shard's `calvin_shard_values.npy` (float64 `[n, 2]`), through the
+/// fuzzed `.npy` reader of the source side.
 fn read_runs(p: &Path) -> Result<Vec<(f64, u64)>> {
     let b = std::fs::read(p).at(p)?;
-    let bad = || Error::new(p, "is not the float64 .npy a LeRobot shard writes");
-    if b.len() < 12 || &b[..6] != b"\x93NUMPY" {
-        return Err(bad());
+    let npy = crate::source::calvin::npy::Npy::parse(&b).map_err(|e| Error::new(p, e.detail))?;
+    if npy.header.shape.len() != 2 || npy.header.shape[1] != 2 {
+        return Err(Error::new(
+            p,
+            format!(
+                "has shape {}, not the [n, 2] a LeRobot shard writes",
+                npy.header.shape_str()
+            ),
+        ));
     }
-    let (start, hl) = match b[6] {
-        1 => (10, u16::from_le_bytes([b[8], b[9]]) as usize),
-        _ => (12, u32::from_le_bytes([b[8], b[9], b[10], b[11]]) as usize),
-    };
-    let header =
-        std::str::from_utf8(b.get(start..start + hl).ok_or_else(bad)?).map_err(|_| bad())?;
-    if !header.contains("'<f8'") {
-        return Err(bad());
-    }
-    let data = &b[start + hl..];
-    if data.len() % 16 != 0 {
-        return Err(bad());
-    }
-    Ok(data
-        .chunks_exact(16)
-        .map(|c| {
-            let v = f64::from_le_bytes(c[..8].try_into().expect("8"));
-            let n = f64::from_le_bytes(c[8..].try_into().expect("8"));
-            (v, n as u64)
-        })
-        .collect())
+    let v = npy.to_f64().map_err(|e| Error::new(p, e.detail))?;
+    Ok(v.chunks_exact(2).map(|c| (c[0], c[1] as u64)).collect())
 }
 
 /// Each file's pieces in shard order, by the file's path below `prefix` (names sort in file
