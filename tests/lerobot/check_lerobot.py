@@ -29,11 +29,14 @@ import lerobot_ref as ref  # noqa: E402
 
 LOSSLESS = ["--video-codec", "libx264rgb", "--video-crf", "0", "--video-pix-fmt", "rgb24"]
 # lerobot 0.3.x reads the v2.1 layout, 0.4 and later v3.0: every export here is made for the one installed.
-VERSION = "2.1" if tuple(int(x) for x in lerobot.__version__.split(".")[:2]) < (0, 4) else "3.0"
+RELEASE = tuple(int(x) for x in lerobot.__version__.split(".")[:2])
+VERSION = "2.1" if RELEASE < (0, 4) else "3.0"
+# Depth maps (12-bit log codes, depth_unit) are read from lerobot 0.6 on.
+DEPTH = RELEASE >= (0, 6)
 DELTAS = [-2, -1, 0, 1, 3]
 
 
-def check(root, folder, layout, videos, action="relative"):
+def check(root, folder, layout, videos, action="relative", depth=False):
     exp = ref.expected_episodes(folder, layout)
     st, env, act, ids = ref.expected_frames(folder, exp, action)
     texts = [t for e in exp for t in e[4]]
@@ -49,8 +52,10 @@ def check(root, folder, layout, videos, action="relative"):
     assert np.array_equal(stored["observation.environment_state"], env)
     assert np.array_equal(stored["action"], act)
     assert np.array_equal(stored["calvin_frame"], ids)
-    video_keys = ds.meta.video_keys
-    assert video_keys == ([] if videos is None else [c for c, _ in ref.CAMERAS]), video_keys
+    depth_keys = ["observation.images.depth_static", "observation.images.depth_gripper"] if depth else []
+    assert ds.meta.video_keys == ([] if videos is None else [c for c, _ in ref.CAMERAS] + depth_keys)
+    # the RGB cameras here; depth is checked by check_depth
+    video_keys = [k for k in ds.meta.video_keys if k not in depth_keys]
     pixels = {k: ref.npz_pixels(folder, npz, ids) for k, npz in ref.CAMERAS} if videos else {}
     # every item through __getitem__: task text, values; videos decoded by LeRobot's backend
     worst = {}
@@ -103,8 +108,11 @@ def check(root, folder, layout, videos, action="relative"):
 def main():
     tool = sys.argv[1]
     sim = Path(sys.argv[2]) if len(sys.argv) > 2 else None
-    from lerobot.datasets.video_utils import get_safe_default_codec
-    print(f"lerobot {lerobot.__version__}, codebase v{VERSION}, video backend {get_safe_default_codec()}")
+    try:
+        from lerobot.datasets.video_utils import get_safe_default_codec as backend
+    except ImportError:  # lerobot 0.6 moved it
+        from lerobot.utils.import_utils import get_safe_default_video_backend as backend
+    print(f"lerobot {lerobot.__version__}, codebase v{VERSION}, video backend {backend()}")
     cases = [(REPO / "fixtures" / "mini_D", s) for s in ("training", "validation")]
     if sim and sim.is_dir():
         cases.append((sim, "training"))
@@ -141,7 +149,42 @@ def main():
                                 "--shard-index", str(i), "--lerobot-version", VERSION], check=True)
             subprocess.run([tool, "merge", sh, "--out", tmp / f"merged-{layout}", "--quiet"], check=True)
             check(tmp / f"merged-{layout}" / "lerobot" / "training", cases[0][0] / "training", layout, "lossless")
+        if DEPTH:
+            check_depth(tool, tmp)
     print("LeRobot's loader read every export")
+
+
+def check_depth(tool, tmp):
+    """--depth through LeRobot's reader: every frame's depth (mm, its default output unit) within
+    half a 12-bit log code of the npz metres, and the depth stats it rescales to mm."""
+    src = REPO / "fixtures" / "mini_D"
+    out = tmp / "depth"
+    subprocess.run([tool, "convert", src, "--out", out, "--to", "lerobot", "--quiet", *LOSSLESS, "--depth",
+                    "--splits", "training", "--lerobot-episodes", "recordings"], check=True)
+    root = out / "lerobot" / "training"
+    check(root, src / "training", "recordings", "lossless", depth=True)
+    exp = ref.expected_episodes(src / "training", "recordings")
+    ids = ref.expected_frames(src / "training", exp, "relative")[3]
+    ds = LeRobotDataset("calvin/depth", root=root)
+    lo, hi = np.log(0.01 + 3.5), np.log(10.0 + 3.5)
+    step = np.exp(hi) - np.exp(hi - (hi - lo) / 4095)  # the largest code step, at 10 m
+    worst = {}
+    for key, npz_key in (("observation.images.depth_static", "depth_static"),
+                         ("observation.images.depth_gripper", "depth_gripper")):
+        for i in range(len(ds)):
+            got = ds[i][key].numpy()[0].astype(np.float64)
+            want = np.load(src / "training" / f"episode_{ids[i]:07d}.npz")[npz_key].astype(np.float64) * 1000
+            # half a code at that depth ((d + shift) x half the log step), plus the reader's
+            # rounding to whole millimetres (its default output)
+            bound = (want / 1000 + 3.5) * ((hi - lo) / 4095 / 2) * 1000 + 0.5 + 1e-6
+            assert (np.abs(got - want) <= bound).all(), (key, i, np.abs(got - want).max())
+            worst[key] = max(worst.get(key, 0.0), float(np.abs(got - want).max()))
+        st = ds.meta.stats[key]
+        want_min = min(float(np.load(src / "training" / f"episode_{f:07d}.npz")[npz_key].min()) for f in ids)
+        assert abs(float(st["min"].ravel()[0]) - want_min * 1000) < 1e-6, (st["min"], want_min)
+    print(f"  ok depth (lerobot {lerobot.__version__}): {len(ds)} frames, max |err| "
+          + ", ".join(f"{k.split('.')[-1]} {v:.3f} mm" for k, v in worst.items())
+          + f" (bound: half a code, at most {step / 2 * 1000:.2f} mm at 10 m, + 0.5 mm of rounding)")
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@
 runs in tests/lerobot/check_lerobot.py (torch is too big for every run)."""
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -54,7 +55,7 @@ def load_episodes(root):
 
 
 def check_dataset(root, folder, layout, task_text="instruction", action="relative", videos=None,
-                  cache=None):
+                  cache=None, depth=False):
     """Every invariant of one exported split. videos: None, "lossless" or "lossy"."""
     exp = ref.expected_episodes(folder, layout, task_text)
     inf = ref.info(root)
@@ -64,7 +65,8 @@ def check_dataset(root, folder, layout, task_text="instruction", action="relativ
     assert set(inf["splits"]) <= {"train", "validation"} and list(inf["splits"].values()) == [f"0:{len(exp)}"]
     assert (inf["video_path"] is None) == (videos is None)
     video_keys = [k for k, ft in inf["features"].items() if ft["dtype"] == "video"]
-    assert video_keys == ([] if videos is None else [c for c, _ in ref.CAMERAS])
+    want_keys = [c for c, _ in ref.CAMERAS] + ([k for k, _, _ in DEPTH_KEYS] if depth else [])
+    assert video_keys == ([] if videos is None else want_keys)
 
     tab, data_paths = load_data(root, cache)
     st, env, act, ids = ref.expected_frames(folder, exp, action)
@@ -437,3 +439,67 @@ def test_v21_layout_for_lerobot_0_3(tool, tmp_path):
         out = export(tool, sim, tmp_path / "sim", *LOSSLESS, "--lerobot-version", "2.1", "--lerobot-episodes",
                      "recordings")
         check_dataset_v21(out / "training", sim / "training", "recordings", videos="lossless", cache=tmp_path / "c")
+
+
+DEPTH_KEYS = [("observation.images.depth_static", "depth_static", 200),
+              ("observation.images.depth_gripper", "depth_gripper", 84)]
+
+
+def depth_codes_numpy(metres):
+    """Upstream LeRobot's quantize_depth (log, min 0.01 m, max 10 m, shift 3.5 m) in numpy float32."""
+    lo, hi = math.log(0.01 + 3.5), math.log(10.0 + 3.5)
+    norm = (np.log(metres.astype(np.float32) + np.float32(3.5)) - lo) / (hi - lo)
+    return np.rint(norm * 4095).clip(0, 4095).astype(np.uint16)
+
+
+def depth_metres(codes):
+    """Upstream's dequantize_depth to metres."""
+    lo, hi = math.log(0.01 + 3.5), math.log(10.0 + 3.5)
+    return np.exp(codes.astype(np.float64) * ((hi - lo) / 4095) + lo) - 3.5
+
+
+@needs_ffmpeg
+def test_depth_cameras_as_lerobot_stores_depth(tool, tmp_path):
+    """--depth: each depth camera an HEVC gray12le video of 12-bit log codes: decoded codes equal
+    upstream's quantization of the npz metres (float32 ties aside: within one code), the depth they
+    stand for within half a code (at most 1.65 mm at 10 m) of the npz; stats of the metres."""
+    src = dataset_path("sim_sample")
+    out = export(tool, src, tmp_path / "d", *LOSSLESS, "--depth", "--lerobot-episodes", "recordings")
+    root = out / "training"
+    check_dataset(root, src / "training", "recordings", videos="lossless", cache=tmp_path / "cache", depth=True)
+    inf = ref.info(root)
+    exp = ref.expected_episodes(src / "training", "recordings")
+    _, _, _, ids = ref.expected_frames(src / "training", exp, "relative")
+    eps, _ = load_episodes(root)
+    sj = ref.stats(root)
+    half = (depth_metres(np.array([4095])) - depth_metres(np.array([4094])))[0] / 2
+    for key, npz_key, size in DEPTH_KEYS:
+        ft = inf["features"][key]
+        assert ft["shape"] == [size, size, 1] and ft["dtype"] == "video"
+        i = ft["info"]
+        assert i["is_depth_map"] is True and i["depth_unit"] == "m" and i["video.pix_fmt"] == "gray12le"
+        assert i["video.codec"] == "hevc" and i["video.channels"] == 1 and "video.is_depth_map" not in i
+        assert (i["video.depth_min"], i["video.depth_max"], i["video.shift"], i["video.use_log"]) == (0.01, 10.0, 3.5, True)
+        want = np.stack([np.load(src / "training" / f"episode_{f:07d}.npz")[npz_key] for f in ids])
+        got = []
+        for f in sorted({(e[f"videos/{key}/chunk_index"], e[f"videos/{key}/file_index"]) for _, e in eps.iterrows()}):
+            mp4 = root / "videos" / key / f"chunk-{f[0]:03d}" / f"file-{f[1]:03d}.mp4"
+            raw = subprocess.run(["ffmpeg", "-v", "error", "-i", str(mp4), "-f", "rawvideo", "-pix_fmt", "gray12le",
+                                  "-"], capture_output=True, check=True).stdout
+            got.append(np.frombuffer(raw, dtype="<u2").reshape(-1, size, size))
+        codes = np.concatenate(got)
+        assert codes.shape == want.shape
+        q = depth_codes_numpy(want)
+        diff = np.abs(codes.astype(np.int32) - q)
+        assert diff.max() <= 1 and (diff == 0).mean() > 0.999, (diff.max(), (diff == 0).mean())
+        err = np.abs(depth_metres(codes) - want.astype(np.float64))
+        assert err.max() <= half + 1e-6, (err.max(), half)
+        st = sj[key]
+        assert st["min"] == [[[float(want.min())]]] and st["max"] == [[[float(want.max())]]]
+        assert st["count"] == [len(ids)]
+        np.testing.assert_allclose(st["mean"][0][0][0], want.astype(np.float64).mean(), rtol=1e-12)
+        np.testing.assert_allclose(st["q50"][0][0][0], np.quantile(want.astype(np.float64), 0.5), atol=half + 1e-6)
+    # refused where it cannot be: state only, or v2.1 (LeRobot reads depth from 0.6 on, v3.0 only)
+    for extra in (["--images", "none"], ["--lerobot-version", "2.1"]):
+        r = tool("convert", src, "--out", tmp_path / "no", "--to", "lerobot", "--depth", *extra, check=False)
+        assert r.returncode == 2 and "--depth" in r.stderr and not (tmp_path / "no").exists(), r.stderr

@@ -56,6 +56,19 @@ def test_sharded_videos_merge_into_the_single_run(tool, tmp_path, name, layout, 
                                   chunks_size=2)
 
 
+@needs_ffmpeg
+def test_sharded_depth_merges_into_the_single_run(tool, tmp_path):
+    """--depth: the depth cameras' videos and their statistics (exact sums, code counts) merge too."""
+    src = FIXTURES / "mini_D"
+    opts = [*LOSSLESS, "--lerobot-segment-frames", "256", "--depth"]
+    export(tool, src, tmp_path / "single", *opts)
+    single = tmp_path / "single" / "lerobot"
+    merged = sharded(tool, src, tmp_path / "n3", 3, *opts)
+    for split in ["training", "validation"]:
+        assert_same_dataset(single / split, merged / split)
+        assert (merged / split / "videos" / "observation.images.depth_static").is_dir()
+
+
 @pytest.mark.parametrize("version", ["3.0", "2.1"])
 @pytest.mark.parametrize("layout", ["annotations", "recordings"])
 def test_sharded_state_only_cluster_merges_into_the_single_run(tool, tmp_path, cluster_data, layout, version):

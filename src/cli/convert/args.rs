@@ -108,6 +108,10 @@ pub struct Args {
     /// episode; what openpi and GR00T pipelines load)
     #[arg(long, default_value = "3.0")]
     pub lerobot_version: crate::sink::lerobot::Version,
+    /// LeRobot: the depth cameras too, as upstream LeRobot stores depth (12-bit log codes,
+    /// HEVC lossless, depth_unit m; read by lerobot 0.6+; docs/lerobot.md)
+    #[arg(long)]
+    pub depth: bool,
     /// LeRobot videos: segments encoded at once, one ffmpeg per camera each (0: one per core);
     /// the output is the same for any value
     #[arg(long, default_value_t = 0)]

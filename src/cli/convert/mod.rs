@@ -40,6 +40,18 @@ pub fn run(a: Args) -> Result<ExitCode> {
             "--tactile is for MCAP: the LeRobot export leaves depth and tactile images out (docs/lerobot.md)",
         ));
     }
+    if a.depth {
+        if !has(Target::Lerobot) || a.images != mcap_sink::Images::Raw {
+            return Err(Error::msg(
+                "--depth adds the depth cameras to a LeRobot export with videos: use it with --to lerobot and without --images none",
+            ));
+        }
+        if a.lerobot_version == lerobot::Version::V21 {
+            return Err(Error::msg(
+                "--depth needs --lerobot-version 3.0: LeRobot reads depth from 0.6 on, which reads only v3.0",
+            ));
+        }
+    }
     let video = (has(Target::Lerobot) && a.images == mcap_sink::Images::Raw).then(|| {
         lerobot::video::VideoOptions {
             codec: a.video_codec.clone(),
@@ -81,6 +93,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 video_files_size_in_mb: a.lerobot_video_file_mb,
                 segment_frames: a.lerobot_segment_frames,
                 version: a.lerobot_version,
+                depth: a.depth,
                 jobs: match a.jobs {
                     0 => rayon::current_num_threads(),
                     n => n,
@@ -177,6 +190,7 @@ fn fingerprint(a: &Args) -> Value {
             "video_file_mb": a.lerobot_video_file_mb,
             "segment_frames": a.lerobot_segment_frames,
             "version": a.lerobot_version,
+            "depth": a.depth,
             "video": [&a.video_codec, &a.video_pix_fmt, a.video_crf, a.video_gop, &a.video_preset],
         },
     })

@@ -16,8 +16,8 @@ use serde_json::Value;
 
 use super::segments::{segment_path, Encoded, Placer};
 use super::{
-    features_of, mib, stats, stats_json, video, Action, At, Totals, Version, CAMERAS, FPS,
-    SEGMENTS, SHARD_JSON, SHARD_VALUES,
+    features_of, mib, stats, stats_json, video, Action, At, Totals, Version, FPS, SEGMENTS,
+    SHARD_JSON, SHARD_VALUES,
 };
 use crate::error::{Error, IoContext, Result};
 use crate::sink::parquet::TableWriter;
@@ -170,7 +170,9 @@ pub fn merge_split(
     let video = first["video"].as_bool().unwrap_or(false);
     let action: Action = serde_json::from_value(first["action"].clone())
         .map_err(|_| Error::new(&parts[0].root, "its shard record names no action"))?;
-    let feats = features_of(action, video);
+    let depth = first["depth"].as_bool().unwrap_or(false);
+    let feats = features_of(action, video, depth);
+    let cams = super::cameras(depth);
     let version: Version = serde_json::from_value(first["version"].clone())
         .map_err(|_| Error::new(&parts[0].root, "its shard record names no LeRobot version"))?;
     let dst = out.join("lerobot").join(split);
@@ -182,7 +184,7 @@ pub fn merge_split(
     if video {
         let limit = mib(first["video_files_size_in_mb"].as_f64().unwrap_or(200.0));
         let chunks = first["chunks_size"].as_u64().unwrap_or(1000);
-        for (name, key) in CAMERAS.iter() {
+        for (c, (name, key)) in cams.iter().enumerate() {
             let mut placer = Placer::new(&dst, name, version, limit, chunks, false);
             let mut at = BTreeMap::new();
             for p in &parts {
@@ -217,7 +219,7 @@ pub fn merge_split(
                         gop: 0,
                         preset: None,
                     };
-                    let mut v = video::probe(&f, &vo, w, h, FPS);
+                    let mut v = video::probe(&f, &vo, w, h, FPS, super::is_depth(c));
                     // ffprobe unreadable: the shard's own record of the codec
                     if v["video.codec"] == "" {
                         v = first["info"]["features"][name]["info"].clone();
@@ -256,7 +258,7 @@ pub fn merge_split(
         }
         let len = int_column(src, &b, "length")?.clone();
         let mut cols: Vec<ArrayRef> = b.columns().to_vec();
-        for (cam, (name, _)) in CAMERAS.iter().enumerate() {
+        for (cam, (name, _)) in cams.iter().enumerate() {
             let seg = int_column(src, &b, &format!("videos/{name}/file_index"))?.clone();
             let within = float_column(src, &b, &format!("videos/{name}/from_timestamp"))?.clone();
             let mut chunk = Vec::with_capacity(b.num_rows());
@@ -359,7 +361,7 @@ pub fn merge_split(
     }
     // stats.json from the joined exact sums and values.
     let mut totals = Totals::new(&feats);
-    let mut images = vec![stats::Image::default(); if video { CAMERAS.len() } else { 0 }];
+    let mut images = vec![stats::Image::default(); if video { cams.len() } else { 0 }];
     for p in &parts {
         let runs = read_runs(&p.root.join("meta").join(SHARD_VALUES))?;
         let cols = p.rec["columns"].as_array().cloned().unwrap_or_default();
@@ -383,6 +385,24 @@ pub fn merge_split(
                     *x = v.as_u64().unwrap_or(0);
                 }
             }
+            // a depth camera's exact sums (absent when the shard had none of its frames)
+            let jd = &j["depth"];
+            if jd["partial"]["count"].as_u64().unwrap_or(0) > 0 {
+                let mut d = stats::Depth {
+                    partial: crate::derive::stats::Partial::from_json(&jd["partial"]).ok_or_else(
+                        || Error::new(&p.root, "its depth statistics are not readable"),
+                    )?,
+                    ..Default::default()
+                };
+                for (x, v) in d
+                    .codes
+                    .iter_mut()
+                    .zip(jd["codes"].as_array().into_iter().flatten())
+                {
+                    *x = v.as_u64().unwrap_or(0);
+                }
+                o.depth = Some(Box::new(d));
+            }
             img.absorb(&o);
         }
     }
@@ -390,7 +410,7 @@ pub fn merge_split(
     let meta = dst.join("meta");
     write_json(&meta.join("stats.json"), &stats_json(&feats, &total))?;
     let mut info = first["info"].clone();
-    for ((name, _), vi) in CAMERAS.iter().zip(video_info) {
+    for ((name, _), vi) in cams.iter().zip(video_info) {
         info["features"][name]["info"] = vi;
     }
     write_json(&meta.join("info.json"), &info)?;

@@ -9,6 +9,7 @@
 //! (`segments`); a shard writes its share of the episodes numbered as in the whole dataset, and
 //! `merge` joins the shards into the single run's dataset.
 
+pub mod depth;
 pub mod episodes;
 pub mod merge;
 pub mod segments;
@@ -114,14 +115,31 @@ pub struct Options {
     /// Segments encoded at once (each by one ffmpeg per camera).
     pub jobs: usize,
     pub version: Version,
+    /// The depth cameras too (`--depth`, docs/lerobot.md).
+    pub depth: bool,
     pub source: String,
 }
 
-/// The two RGB cameras, as LeRobot video features.
-pub const CAMERAS: [(&str, Key); 2] = [
+/// The video features: the two RGB cameras, then (`--depth`) the two depth cameras.
+pub const VIDEOS: [(&str, Key); 4] = [
     ("observation.images.static", npz::RGB_STATIC),
     ("observation.images.gripper", npz::RGB_GRIPPER),
+    ("observation.images.depth_static", npz::DEPTH_STATIC),
+    ("observation.images.depth_gripper", npz::DEPTH_GRIPPER),
 ];
+
+/// The RGB cameras (what tests and callers without depth name).
+pub const CAMERAS: [(&str, Key); 2] = [VIDEOS[0], VIDEOS[1]];
+
+/// The video features of a dataset with or without depth.
+pub fn cameras(depth: bool) -> &'static [(&'static str, Key)] {
+    &VIDEOS[..if depth { 4 } else { 2 }]
+}
+
+/// Whether video feature `i` (into [`VIDEOS`]) is a depth camera.
+pub fn is_depth(i: usize) -> bool {
+    i >= 2
+}
 
 /// What a feature holds.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -144,10 +162,10 @@ struct Feature {
 /// Every feature of the dataset in info.json's order: the one list the data columns, the stats
 /// and info.json are made from.
 fn features(o: &Options) -> Vec<Feature> {
-    features_of(o.action, o.video.is_some())
+    features_of(o.action, o.video.is_some(), o.depth)
 }
 
-fn features_of(action: Action, video: bool) -> Vec<Feature> {
+fn features_of(action: Action, video: bool, depth: bool) -> Vec<Feature> {
     let names = |v: Vec<schema::Field>| Some(v.into_iter().map(|f| f.name).collect());
     let action = match action {
         Action::Relative => schema::rel_action(),
@@ -171,7 +189,7 @@ fn features_of(action: Action, video: bool) -> Vec<Feature> {
         },
     ];
     if video {
-        for (i, (name, _)) in CAMERAS.iter().enumerate() {
+        for (i, (name, _)) in cameras(depth).iter().enumerate() {
             v.push(Feature {
                 name,
                 kind: Kind::Video(i),
@@ -627,18 +645,19 @@ fn read_images(
     dir: &Path,
     first: u64,
     last: u64,
-    mut f: impl FnMut(Vec<Frame>, Vec<[Vec<u8>; 2]>) -> Result<()>,
+    cams: &[(&str, Key)],
+    mut f: impl FnMut(Vec<Frame>, Vec<Vec<Vec<u8>>>) -> Result<()>,
 ) -> Result<()> {
     let keys: Vec<Key> = npz::STATE
         .iter()
         .copied()
-        .chain(CAMERAS.iter().map(|c| c.1))
+        .chain(cams.iter().map(|c| c.1))
         .collect();
     let mut start = first;
     while start <= last {
         crate::cancel::check()?;
         let end = (start + READ_CHUNK - 1).min(last);
-        let got: Vec<(Frame, [Vec<u8>; 2])> = (start..=end)
+        let got: Vec<(Frame, Vec<Vec<u8>>)> = (start..=end)
             .into_par_iter()
             .map(|i| {
                 let p = npz::frame_file(dir, i);
@@ -646,13 +665,13 @@ fn read_images(
                     let z = tree.npz(dir, i)?;
                     let mut bufs = z.members(&keys)?;
                     let fr = z.frame_from(i, &bufs[..4])?;
-                    let mut cams = [Vec::new(), Vec::new()];
-                    for (c, (_, key)) in CAMERAS.iter().enumerate() {
+                    let mut out = Vec::with_capacity(cams.len());
+                    for (c, (_, key)) in cams.iter().enumerate() {
                         let buf = std::mem::take(&mut bufs[4 + c]);
                         let r = z.data_in(*key, &buf)?;
-                        cams[c] = buf[r].to_vec();
+                        out.push(buf[r].to_vec());
                     }
-                    Ok((fr, cams))
+                    Ok((fr, out))
                 })
             })
             .collect::<Result<_>>()?;
@@ -773,7 +792,8 @@ fn encode_segments(
         unreachable!("checked by plan_split")
     };
     let vo = o.video.as_ref().expect("videos");
-    let sizes: Vec<(u32, u32)> = CAMERAS
+    let cams = cameras(o.depth);
+    let sizes: Vec<(u32, u32)> = cams
         .iter()
         .map(|(_, k)| (k.shape[1] as u32, k.shape[0] as u32))
         .collect();
@@ -782,30 +802,45 @@ fn encode_segments(
     let one = |i: usize| -> Result<Segment> {
         let (a, b) = units[i];
         let mut enc = segments::start(dirs, i, &sizes, vo)?;
+        debug_assert_eq!(enc.len(), cams.len());
         let mut episodes = Vec::with_capacity(b - a);
         for ep in &plan.episodes[a..b] {
             let mut e = EpisodeFrames {
                 frames: Vec::with_capacity(ep.len() as usize),
-                hist: vec![stats::Image::default(); CAMERAS.len()],
+                hist: vec![stats::Image::default(); cams.len()],
             };
-            read_images(&s.tree, dir, ep.first, ep.last, |frames, images| {
+            read_images(&s.tree, dir, ep.first, ep.last, cams, |frames, images| {
+                // Per frame and camera, in parallel: its statistics, and the bytes for the
+                // encoder (RGB as read, depth as 12-bit codes).
+                let per: Vec<(Vec<stats::Image>, Vec<Vec<u8>>)> = images
+                    .into_par_iter()
+                    .map(|im| {
+                        let mut hs = vec![stats::Image::default(); im.len()];
+                        let bytes = im
+                            .into_iter()
+                            .enumerate()
+                            .map(|(c, b)| {
+                                if is_depth(c) {
+                                    hs[c].add_depth(&b)
+                                } else {
+                                    hs[c].add(&b);
+                                    b
+                                }
+                            })
+                            .collect();
+                        (hs, bytes)
+                    })
+                    .collect();
+                for (hs, _) in &per {
+                    for (acc, h) in e.hist.iter_mut().zip(hs) {
+                        acc.absorb(h);
+                    }
+                }
                 for (cam, en) in enc.iter_mut().enumerate() {
-                    let h = images
-                        .par_iter()
-                        .map(|im| {
-                            let mut h = stats::Image::default();
-                            h.add(&im[cam]);
-                            h
-                        })
-                        .reduce(stats::Image::default, |mut x, y| {
-                            x.absorb(&y);
-                            x
-                        });
-                    e.hist[cam].absorb(&h);
-                    for im in &images {
+                    for (_, bytes) in &per {
                         // A signal stops the run within a frame's encoding.
                         crate::cancel::check()?;
-                        en.push(&im[cam])?;
+                        en.push(&bytes[cam])?;
                     }
                 }
                 e.frames.extend(frames);
@@ -1001,7 +1036,7 @@ impl<'a> SplitWriter<'a> {
             written: Vec::new(),
         };
         let placers = match (&o.video, sharded) {
-            (Some(_), false) => CAMERAS
+            (Some(_), false) => cameras(o.depth)
                 .iter()
                 .map(|(name, _)| {
                     segments::Placer::new(
@@ -1018,7 +1053,11 @@ impl<'a> SplitWriter<'a> {
         };
         let meta = root.join("meta");
         let ncols = feats.iter().map(width).sum();
-        let ncams = if o.video.is_some() { CAMERAS.len() } else { 0 };
+        let ncams = if o.video.is_some() {
+            cameras(o.depth).len()
+        } else {
+            0
+        };
         SplitWriter {
             s,
             o,
@@ -1060,7 +1099,10 @@ impl<'a> SplitWriter<'a> {
         } else {
             self.root.join(".segments")
         };
-        CAMERAS.iter().map(|(name, _)| base.join(name)).collect()
+        cameras(self.o.depth)
+            .iter()
+            .map(|(name, _)| base.join(name))
+            .collect()
     }
 
     /// A finished segment: placed in its video files (a single run) and its episodes written.
@@ -1210,13 +1252,13 @@ impl<'a> SplitWriter<'a> {
         let (s, o, meta) = (self.s, self.o, self.meta.clone());
         let mut written = self.data.finish()?;
         let mut video_info = Vec::new();
-        for (p, (_, key)) in self.placers.iter_mut().zip(CAMERAS) {
+        for (c, (p, (_, key))) in self.placers.iter_mut().zip(cameras(o.depth)).enumerate() {
             p.close()?;
             written.extend(p.written.iter().cloned());
             let vo = o.video.as_ref().expect("videos");
             let (w, h) = (key.shape[1] as u32, key.shape[0] as u32);
             video_info.push(match p.first_file() {
-                Some(f) => video::probe(&f, vo, w, h, FPS),
+                Some(f) => video::probe(&f, vo, w, h, FPS, is_depth(c)),
                 None => Value::Null,
             });
         }
@@ -1261,11 +1303,16 @@ impl<'a> SplitWriter<'a> {
                 "action": o.action,
                 "version": o.version,
                 "video": o.video.is_some(),
+                "depth": o.depth,
                 "chunks_size": o.chunks_size,
                 "video_files_size_in_mb": o.video_files_size_in_mb,
                 "info": info,
                 "columns": cols,
-                "images": self.all_images.iter().map(|i| json!({"frames": i.frames, "hist": i.hist.iter().map(|h| h.to_vec()).collect::<Vec<_>>()})).collect::<Vec<_>>(),
+                "images": self.all_images.iter().map(|i| json!({
+                    "frames": i.frames,
+                    "hist": i.hist.iter().map(|h| h.to_vec()).collect::<Vec<_>>(),
+                    "depth": i.depth.as_ref().map(|d| json!({"partial": d.partial.to_json(), "codes": d.codes})),
+                })).collect::<Vec<_>>(),
             });
             write_json(&meta.join(SHARD_JSON), &rec)?;
             json_files.push(SHARD_JSON);
@@ -1333,8 +1380,10 @@ fn info_json(
             Kind::Float => ("float32", json!([1])),
             Kind::Int => ("int64", json!([1])),
             Kind::Video(c) => {
-                let k = CAMERAS[c].1;
-                ("video", json!([k.shape[0], k.shape[1], k.shape[2]]))
+                let k = VIDEOS[c].1;
+                // a depth map has one channel (CALVIN stores it as [H, W])
+                let ch = if is_depth(c) { 1 } else { k.shape[2] };
+                ("video", json!([k.shape[0], k.shape[1], ch]))
             }
         };
         let mut d = json!({"dtype": dtype, "shape": shape, "names": f.names});
@@ -1349,7 +1398,11 @@ fn info_json(
         s.name.as_str()
     };
     if o.version == Version::V21 {
-        let cams = if o.video.is_some() { CAMERAS.len() } else { 0 };
+        let cams = if o.video.is_some() {
+            cameras(o.depth).len()
+        } else {
+            0
+        };
         return json!({
             "codebase_version": Version::V21.codebase(),
             "robot_type": ROBOT_TYPE,
@@ -1396,6 +1449,7 @@ fn calvin_json(s: &Split, o: &Options, plan: &Plan) -> Value {
         "action": o.action,
         "lang_folder": o.lang_folder,
         "video": o.video,
+        "depth": o.depth,
         "lerobot_version": o.version,
         "block_order": "colour",
         "play_task": episodes::PLAY_TASK,
@@ -1418,7 +1472,7 @@ impl crate::sink::Sink for LerobotSink {
     fn keys(&self) -> Vec<Key> {
         let mut keys = npz::STATE.to_vec();
         if self.opts.video.is_some() {
-            keys.extend(CAMERAS.iter().map(|(_, k)| *k));
+            keys.extend(cameras(self.opts.depth).iter().map(|(_, k)| *k));
         }
         keys
     }
@@ -1468,6 +1522,7 @@ impl crate::sink::Sink for LerobotSink {
                 "task_text": self.opts.task_text,
                 "action": self.opts.action,
                 "videos": self.opts.video,
+                "depth": self.opts.depth,
             }),
         ))
     }

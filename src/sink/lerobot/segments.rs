@@ -93,9 +93,10 @@ pub fn start(
 ) -> Result<Vec<Encoder>> {
     dirs.iter()
         .zip(sizes)
-        .map(|(d, &(w, h))| {
+        .enumerate()
+        .map(|(c, (d, &(w, h)))| {
             crate::fsx::create_dir_all(d)?;
-            Encoder::start(&segment_path(d, index), w, h, FPS, o)
+            Encoder::start(&segment_path(d, index), w, h, FPS, o, super::is_depth(c))
         })
         .collect()
 }

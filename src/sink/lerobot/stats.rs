@@ -267,6 +267,25 @@ pub fn summary(cols: &[Stats]) -> Vec<(&'static str, Vec<f64>)> {
 pub struct Image {
     pub hist: [[u64; 256]; 3],
     pub frames: u64,
+    /// A depth camera's: exact sums of its metres, and how often each 12-bit code is stored.
+    pub depth: Option<Box<Depth>>,
+}
+
+/// A depth stream's statistics: min, max, mean and std of the npz's metres (exact), quantiles of
+/// the stored codes' depths (exact for what is stored: within a code of the npz).
+#[derive(Debug, Clone)]
+pub struct Depth {
+    pub partial: Partial,
+    pub codes: Vec<u64>,
+}
+
+impl Default for Depth {
+    fn default() -> Self {
+        Depth {
+            partial: Partial::default(),
+            codes: vec![0; super::depth::QMAX as usize + 1],
+        }
+    }
 }
 
 impl Default for Image {
@@ -274,11 +293,61 @@ impl Default for Image {
         Image {
             hist: [[0; 256]; 3],
             frames: 0,
+            depth: None,
         }
     }
 }
 
 impl Image {
+    /// One depth frame (float32 metres, little-endian): its statistics, and its codes as the
+    /// `gray12le` bytes the encoder takes.
+    pub fn add_depth(&mut self, metres: &[u8]) -> Vec<u8> {
+        let d = self.depth.get_or_insert_with(Default::default);
+        let mut out = Vec::with_capacity(metres.len() / 2);
+        for c in metres.chunks_exact(4) {
+            let m = f32::from_le_bytes([c[0], c[1], c[2], c[3]]);
+            d.partial.add(m as f64);
+            let q = super::depth::quantize(m);
+            d.codes[q as usize] += 1;
+            out.extend_from_slice(&q.to_le_bytes());
+        }
+        self.frames += 1;
+        out
+    }
+
+    fn depth_summary(d: &Depth, frames: u64) -> Vec<(&'static str, Vec<f64>)> {
+        let p = &d.partial;
+        let n: u64 = d.codes.iter().sum();
+        let at = |i: u64| -> f64 {
+            let mut seen = 0;
+            for (q, &c) in d.codes.iter().enumerate() {
+                seen += c;
+                if seen > i {
+                    return super::depth::dequantize(q as u16);
+                }
+            }
+            super::depth::dequantize(super::depth::QMAX)
+        };
+        let mut out = vec![
+            ("min", vec![p.min]),
+            ("max", vec![p.max]),
+            ("mean", vec![p.mean()]),
+            ("std", vec![p.std()]),
+            ("count", vec![frames as f64]),
+        ];
+        for (k, q) in QUANTILES {
+            let v = if n == 0 {
+                f64::NAN
+            } else {
+                let virt = q * (n - 1) as f64;
+                let lo = virt.floor() as u64;
+                quantile(&[at(lo), at((lo + 1).min(n - 1))], virt - virt.floor())
+            };
+            out.push((k, vec![v]));
+        }
+        out
+    }
+
     /// One HxWx3 rgb8 frame.
     pub fn add(&mut self, rgb: &[u8]) {
         let [r, g, b] = &mut self.hist;
@@ -291,6 +360,13 @@ impl Image {
     }
 
     pub fn absorb(&mut self, o: &Image) {
+        if let Some(od) = &o.depth {
+            let d = self.depth.get_or_insert_with(Default::default);
+            d.partial.merge(&od.partial);
+            for (x, y) in d.codes.iter_mut().zip(&od.codes) {
+                *x += y;
+            }
+        }
         for (h, oh) in self.hist.iter_mut().zip(&o.hist) {
             for (x, y) in h.iter_mut().zip(oh) {
                 *x += y;
@@ -301,6 +377,9 @@ impl Image {
 
     /// Like [`Vector::summary`], one value per channel (LeRobot's shape `[3, 1, 1]`); count is frames.
     pub fn summary(&self) -> Vec<(&'static str, Vec<f64>)> {
+        if let Some(d) = &self.depth {
+            return Image::depth_summary(d, self.frames);
+        }
         let per = |f: &dyn Fn(&[u64; 256]) -> f64| self.hist.iter().map(f).collect::<Vec<f64>>();
         let n = |h: &[u64; 256]| h.iter().sum::<u64>();
         // The value at sorted position i, from the cumulative counts.

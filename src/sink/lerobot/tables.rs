@@ -12,7 +12,7 @@ use arrow::datatypes::{DataType, Field, Schema};
 use serde_json::json;
 
 use super::episodes::Plan;
-use super::{item, mib, stats, At, EpisodeRow, Feature, Kind, Options, CAMERAS, FPS};
+use super::{item, mib, stats, At, EpisodeRow, Feature, Kind, Options, FPS, VIDEOS};
 use crate::error::{Error, Result};
 use crate::sink::parquet::write_table;
 use crate::sink::Written;
@@ -177,7 +177,7 @@ impl EpisodesTable {
             "dataset_to_index".into(),
             int_col(part.iter().map(|r| r.from + r.length)),
         );
-        for (c, (key, _)) in CAMERAS.iter().enumerate().take(part[0].videos.len()) {
+        for (c, (key, _)) in VIDEOS.iter().enumerate().take(part[0].videos.len()) {
             push(
                 format!("videos/{key}/chunk_index"),
                 int_col(part.iter().map(|r| r.videos[c].0.chunk)),

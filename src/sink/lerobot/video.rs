@@ -50,30 +50,56 @@ pub struct Encoder {
 }
 
 impl Encoder {
+    /// `depth`: frames are 12-bit depth codes (`gray12le`), encoded as upstream LeRobot encodes
+    /// depth (HEVC Main 12, lossless; src/sink/lerobot/depth.rs), whatever the RGB options.
     pub fn start(
         path: &Path,
         width: u32,
         height: u32,
         fps: u32,
         o: &VideoOptions,
+        depth: bool,
     ) -> Result<Encoder> {
         let tmp = temp_name(path);
         let mut cmd = Command::new("ffmpeg");
+        let input = if depth {
+            super::depth::PIX_FMT
+        } else {
+            "rgb24"
+        };
         cmd.args(["-hide_banner", "-loglevel", "error", "-y"])
-            .args(["-f", "rawvideo", "-pix_fmt", "rgb24"])
+            .args(["-f", "rawvideo", "-pix_fmt", input])
             .args(["-s", &format!("{width}x{height}"), "-r", &fps.to_string()])
-            .args([
-                "-i", "pipe:0", "-an", "-c:v", &o.codec, "-pix_fmt", &o.pix_fmt,
+            .args(["-i", "pipe:0", "-an"]);
+        if depth {
+            cmd.args([
+                "-c:v",
+                super::depth::CODEC,
+                "-pix_fmt",
+                super::depth::PIX_FMT,
             ])
-            .args(["-g", &o.gop.to_string(), "-crf", &o.crf.to_string()]);
-        match (&o.preset, o.codec.as_str()) {
-            (Some(p), _) => {
-                cmd.args(["-preset", p]);
+            .args([
+                "-g",
+                &o.gop.to_string(),
+                "-x265-params",
+                "lossless=1:log-level=error",
+            ]);
+        } else {
+            cmd.args(["-c:v", &o.codec, "-pix_fmt", &o.pix_fmt]).args([
+                "-g",
+                &o.gop.to_string(),
+                "-crf",
+                &o.crf.to_string(),
+            ]);
+            match (&o.preset, o.codec.as_str()) {
+                (Some(p), _) => {
+                    cmd.args(["-preset", p]);
+                }
+                (None, "libsvtav1") => {
+                    cmd.args(["-preset", "12"]);
+                }
+                _ => {}
             }
-            (None, "libsvtav1") => {
-                cmd.args(["-preset", "12"]);
-            }
-            _ => {}
         }
         // One tick a frame: segments joined by the concat demuxer keep exact k / 30 s timestamps
         // (at ffmpeg's default 1/15360 each join drifts by ~10 ticks, past LeRobot's 1e-4 s).
@@ -104,7 +130,7 @@ impl Encoder {
             child: Some(child),
             stdin,
             stderr: Some(stderr),
-            frame_bytes: (width * height * 3) as usize,
+            frame_bytes: (width * height * if depth { 2 } else { 3 }) as usize,
             frames: 0,
         })
     }
@@ -243,6 +269,7 @@ pub fn probe(
     width: u32,
     height: u32,
     fps: u32,
+    depth: bool,
 ) -> serde_json::Value {
     let reported = Command::new("ffprobe")
         .args(["-v", "error", "-select_streams", "v:0"])
@@ -259,9 +286,10 @@ pub fn probe(
         .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
     let (codec, pix_fmt) = match reported.as_deref().and_then(|s| s.split_once(',')) {
         Some((c, p)) => (c.to_string(), p.to_string()),
+        None if depth => ("hevc".into(), super::depth::PIX_FMT.into()),
         None => (o.codec.clone(), o.pix_fmt.clone()),
     };
-    serde_json::json!({
+    let v = serde_json::json!({
         "video.height": height,
         "video.width": width,
         "video.codec": codec,
@@ -270,5 +298,10 @@ pub fn probe(
         "video.fps": fps,
         "video.channels": 3,
         "has_audio": false,
-    })
+    });
+    if depth {
+        super::depth::info(v)
+    } else {
+        v
+    }
 }
