@@ -295,9 +295,9 @@ def test_bad_input_never_leaves_a_half_written_dataset(tool, tmp_path):
     r = tool("convert", pq_out, "--out", out, "--to", "lerobot", "--force", check=False)
     assert r.returncode == 2 and "--images none" in r.stderr
     assert_untouched(out, before)
-    # depth and tactile are not exported: asking for them is refused, not ignored
+    # tactile images are not exported: asking for them is refused, not ignored
     r = tool("convert", src, "--out", out, "--to", "lerobot", "--tactile", "--force", check=False)
-    assert r.returncode == 2 and "leaves depth and tactile images out" in r.stderr
+    assert r.returncode == 2 and "leaves tactile images out" in r.stderr
     assert_untouched(out, before)
 
 

@@ -37,7 +37,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let has = |t: Target| a.to.contains(&t);
     if a.tactile && !has(Target::Mcap) {
         return Err(Error::msg(
-            "--tactile is for MCAP: the LeRobot export leaves depth and tactile images out (docs/lerobot.md)",
+            "--tactile is for MCAP: the LeRobot export leaves tactile images out (depth cameras: --depth; docs/lerobot.md)",
         ));
     }
     if a.depth {
