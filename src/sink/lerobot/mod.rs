@@ -149,7 +149,7 @@ enum Kind {
     /// int64 or float32 scalar
     Int,
     Float,
-    /// camera index into [`CAMERAS`]
+    /// video feature index into [`VIDEOS`]
     Video(usize),
 }
 
