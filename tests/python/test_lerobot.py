@@ -459,11 +459,12 @@ def depth_metres(codes):
 
 
 @needs_ffmpeg
-def test_depth_cameras_as_lerobot_stores_depth(tool, tmp_path):
+@pytest.mark.parametrize("name", ["mini_D", "sim_sample"])
+def test_depth_cameras_as_lerobot_stores_depth(tool, tmp_path, name):
     """--depth: each depth camera an HEVC gray12le video of 12-bit log codes: decoded codes equal
     upstream's quantization of the npz metres (float32 ties aside: within one code), the depth they
     stand for within half a code (at most 1.65 mm at 10 m) of the npz; stats of the metres."""
-    src = dataset_path("sim_sample")
+    src = FIXTURES / "mini_D" if name == "mini_D" else dataset_path("sim_sample")
     out = export(tool, src, tmp_path / "d", *LOSSLESS, "--depth", "--lerobot-episodes", "recordings")
     root = out / "training"
     check_dataset(root, src / "training", "recordings", videos="lossless", cache=tmp_path / "cache", depth=True)
