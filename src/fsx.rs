@@ -161,6 +161,20 @@ pub fn check_name(what: &str, name: &str) -> std::result::Result<(), String> {
     }
 }
 
+/// Link `src` to `dst` (a new name for the same bytes: a shard keeps its file), or copy where a
+/// link cannot be made (another file system); `dst`'s folder is made.
+pub fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
+    if let Some(d) = dst.parent() {
+        create_dir_all(d)?;
+    }
+    if std::fs::hard_link(src, dst).is_ok() {
+        return Ok(());
+    }
+    std::fs::copy(src, dst)
+        .map(|_| ())
+        .map_err(|e| Error::new(dst, e.to_string()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

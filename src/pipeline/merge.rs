@@ -381,18 +381,7 @@ fn check_source(kind: Kind, shards: &[Loaded]) -> Result<()> {
     Ok(())
 }
 
-/// Link `src` to `dst` (a new name for the same bytes: the shard keeps its file), or copy
-/// where a link cannot be made (another file system).
-fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
-    if let Some(d) = dst.parent() {
-        crate::fsx::create_dir_all(d)?;
-    }
-    if std::fs::hard_link(src, dst).is_ok() {
-        return Ok(());
-    }
-    std::fs::copy(src, dst).at(dst)?;
-    Ok(())
-}
+use crate::fsx::link_or_copy;
 
 fn file_entry(out: &Output, path: &Path, rows: u64) -> Result<Value> {
     let bytes = std::fs::metadata(path).at(path)?.len();
@@ -454,14 +443,13 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
         }
         // LeRobot: each shard's share of the split's episodes joined (src/sink/lerobot/merge.rs).
         let lr_prefix = format!("lerobot/{split}/");
-        let lr: Vec<(PathBuf, Vec<String>)> = shards
+        let lr: Vec<(PathBuf, Vec<(String, u64)>)> = shards
             .iter()
             .map(|l| {
                 let f = files(&l.doc).into_iter().map(|(r, _, _)| r);
-                (
-                    l.shard.dir.clone(),
-                    f.filter(|r| r.starts_with(&lr_prefix)).collect(),
-                )
+                let mine = f.filter(|r| r.starts_with(&lr_prefix));
+                let rows = mine.map(|r| (r.clone(), rows_of(l, &r)));
+                (l.shard.dir.clone(), rows.collect())
             })
             .collect();
         if lr.iter().any(|(_, f)| !f.is_empty()) {

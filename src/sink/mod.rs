@@ -86,6 +86,18 @@ pub struct Written {
     pub bytes: u64,
 }
 
+impl Written {
+    /// A finished file as the manifest lists it: its size read back.
+    pub fn of(path: &Path, rows: u64) -> Result<Written> {
+        use crate::error::IoContext;
+        Ok(Written {
+            path: path.display().to_string(),
+            rows,
+            bytes: std::fs::metadata(path).at(path)?.len(),
+        })
+    }
+}
+
 /// `dir/.name.<random>.tmp`: hidden (pyarrow, polars and duckdb skip dot-files), renamed when done.
 /// Sinks write inside the run's staging folder ([`output::Output`]); durability (fsync of every
 /// file and folder) is the commit's job, done once for all files when the run has succeeded.

@@ -20,6 +20,7 @@ use super::{
     SHARD_JSON, SHARD_VALUES,
 };
 use crate::error::{Error, IoContext, Result};
+use crate::fsx::link_or_copy;
 use crate::sink::parquet::TableWriter;
 use crate::sink::{write_json, Written};
 
@@ -27,8 +28,8 @@ use crate::sink::{write_json, Written};
 struct Part {
     root: PathBuf,
     rec: Value,
-    /// Its files, relative to `root`.
-    files: Vec<String>,
+    /// Its files, relative to `root`, and their rows as its manifest lists them.
+    files: Vec<(String, u64)>,
 }
 
 fn read_json(p: &Path) -> Result<Value> {
@@ -56,35 +57,29 @@ fn read_runs(p: &Path) -> Result<Vec<(f64, u64)>> {
 
 /// Each file's pieces in shard order, by the file's path below `prefix` (names sort in file
 /// order: `chunk-NNN/file-NNN`).
-fn pieces(parts: &[Part], prefix: &str) -> BTreeMap<String, Vec<PathBuf>> {
-    let mut m: BTreeMap<String, Vec<PathBuf>> = BTreeMap::new();
+fn pieces(parts: &[Part], prefix: &str) -> BTreeMap<String, Vec<(PathBuf, u64)>> {
+    let mut m: BTreeMap<String, Vec<(PathBuf, u64)>> = BTreeMap::new();
     for p in parts {
-        for f in p.files.iter().filter(|f| f.starts_with(prefix)) {
-            m.entry(f.clone()).or_default().push(p.root.join(f));
+        for (f, rows) in p.files.iter().filter(|f| f.0.starts_with(prefix)) {
+            m.entry(f.clone())
+                .or_default()
+                .push((p.root.join(f), *rows));
         }
     }
     m
 }
 
-fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
-    crate::fsx::create_dir_all(dst.parent().expect("a folder"))?;
-    if std::fs::hard_link(src, dst).is_err() {
-        std::fs::copy(src, dst).at(dst)?;
-    }
-    Ok(())
-}
-
 /// A Parquet file from its pieces' rows in order, each batch through `patch`.
 fn join(
-    srcs: &[PathBuf],
+    srcs: &[(PathBuf, u64)],
     dst: &Path,
     row_group: usize,
     patch: &dyn Fn(&Path, RecordBatch) -> Result<RecordBatch>,
 ) -> Result<Written> {
     crate::fsx::create_dir_all(dst.parent().expect("a folder"))?;
-    let schema = crate::source::parquet::read_schema(&srcs[0])?;
+    let schema = crate::source::parquet::read_schema(&srcs[0].0)?;
     let mut w = TableWriter::create(dst, schema, row_group)?;
-    for src in srcs {
+    for (src, _) in srcs {
         crate::cancel::check()?;
         for b in crate::source::parquet::read_all(src)? {
             w.write(&patch(src, b)?)?;
@@ -108,7 +103,7 @@ fn float_column<'a>(p: &Path, b: &'a RecordBatch, name: &str) -> Result<&'a Floa
 /// Merge split `split` of the shards (`(shard folder, its files relative to it)`, in shard
 /// order) into `out` (the merge's staging folder); returns the files written.
 pub fn merge_split(
-    shards: &[(PathBuf, Vec<String>)],
+    shards: &[(PathBuf, Vec<(String, u64)>)],
     split: &str,
     out: &Path,
 ) -> Result<Vec<Written>> {
@@ -127,7 +122,7 @@ pub fn merge_split(
             rec: read_json(&p)?,
             files: files
                 .iter()
-                .filter_map(|f| f.strip_prefix(&rel).map(str::to_string))
+                .filter_map(|(f, rows)| Some((f.strip_prefix(&rel)?.to_string(), *rows)))
                 .collect(),
             root,
         });
@@ -235,18 +230,9 @@ pub fn merge_split(
 
     for (f, srcs) in pieces(&parts, "data/") {
         let d = dst.join(&f);
-        if srcs.len() == 1 {
-            link_or_copy(&srcs[0], &d)?;
-            let rows = crate::source::parquet::read_all(&d)?
-                .iter()
-                .map(|b| b.num_rows() as u64)
-                .sum();
-            let bytes = std::fs::metadata(&d).at(&d)?.len();
-            written.push(Written {
-                path: d.display().to_string(),
-                rows,
-                bytes,
-            });
+        if let [(src, rows)] = srcs.as_slice() {
+            link_or_copy(src, &d)?;
+            written.push(Written::of(&d, *rows)?);
         } else {
             written.push(join(&srcs, &d, 1 << 16, &|_, b| Ok(b))?);
         }
@@ -325,11 +311,7 @@ pub fn merge_split(
         crate::fsx::create_dir_all(d.parent().expect("meta"))?;
         let text = String::from_utf8(text).map_err(|_| Error::new(&d, "not UTF-8"))?;
         crate::sink::write_text(&d, &text)?;
-        written.push(Written {
-            path: d.display().to_string(),
-            rows,
-            bytes: text.len() as u64,
-        });
+        written.push(Written::of(&d, rows)?);
     }
     // The dataset-wide tables: every shard wrote the same ones.
     let tasks = match version {
@@ -353,11 +335,7 @@ pub fn merge_split(
         }
         let d = dst.join(f);
         link_or_copy(&src, &d)?;
-        written.push(Written {
-            path: d.display().to_string(),
-            rows: 0,
-            bytes: want.len() as u64,
-        });
+        written.push(Written::of(&d, 0)?);
     }
     // stats.json from the joined exact sums and values.
     let mut totals = Totals::new(&feats);
@@ -415,13 +393,7 @@ pub fn merge_split(
     }
     write_json(&meta.join("info.json"), &info)?;
     for f in ["stats.json", "info.json"] {
-        let p = meta.join(f);
-        let bytes = std::fs::metadata(&p).at(&p)?.len();
-        written.push(Written {
-            path: p.display().to_string(),
-            rows: 0,
-            bytes,
-        });
+        written.push(Written::of(&meta.join(f), 0)?);
     }
     Ok(written)
 }

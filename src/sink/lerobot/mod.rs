@@ -25,7 +25,7 @@ use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
 use rayon::prelude::*;
 use serde_json::{json, Value};
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 use crate::model::{BlockOrder, Frame};
 use crate::pipeline::shard::Shard;
 use crate::schema;
@@ -1325,28 +1325,13 @@ impl<'a> SplitWriter<'a> {
         }
         write_json(&meta.join("calvin.json"), &calvin_json(s, o, self.plan))?;
         for f in json_files {
-            let p = meta.join(f);
-            let bytes = std::fs::metadata(&p).at(&p)?.len();
-            written.push(Written {
-                path: p.display().to_string(),
-                rows: 0,
-                bytes,
-            });
+            written.push(Written::of(&meta.join(f), 0)?);
         }
-        if self.sharded {
-            let d = self.root.join(SEGMENTS);
-            {
-                if d.is_dir() {
-                    for f in crate::sink::output::files_below(&d, &d)? {
-                        let p = d.join(f);
-                        let bytes = std::fs::metadata(&p).at(&p)?.len();
-                        written.push(Written {
-                            path: p.display().to_string(),
-                            rows: 0,
-                            bytes,
-                        });
-                    }
-                }
+        // a shard's segments, for its manifest (merge checks them like every file)
+        let segs = self.root.join(SEGMENTS);
+        if self.sharded && segs.is_dir() {
+            for f in crate::sink::output::files_below(&segs, &segs)? {
+                written.push(Written::of(&segs.join(f), 0)?);
             }
         }
         Ok(written)

@@ -182,8 +182,8 @@ impl Placer {
             let src = &self.parts[0];
             if self.consume {
                 std::fs::rename(src, &dst).at(&dst)?;
-            } else if std::fs::hard_link(src, &dst).is_err() {
-                std::fs::copy(src, &dst).at(&dst)?;
+            } else {
+                crate::fsx::link_or_copy(src, &dst)?;
             }
         } else {
             video::concat(&self.parts, &dst)?;
@@ -193,11 +193,7 @@ impl Placer {
                 }
             }
         }
-        self.written.push(Written {
-            path: dst.display().to_string(),
-            rows: self.frames,
-            bytes: std::fs::metadata(&dst).at(&dst)?.len(),
-        });
+        self.written.push(Written::of(&dst, self.frames)?);
         self.parts.clear();
         self.bytes = 0;
         self.frames = 0;

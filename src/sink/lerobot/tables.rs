@@ -486,13 +486,7 @@ impl EpisodesJsonl {
             w.flush().map_err(|e| Error::new(&tmp, e.to_string()))?;
             drop(w);
             std::fs::rename(&tmp, &path).map_err(|e| Error::new(&path, e.to_string()))?;
-            out.push(Written {
-                path: path.display().to_string(),
-                rows: self.first as u64,
-                bytes: std::fs::metadata(&path)
-                    .map_err(|e| Error::new(&path, e.to_string()))?
-                    .len(),
-            });
+            out.push(Written::of(&path, self.first as u64)?);
         }
         Ok(out)
     }
@@ -506,9 +500,5 @@ pub(super) fn write_tasks_jsonl(path: &Path, tasks: &[String]) -> Result<Written
         text.push('\n');
     }
     crate::sink::write_text(path, &text)?;
-    Ok(Written {
-        path: path.display().to_string(),
-        rows: tasks.len() as u64,
-        bytes: text.len() as u64,
-    })
+    Written::of(path, tasks.len() as u64)
 }
