@@ -51,6 +51,14 @@ with tempfile.TemporaryDirectory() as t:
     eps = (out / "parquet" / "episodes.parquet").read_bytes()
     for part in sorted((out / "parquet" / "frames").rglob("*.parquet")):
         put("parquet_source", part.parent.name, struct.pack("<I", len(eps)) + eps + part.read_bytes())
+    # A sharded windows run: the .npy tables `merge` reads from each shard.
+    shards = Path(t) / "shards"
+    for i in range(2):
+        subprocess.run([tool, "windows", str(FIX / "mini_D"), "--out", str(shards), "--num-shards", "2",
+                        "--shard-index", str(i), "--unlabeled-len", "32", "--stride", "32", "--quiet"], check=True)
+    for npy in sorted(shards.rglob("*.npy")):
+        if npy.stat().st_size < 1 << 20:
+            put("merge_npy", "-".join(npy.relative_to(shards).parts), npy.read_bytes())
 # Small CALVIN archives (a split's side files and three frames) as Python's zipfile writes them:
 # deflated, stored, forced zip64, to an unseekable stream (data descriptors), and truncated.
 import io

@@ -47,6 +47,13 @@ fn kind(ft: std::fs::FileType) -> &'static str {
     }
 }
 
+/// What `path` is when it is neither a regular file nor a folder (a FIFO, a socket, a
+/// device), following links; `None` for those two and for a path that does not exist.
+pub fn special_kind(path: &Path) -> Option<&'static str> {
+    let ft = std::fs::metadata(path).ok()?.file_type();
+    (!ft.is_file() && !ft.is_dir()).then(|| kind(ft))
+}
+
 /// Open an input file for reading. Non-blocking (a FIFO does not wait for a writer), then the
 /// opened file itself must be regular; a missing file keeps its `NotFound` kind for the caller.
 pub fn open_input(path: &Path) -> std::io::Result<File> {
@@ -161,9 +168,59 @@ pub fn check_name(what: &str, name: &str) -> std::result::Result<(), String> {
     }
 }
 
+/// `rel` inside `base` is a regular file reached through real folders only: no component is a
+/// symlink, none is a FIFO, socket or device. What a merge takes from a shard must be the bytes
+/// it hashed, inside the shard: a link would put a symlink into OUT (a hard link of the link
+/// itself), or resolve to another file from OUT than where it was hashed. `base` itself (the
+/// shard folder the user named) may be a link.
+pub fn regular_file_in(base: &Path, rel: &Path) -> Result<std::fs::Metadata> {
+    let mut p = base.to_path_buf();
+    let parts: Vec<_> = rel.components().collect();
+    for (i, c) in parts.iter().enumerate() {
+        p.push(c);
+        let md = std::fs::symlink_metadata(&p).map_err(|e| Error::new(&p, e.to_string()))?;
+        let last = i + 1 == parts.len();
+        let ft = md.file_type();
+        if ft.is_symlink() {
+            return Err(Error::new(
+                &p,
+                "is a symlink: a shard holds its own files only (a link would put a symlink, or another file, into OUT)",
+            ));
+        }
+        if last && !ft.is_file() {
+            return Err(Error::new(
+                &p,
+                format!("is {}, not a regular file", kind(ft)),
+            ));
+        }
+        if !last && !ft.is_dir() {
+            return Err(Error::new(&p, format!("is {}, not a folder", kind(ft))));
+        }
+        if last {
+            return Ok(md);
+        }
+    }
+    Err(Error::new(base, "an empty path is no file"))
+}
+
 /// Link `src` to `dst` (a new name for the same bytes: a shard keeps its file), or copy where a
-/// link cannot be made (another file system); `dst`'s folder is made.
+/// link cannot be made (another file system); `dst`'s folder is made. `src` must be a regular
+/// file, never a symlink: `hard_link` links a symlink itself, which would put it into OUT.
 pub fn link_or_copy(src: &Path, dst: &Path) -> Result<()> {
+    let md = std::fs::symlink_metadata(src).map_err(|e| Error::new(src, e.to_string()))?;
+    if !md.file_type().is_file() {
+        return Err(Error::new(
+            src,
+            format!(
+                "is {}, not a regular file: refusing to put it into the output",
+                if md.file_type().is_symlink() {
+                    "a symlink"
+                } else {
+                    kind(md.file_type())
+                }
+            ),
+        ));
+    }
     if let Some(d) = dst.parent() {
         create_dir_all(d)?;
     }

@@ -104,7 +104,7 @@ pub fn parquet_source(data: &[u8]) {
 pub type Target = fn(&[u8]);
 
 /// The targets by name (fuzz/Cargo.toml's bins, fuzz/regressions/<name>/).
-pub const TARGETS: [(&str, Target); 9] = [
+pub const TARGETS: [(&str, Target); 10] = [
     ("npz", npz),
     ("npy", npy),
     ("pickle", pickle),
@@ -114,7 +114,17 @@ pub const TARGETS: [(&str, Target); 9] = [
     ("parquet_source", parquet_source),
     ("zip_archive", zip_archive),
     ("zip_stream", zip_stream),
+    ("merge_npy", merge_npy),
 ];
+
+/// A shard's `.npy` as `merge` reads it: the one checked header parser, the table layout
+/// against the file's length (no products of its own), the shard-to-shard table comparison,
+/// and its rows read back.
+pub fn merge_npy(data: &[u8]) {
+    let path = scratch("merge").join("labeled.npy");
+    std::fs::write(&path, data).expect("scratch write");
+    crate::pipeline::merge::read_shard_npy(&path);
+}
 
 /// A CALVIN release archive: the central directory (or, without one, the local-header scan),
 /// the index, every member read back (side files, frames through their npz), the CRC check of

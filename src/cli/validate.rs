@@ -43,6 +43,11 @@ fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option
             Err(e) => (vec![e], None),
         };
     }
+    if !headers_only {
+        if let Err(e) = s.tree.check_member_crc(&s.dir, frame) {
+            return (vec![e], None);
+        }
+    }
     let mut npz = match s.tree.npz(&s.dir, frame) {
         Ok(n) => n,
         Err(e) => return (vec![e], None),

@@ -271,7 +271,8 @@ fn load(kind: Kind, shards: &[ShardDir]) -> Result<Vec<Loaded>> {
                 .filter(|(rel, ..)| rel != manifest)
                 .map(|(rel, _, hash)| {
                     let f = s.dir.join(rel);
-                    if !f.is_file() {
+                    if crate::fsx::regular_file_in(&s.dir, Path::new(rel)).is_err() {
+                        // Refused below, with the reason.
                         return Ok(());
                     }
                     let got = crate::sink::output::content_hash(&f)?;
@@ -284,15 +285,17 @@ fn load(kind: Kind, shards: &[ShardDir]) -> Result<Vec<Loaded>> {
         };
         for (rel, bytes, _) in listed {
             let f = s.dir.join(&rel);
-            let md = std::fs::metadata(&f).map_err(|_| {
-                Error::new(
+            if std::fs::symlink_metadata(&f).is_err() {
+                return Err(Error::new(
                     &f,
                     format!(
                         "is listed by {} but missing: the shard is damaged; rerun it with --force",
                         p.display()
                     ),
-                )
-            })?;
+                ));
+            }
+            // No symlink and no special file anywhere on the way (docs/reliability.md).
+            let md = crate::fsx::regular_file_in(&s.dir, Path::new(&rel))?;
             if let Some(b) = bytes {
                 if md.len() != b {
                     return Err(Error::new(&f, format!("has {} bytes, its manifest says {b}: the shard is damaged; rerun it with --force", md.len())));
@@ -521,7 +524,7 @@ struct NpyIn {
 
 impl NpyIn {
     fn open(path: &Path) -> Result<NpyIn> {
-        let mut file = File::open(path).at(path)?;
+        let mut file = crate::fsx::open_input(path).at(path)?;
         let mut head = vec![0u8; npy::MAX_HEADER + 12];
         let mut n = 0;
         while n < head.len() {
@@ -532,25 +535,37 @@ impl NpyIn {
             n += k;
         }
         head.truncate(n);
+        // The one checked npy header parser, and the one layout check (no products of our own).
         let header = npy::parse_header(&head).map_err(|e| Error::new(path, e.detail))?;
-        let item = header
-            .item_size()
-            .ok_or_else(|| Error::new(path, "not a numeric npy"))?;
-        let row: u64 = header.shape.iter().skip(1).product::<u64>() * item;
         let len = file.metadata().at(path)?.len();
-        let want = header.data_offset as u64 + row * header.shape.first().copied().unwrap_or(0);
-        if len != want {
-            return Err(Error::new(
-                path,
-                format!("has {len} bytes, its header says {want}: damaged"),
-            ));
-        }
+        let (_, row) = header.table_layout(len).map_err(|e| Error::new(path, e))?;
         Ok(NpyIn {
             path: path.to_path_buf(),
             file,
             header,
             row_bytes: row,
         })
+    }
+
+    /// Every shard's tensor of one name must be the same table but for its rows: the same
+    /// dtype and the same shape after the first dimension as shard 0's (`first`).
+    fn same_table_as(&self, first: &NpyIn) -> Result<()> {
+        if self.header.descr != first.header.descr
+            || self.header.shape.get(1..) != first.header.shape.get(1..)
+        {
+            return Err(Error::new(
+                &self.path,
+                format!(
+                    "is a {} table of shape {}, but {} is {} of shape {}: shards of different windows or widths",
+                    self.header.descr,
+                    self.header.shape_str(),
+                    first.path.display(),
+                    first.header.descr,
+                    first.header.shape_str()
+                ),
+            ));
+        }
+        Ok(())
     }
 
     fn rows(&self) -> u64 {
@@ -566,6 +581,19 @@ impl NpyIn {
     fn row(&self, i: u64, buf: &mut Vec<u8>) -> Result<()> {
         buf.resize(self.row_bytes as usize, 0);
         self.read_at(i * self.row_bytes, buf)
+    }
+}
+
+/// A shard `.npy` opened and read as the merge does, errors dropped (the `merge_npy` fuzz target).
+#[doc(hidden)]
+pub fn read_shard_npy(path: &Path) {
+    let Ok(t) = NpyIn::open(path) else {
+        return;
+    };
+    let _ = t.same_table_as(&t);
+    let mut buf = Vec::new();
+    for i in 0..t.rows().min(64) {
+        let _ = t.row(i, &mut buf);
     }
 }
 
@@ -587,6 +615,13 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
     let mut buf = Vec::new();
     for split in &splits {
         crate::cancel::check()?;
+        let n_episodes = first["shard"]["run"]["splits"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .find(|s| s["name"].as_str() == Some(split.as_str()))
+            .and_then(|s| s["episodes"].as_u64())
+            .unwrap_or(0);
         let sdir = dir.join("windows").join(split);
         crate::fsx::create_dir_all(&sdir)?;
         let mut n_kind = BTreeMap::new();
@@ -601,6 +636,9 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
             for (k, l) in shards.iter().enumerate() {
                 let base = l.shard.dir.join("windows").join(split);
                 let t = NpyIn::open(&base.join(format!("{kind}.npy")))?;
+                if let Some(f) = tensors.first() {
+                    t.same_table_as(f)?;
+                }
                 let ix = index_batch(&base.join(format!("{kind}_index.parquet")))?;
                 let ipath = base.join(format!("{kind}_index.parquet"));
                 if ix.num_rows() as u64 != t.rows() {
@@ -611,6 +649,18 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
                 }
                 let ep = crate::source::parquet::ints(&ipath, &ix, "episode")?;
                 let ann = crate::source::parquet::ints(&ipath, &ix, "annotation")?;
+                if let Some(i) = ep
+                    .iter()
+                    .position(|e| e.is_none_or(|e| e < 0 || e as u64 >= n_episodes))
+                {
+                    return Err(Error::new(
+                        &ipath,
+                        format!(
+                            "row {i} names episode {:?}, but split {split} has {n_episodes} episodes: not this run's index",
+                            ep[i]
+                        ),
+                    ));
+                }
                 for i in 0..ix.num_rows() {
                     let key = if kind == "labeled" {
                         (ep[i].unwrap_or(0), ann[i].unwrap_or(0))
@@ -620,14 +670,45 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
                     rows.push((key, k, i as u64));
                 }
                 if kind == "labeled" {
-                    labels.push(NpyIn::open(&base.join("labeled_labels.npy"))?);
+                    let lab = NpyIn::open(&base.join("labeled_labels.npy"))?;
+                    if lab.rows() != t.rows() || lab.header.shape.len() != 1 {
+                        return Err(Error::new(
+                            &lab.path,
+                            "does not match labeled.npy (one label a window): damaged",
+                        ));
+                    }
+                    if let Some(f) = labels.first() {
+                        lab.same_table_as(f)?;
+                    }
+                    labels.push(lab);
                 }
                 let inpy = NpyIn::open(&base.join(format!("{kind}_index.npy")))?;
-                if inpy.rows() != t.rows() || inpy.row_bytes != 8 * INDEX_COLUMNS.len() as u64 {
+                if inpy.rows() != t.rows()
+                    || inpy.header.descr != "<i8"
+                    || inpy.row_bytes != 8 * INDEX_COLUMNS.len() as u64
+                {
                     return Err(Error::new(
                         &inpy.path,
                         "does not match its tensor (rows or columns): damaged",
                     ));
+                }
+                // The two index files say the same of every window (episode, annotation).
+                for i in 0..inpy.rows() {
+                    inpy.row(i, &mut buf)?;
+                    let v =
+                        |c: usize| i64::from_le_bytes(buf[8 * c..8 * c + 8].try_into().expect("8"));
+                    let (e, a) = (v(1), v(7));
+                    if Some(e) != ep[i as usize] || ann[i as usize].is_some_and(|x| x != a) {
+                        return Err(Error::new(
+                            &inpy.path,
+                            format!(
+                                "row {i} says episode {e}, annotation {a}; {} says {:?}, {:?}: the two index files disagree",
+                                ipath.display(),
+                                ep[i as usize],
+                                ann[i as usize]
+                            ),
+                        ));
+                    }
                 }
                 index_npys.push(inpy);
                 tensors.push(t);
@@ -709,16 +790,40 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
             let base = l.shard.dir.join("windows").join(split);
             let t = NpyIn::open(&base.join("frames.npy"))?;
             let ix = NpyIn::open(&base.join("frames_index.npy"))?;
-            if ix.rows() != t.rows() || ix.row_bytes != 16 {
+            if let Some(f) = frames.first() {
+                t.same_table_as(f)?;
+            }
+            if ix.rows() != t.rows() || ix.header.descr != "<i8" || ix.row_bytes != 16 {
                 return Err(Error::new(
                     &ix.path,
                     "does not match frames.npy (rows or columns): damaged",
                 ));
             }
+            // Each row a frame of this shard's own pieces of the split.
+            let pieces: Vec<(i64, i64, i64)> = l.doc["shard"]["ranges"]
+                .as_array()
+                .into_iter()
+                .flatten()
+                .filter(|r| r["split"].as_str() == Some(split.as_str()))
+                .filter_map(|r| {
+                    Some((
+                        r["episode"].as_i64()?,
+                        r["first_frame"].as_i64()?,
+                        r["last_frame"].as_i64()?,
+                    ))
+                })
+                .collect();
             for i in 0..ix.rows() {
                 ix.row(i, &mut buf)?;
                 let v = |o: usize| i64::from_le_bytes(buf[o..o + 8].try_into().expect("8 bytes"));
-                keys.push(((v(0), v(8)), k, i));
+                let (e, f) = (v(0), v(8));
+                if !pieces.iter().any(|&(pe, a, b)| pe == e && a <= f && f <= b) {
+                    return Err(Error::new(
+                        &ix.path,
+                        format!("row {i} is frame {f} of episode {e}, which is not among this shard's frames of split {split}: not this shard's index"),
+                    ));
+                }
+                keys.push(((e, f), k, i));
             }
             frames.push(t);
             fixes.push(ix);
@@ -751,7 +856,8 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
             json!({"labeled": n_kind["labeled"], "unlabeled": n_kind["unlabeled"], "frames": n_frames}),
         );
     }
-    // The single run's file order: per split the tensors, then the index tables.
+    // The single run's file order (pipeline/windows.rs): per split the tensors, then the
+    // index tables, .npy before .parquet.
     let order = |p: &Path| -> (String, usize) {
         let name = p
             .file_name()
@@ -770,10 +876,10 @@ fn merge_windows(shards: &[Loaded], out: &Output) -> Result<()> {
             "unlabeled.npy",
             "frames.npy",
             "frames_index.npy",
-            "labeled_index.parquet",
-            "unlabeled_index.parquet",
             "labeled_index.npy",
             "unlabeled_index.npy",
+            "labeled_index.parquet",
+            "unlabeled_index.parquet",
         ]
         .iter()
         .position(|n| *n == name)

@@ -485,6 +485,16 @@ impl Output {
 
     /// [`Output::begin`] for the outputs of several commands, committed together (a merge).
     pub fn begin_all(out: &Path, specs: &[Spec], force: bool) -> Result<Output> {
+        // The commit's intent record (JSON) names the staging folder beside OUT, and recovery
+        // reads it back: a path that is not UTF-8 cannot be written there exactly, so it is
+        // refused before anything is created.
+        let abs = std::path::absolute(out).unwrap_or_else(|_| out.to_path_buf());
+        if abs.to_str().is_none() {
+            return Err(Error::new(
+                out,
+                "is not valid UTF-8 (in it or a folder above it): outputs go to a path whose name is text; rename the folder or choose another OUT",
+            ));
+        }
         if out.exists() && !out.is_dir() {
             return Err(Error::new(out, "exists and is not a folder"));
         }

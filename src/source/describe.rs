@@ -134,7 +134,7 @@ fn archive(ds: &Dataset) -> Option<Value> {
                 "kind": "zip from a pipe",
                 "bytes": st.bytes,
                 "sha256": st.sha256,
-                "members": st.entries_len(),
+                "members": st.members,
                 "state_rows": held,
                 "state_rows_spilled": spilled,
                 "truncated": trunc,

@@ -9,6 +9,7 @@ pub mod mcap;
 pub mod parquet;
 pub mod skip;
 pub mod zip;
+pub mod zipfmt;
 
 use std::path::{Path, PathBuf};
 
@@ -265,6 +266,12 @@ impl Dataset {
                 }
             }
             return Err(Error::new(path, "does not exist"));
+        }
+        if let Some(kind) = crate::fsx::special_kind(path) {
+            return Err(Error::new(
+                path,
+                format!("is {kind}, not a file or folder: to read a zip archive arriving through a pipe, give DATASET - (cat PIPE | calvin-tool ... -)"),
+            ));
         }
         let calvin_folder = std::iter::once(path.to_path_buf())
             .chain(SPLITS.iter().map(|s| path.join(s)))

@@ -18,12 +18,10 @@ use flate2::{Decompress, FlushDecompress};
 
 use crate::error::{Error, Result};
 
-const EOCD_SIG: u32 = 0x0605_4b50;
-const ZIP64_LOCATOR_SIG: u32 = 0x0706_4b50;
-const ZIP64_EOCD_SIG: u32 = 0x0606_4b50;
-const CENTRAL_SIG: u32 = 0x0201_4b50;
-const LOCAL_SIG: u32 = 0x0403_4b50;
-const LOCAL_FIXED: usize = 30;
+use crate::source::zipfmt::{
+    self, u16_at, u32_at, EndRecord, Extent, CENTRAL_SIG, EOCD_SEARCH, LOCAL_SIG,
+};
+const LOCAL_FIXED: usize = zipfmt::LOCAL_FIXED as usize;
 /// A CALVIN npz has 10 members; anything with this many is not an npz we read.
 const MAX_ENTRIES: u64 = 1024;
 /// First tail read; CALVIN's central directory is about 1 KiB.
@@ -41,6 +39,9 @@ pub struct Entry {
     compressed: u64,
     pub size: u64,
     local_offset: u64,
+    /// The raw name's length and CRC-32: the local header must name the same member.
+    name_len: u16,
+    name_crc: u32,
 }
 
 pub struct Archive {
@@ -54,16 +55,6 @@ pub struct Archive {
 pub enum Bytes {
     File { file: Arc<File>, base: u64 },
     Mem(Vec<u8>),
-}
-
-fn u16_at(b: &[u8], i: usize) -> u16 {
-    u16::from_le_bytes([b[i], b[i + 1]])
-}
-fn u32_at(b: &[u8], i: usize) -> u32 {
-    u32::from_le_bytes(b[i..i + 4].try_into().expect("4 bytes"))
-}
-fn u64_at(b: &[u8], i: usize) -> u64 {
-    u64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"))
 }
 
 /// A zip problem, phrased for the user (the caller adds the file name).
@@ -126,38 +117,25 @@ impl Archive {
             return Err(format!("{} bytes, too short for a zip", self.len));
         }
         // numpy writes no archive comment, so the EOCD is the last 22 bytes; a commented zip
-        // needs up to 64 KiB more, read only then.
-        let far_start = self.len - (22 + 0xFFFF).min(self.len);
+        // (or one with bytes appended) needs up to 64 KiB more, read only then.
+        let far_start = self.len - EOCD_SEARCH.min(self.len);
         let mut tail_start_used = self.len - TAIL.min(self.len);
         let mut tail = self.read_at(tail_start_used, self.len - tail_start_used)?;
-        let find = |t: &[u8]| {
-            (0..=t.len() - 22).rev().find(|&i| {
-                u32_at(t, i) == EOCD_SIG && i + 22 + u16_at(t, i + 20) as usize == t.len()
-            })
-        };
-        let mut at = find(&tail);
+        let mut at = zipfmt::find_end(&tail, tail_start_used);
         if at.is_none() && far_start < tail_start_used {
             tail_start_used = far_start;
             tail = self.read_at(far_start, self.len - far_start)?;
-            at = find(&tail);
+            at = zipfmt::find_end(&tail, tail_start_used);
         }
         let e = at.ok_or("no end-of-central-directory record (truncated?)")?;
-        let mut count = u16_at(&tail, e + 10) as u64;
-        let mut cd_size = u32_at(&tail, e + 12) as u64;
-        let mut cd_offset = u32_at(&tail, e + 16) as u64;
-        if count == 0xFFFF || cd_size == 0xFFFF_FFFF || cd_offset == 0xFFFF_FFFF {
-            if e < 20 || u32_at(&tail, e - 20) != ZIP64_LOCATOR_SIG {
-                return Err("zip64 sizes without a zip64 locator".into());
-            }
-            let z = u64_at(&tail, e - 20 + 8);
-            let rec = self.read_at(z, 56)?;
-            if u32_at(&rec, 0) != ZIP64_EOCD_SIG {
-                return Err("bad zip64 end-of-central-directory record".into());
-            }
-            count = u64_at(&rec, 32);
-            cd_size = u64_at(&rec, 40);
-            cd_offset = u64_at(&rec, 48);
-        }
+        let EndRecord {
+            entries: count,
+            cd_offset,
+            cd_size,
+            ..
+        } = EndRecord::parse(&tail, tail_start_used, e, self.len, |o, n| {
+            self.read_at(o, n)
+        })?;
         if count > MAX_ENTRIES {
             return Err(format!("{count} members claimed (an npz has a few)"));
         }
@@ -172,6 +150,7 @@ impl Archive {
             self.read_at(cd_offset, cd_size)?
         };
         let mut entries = Vec::with_capacity(count as usize);
+        let mut extents = Vec::with_capacity(count as usize);
         let mut p = 0usize;
         for _ in 0..count {
             if p + 46 > cd.len() || u32_at(&cd, p) != CENTRAL_SIG {
@@ -192,8 +171,16 @@ impl Archive {
                 compressed: u32_at(&cd, p + 20) as u64,
                 size: u32_at(&cd, p + 24) as u64,
                 local_offset: u32_at(&cd, p + 42) as u64,
+                name_len: n as u16,
+                name_crc: crc32fast::hash(&cd[p + 46..p + 46 + n]),
             };
-            zip64_extra(&cd[p + 46 + n..p + 46 + n + x], &mut ent)?;
+            zipfmt::zip64_extra(
+                &cd[p + 46 + n..p + 46 + n + x],
+                &mut ent.size,
+                &mut ent.compressed,
+                Some(&mut ent.local_offset),
+            )
+            .map_err(|m| format!("{}: {m}", ent.name))?;
             // Checked here, so that offset arithmetic later cannot overflow or leave the file.
             if ent.local_offset + LOCAL_FIXED as u64 > self.len || ent.compressed > self.len {
                 return Err(format!("{}: member outside the file", ent.name));
@@ -201,9 +188,15 @@ impl Archive {
             if u16_at(&cd, p + 8) & 1 != 0 {
                 return Err(format!("{}: encrypted member", ent.name));
             }
+            extents.push(Extent {
+                local: ent.local_offset,
+                name_len: n as u64,
+                compressed: ent.compressed,
+            });
             entries.push(ent);
             p += 46 + n + x + c;
         }
+        zipfmt::check_extents(&extents, cd_offset, |i| entries[i].name.clone())?;
         Ok(entries)
     }
 
@@ -281,6 +274,7 @@ impl Archive {
         if s + LOCAL_FIXED > span.len() || u32_at(span, s) != LOCAL_SIG {
             return Err(format!("{}: bad local header", e.name));
         }
+        self.check_local_name(e, &span[s..])?;
         let hdr = LOCAL_FIXED + u16_at(span, s + 26) as usize + u16_at(span, s + 28) as usize;
         let data_at = e.local_offset + hdr as u64;
         let owned;
@@ -319,6 +313,7 @@ impl Archive {
         if raw.len() < LOCAL_FIXED || u32_at(&raw, 0) != LOCAL_SIG {
             return Err(format!("{}: bad local header", e.name));
         }
+        self.check_local_name(e, &raw)?;
         let hdr = LOCAL_FIXED + u16_at(&raw, 26) as usize + u16_at(&raw, 28) as usize;
         let data = self.read_at(e.local_offset + hdr as u64, take)?;
         let want = want.min(e.size as usize);
@@ -339,28 +334,27 @@ impl Archive {
     }
 }
 
-/// Zip64 extended information: the 64-bit values of fields stored as 0xFFFFFFFF, in this order.
-fn zip64_extra(mut x: &[u8], e: &mut Entry) -> ZResult<()> {
-    while x.len() >= 4 {
-        let (id, n) = (u16_at(x, 0), u16_at(x, 2) as usize);
-        if 4 + n > x.len() {
-            return Err(format!("{}: corrupt extra field", e.name));
+impl Archive {
+    /// The local header (`local`: its bytes from the signature on, as many as were read) names
+    /// the member the central directory described, as Python's `zipfile` demands.
+    fn check_local_name(&self, e: &Entry, local: &[u8]) -> ZResult<()> {
+        let n = u16_at(local, 26) as usize;
+        let fetched;
+        let name = if LOCAL_FIXED + n <= local.len() {
+            &local[LOCAL_FIXED..LOCAL_FIXED + n]
+        } else {
+            fetched = self.read_at(e.local_offset + LOCAL_FIXED as u64, n as u64)?;
+            &fetched
+        };
+        if n != e.name_len as usize || crc32fast::hash(name) != e.name_crc {
+            return Err(format!(
+                "{}: its local header names {:?} (the central directory and the local header differ)",
+                e.name,
+                String::from_utf8_lossy(name)
+            ));
         }
-        if id == 1 {
-            let mut f = &x[4..4 + n];
-            for v in [&mut e.size, &mut e.compressed, &mut e.local_offset] {
-                if *v == 0xFFFF_FFFF {
-                    if f.len() < 8 {
-                        return Err(format!("{}: short zip64 field", e.name));
-                    }
-                    *v = u64_at(f, 0);
-                    f = &f[8..];
-                }
-            }
-        }
-        x = &x[4 + n..];
+        Ok(())
     }
-    Ok(())
 }
 
 thread_local! {
@@ -391,6 +385,7 @@ pub(crate) fn inflate(data: &[u8], size: u64) -> std::result::Result<Vec<u8>, St
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::source::zipfmt::EOCD_SIG;
 
     /// A numpy-written frame from the fixtures, patched by `f`, opened from a temp file.
     fn open_patched(f: impl FnOnce(&mut Vec<u8>)) -> Result<Archive> {

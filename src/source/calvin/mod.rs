@@ -92,14 +92,67 @@ fn runs_of(frames: &[u64]) -> Vec<(u64, u64)> {
     out
 }
 
+/// Recordings (and annotations per frame) a split may have beyond its frames present: a
+/// truncated archive or a folder with missing frames lists recordings whose frames are gone.
+const SLACK_ROWS: u64 = 1 << 16;
+
+/// The most bytes side file `file` can sensibly have for a split with `frames` frame files,
+/// checked before the file is read (or inflated). More recordings than frames is impossible (a
+/// recording holds a frame), so a lying `ep_start_end_ids.npy` of 56 M zero rows in a 1.8 MB
+/// archive is refused before anything is allocated from it. Annotations may overlap (many per
+/// frame), so theirs is a floor well above CALVIN's (~30 MB for task_ABC_D with 384-d
+/// embeddings) plus 4 KiB a frame; what parsing them costs is bounded by the file's size
+/// (docs/reliability.md).
+pub fn side_limit(file: &str, frames: usize) -> u64 {
+    let rows = frames as u64 + SLACK_ROWS;
+    let header = npy::MAX_HEADER as u64 + npy::PREAMBLE as u64;
+    let limit = match file {
+        "ep_start_end_ids.npy" => header + 16 * rows,
+        "ep_lens.npy" => header + 8 * rows,
+        "scene_info.npy" => 1 << 20,
+        "statistics.yaml" | "embeddings.npy" => 64 << 20,
+        _ => (256 << 20) + 4096 * frames as u64,
+    };
+    limit.min(zip::SIDE_LIMIT)
+}
+
 fn open_split(tree: &Tree, dir: &Path, name: &str) -> Result<Split> {
     let ids_path = dir.join("ep_start_end_ids.npy");
     let mut problems = Vec::new();
     let mut notes = Vec::new();
     let mut incomplete = Vec::new();
-    let read = |p: &Path| tree.read(p, zip::SIDE_LIMIT);
     // One listing of the folder (500k entries in CALVIN on disk): frame files and the rest.
     let (frame_files, listed) = tree.listing(dir)?;
+    let n_frames = frame_files.len();
+    let read = |p: &Path| {
+        let file = p.file_name().and_then(|f| f.to_str()).unwrap_or("");
+        tree.read(p, side_limit(file, n_frames)).map_err(|e| {
+            if e.detail.contains("more than") {
+                Error::new(
+                    p,
+                    format!(
+                        "{}; the split has {n_frames} frame files, so this file cannot be CALVIN's",
+                        e.detail
+                    ),
+                )
+            } else {
+                e
+            }
+        })
+    };
+    // Special files where side files belong (a FIFO would block, a socket cannot be read) are
+    // problems that name the file, not a silent "absent".
+    for side in [
+        "ep_start_end_ids.npy",
+        "ep_lens.npy",
+        "scene_info.npy",
+        "statistics.yaml",
+    ] {
+        let p = dir.join(side);
+        if let Some(kind) = tree.special_file(&p) {
+            problems.push(Error::new(&p, format!("is a {kind}, not a file")));
+        }
+    }
     let rows = if tree.is_file(&ids_path) {
         side::ep_start_end_ids(&ids_path, read(&ids_path)?)?
     } else {
@@ -248,8 +301,7 @@ fn open_split(tree: &Tree, dir: &Path, name: &str) -> Result<Split> {
     let mut warnings = Vec::new();
     let has_statistics = tree.is_file(&stats_path);
     if has_statistics {
-        let r = tree
-            .read(&stats_path, 64 << 20)
+        let r = read(&stats_path)
             .map_err(|e| e.detail)
             .and_then(|b| side::statistics_yaml(&b));
         if let Err(e) = r {
@@ -278,7 +330,7 @@ fn open_split(tree: &Tree, dir: &Path, name: &str) -> Result<Split> {
         store: FrameStore::Npz(dir.to_path_buf()),
         tree: tree.clone(),
     };
-    split.lang = lang_folders(&mut split, lang_names)?;
+    split.lang = lang_folders(&mut split, lang_names, n_frames)?;
     Ok(split)
 }
 
@@ -304,7 +356,11 @@ fn missing_ranges(episodes: &[Episode], files: &[u64]) -> Vec<(u64, u64)> {
 }
 
 /// `lang_annotations/` first, then every `lang_<model>/` in name order.
-fn lang_folders(split: &mut Split, mut names: Vec<String>) -> Result<Vec<LangFolder>> {
+fn lang_folders(
+    split: &mut Split,
+    mut names: Vec<String>,
+    n_frames: usize,
+) -> Result<Vec<LangFolder>> {
     names.sort_by_key(|n| (n != DEFAULT_LANG, n.clone()));
     let mut out = Vec::new();
     for name in names {
@@ -312,7 +368,7 @@ fn lang_folders(split: &mut Split, mut names: Vec<String>) -> Result<Vec<LangFol
         let path = folder.join("auto_lang_ann.npy");
         let la = match split
             .tree
-            .read(&path, zip::SIDE_LIMIT)
+            .read(&path, side_limit("auto_lang_ann.npy", n_frames))
             .and_then(|b| side::auto_lang_ann(&path, b))
         {
             Ok(la) => la,
@@ -356,7 +412,9 @@ fn lang_folders(split: &mut Split, mut names: Vec<String>) -> Result<Vec<LangFol
         }
         let emb_path = folder.join("embeddings.npy");
         let task_embeddings = if split.tree.is_file(&emb_path) {
-            let b = split.tree.read(&emb_path, zip::SIDE_LIMIT)?;
+            let b = split
+                .tree
+                .read(&emb_path, side_limit("embeddings.npy", n_frames))?;
             Some(side::task_embeddings(&emb_path, b)?)
         } else {
             None

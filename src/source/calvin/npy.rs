@@ -41,6 +41,38 @@ impl Header {
     pub fn shape_str(&self) -> String {
         shape_str(&self.shape)
     }
+
+    /// A C-ordered numeric table's layout, checked: (rows, bytes a row, bytes of the file) for
+    /// a file of `file_len` bytes. Every product is checked (a header claiming `(N, 2**61, 8)`
+    /// must not wrap), and the file must hold exactly the data the header claims: what numpy's
+    /// `np.load(mmap_mode='r')` would accept.
+    pub fn table_layout(&self, file_len: u64) -> std::result::Result<(u64, u64), String> {
+        if self.fortran_order {
+            return Err("Fortran-ordered: not a table this tool wrote".into());
+        }
+        let item = self
+            .item_size()
+            .ok_or_else(|| format!("dtype {:?} is not numeric", self.descr))?;
+        let Some((&rows, rest)) = self.shape.split_first() else {
+            return Err("a 0-d array, not a table".into());
+        };
+        let row = rest
+            .iter()
+            .try_fold(item, |acc, &d| acc.checked_mul(d))
+            .ok_or_else(|| format!("shape {} overflows", self.shape_str()))?;
+        let want = row
+            .checked_mul(rows)
+            .and_then(|d| d.checked_add(self.data_offset as u64))
+            .ok_or_else(|| format!("shape {} overflows", self.shape_str()))?;
+        if file_len != want {
+            return Err(format!(
+                "has {file_len} bytes, its header (shape {}, {}) says {want}: damaged",
+                self.shape_str(),
+                self.descr
+            ));
+        }
+        Ok((rows, row))
+    }
 }
 
 /// `(15,)`, `(200, 200, 3)`, `()`: numpy's own spelling.

@@ -134,9 +134,16 @@ pub struct Npz {
 }
 
 /// Frame id from a file name `episode_0001234.npz`.
+/// The frame a file name holds: only CALVIN's own `episode_%07d.npz` spelling (seven digits,
+/// more only without a leading zero). `episode_71.npz` or `episode_00000071.npz` beside
+/// `episode_0000071.npz` is a stray file, as numpy and the extracted folder see it: were both
+/// frame 71, an archive would read the twin where the folder reads the 7-digit file.
 pub fn frame_id(file_name: &str) -> Option<u64> {
     let digits = file_name.strip_prefix("episode_")?.strip_suffix(".npz")?;
-    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+    if digits.len() < 7
+        || (digits.len() > 7 && digits.starts_with('0'))
+        || !digits.bytes().all(|b| b.is_ascii_digit())
+    {
         return None;
     }
     digits.parse().ok()

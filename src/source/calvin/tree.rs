@@ -76,6 +76,14 @@ impl Tree {
         }
     }
 
+    /// A FIFO, socket or device where a file is expected (a folder only): its kind.
+    pub fn special_file(&self, p: &Path) -> Option<&'static str> {
+        match self {
+            Tree::Disk => crate::fsx::special_kind(p),
+            _ => None,
+        }
+    }
+
     /// A whole file (a side file), refused above `limit` bytes before it is read.
     pub fn read(&self, p: &Path, limit: u64) -> Result<Vec<u8>> {
         let member = |i: &crate::source::zip::Index| {
@@ -98,7 +106,19 @@ impl Tree {
             Tree::Zip(z) => z
                 .read(member(&z.index)?, limit.min(SIDE_LIMIT))
                 .map_err(|e| Error::new(p, e)),
-            Tree::Stream(s) => s.file(member(&s.index)?).map_err(|e| Error::new(p, e)),
+            Tree::Stream(s) => {
+                let b = s.file(member(&s.index)?).map_err(|e| Error::new(p, e))?;
+                if b.len() as u64 > limit {
+                    return Err(Error::new(
+                        p,
+                        format!(
+                            "{} bytes, more than this file can be in CALVIN ({limit})",
+                            b.len()
+                        ),
+                    ));
+                }
+                Ok(b)
+            }
         }
     }
 
@@ -164,6 +184,25 @@ impl Tree {
                 &path,
                 "an archive read from a pipe keeps only the state vectors: images, depth and npz members need a seekable archive (give the .zip file)",
             )),
+        }
+    }
+
+    /// A frame's whole member checked against the archive's CRC-32. A STORED member is read as
+    /// a window (only the inner members a command needs, each with its own CRC-32), so a flipped
+    /// byte elsewhere in it is not seen by a conversion, whose output it cannot change; `validate`
+    /// calls this to find it, as `zipfile` and `verify` would. A DEFLATED member is checked
+    /// whenever it is inflated; a folder's npz has no outer CRC.
+    pub fn check_member_crc(&self, dir: &Path, frame: u64) -> Result<()> {
+        match self {
+            Tree::Zip(z) => {
+                let m = self.member(dir, frame)?;
+                if z.members[m as usize].method == 0 {
+                    z.read(m, crate::source::zip::FRAME_LIMIT)
+                        .map_err(|e| Error::new(npz::frame_file(dir, frame), e))?;
+                }
+                Ok(())
+            }
+            _ => Ok(()),
         }
     }
 

@@ -5,13 +5,8 @@ use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::os::unix::fs::FileExt;
 
-use super::{
-    u16_at, u32_at, u64_at, Index, Member, ZResult, CENTRAL_SIG, ENCRYPTED, EOCD_SIG, LOCAL_FIXED,
-    ZIP64_EOCD_SIG, ZIP64_LOCATOR_SIG,
-};
-
-/// The smallest central-directory record: what bounds a claimed member count.
-const CENTRAL_FIXED: u64 = 46;
+use super::{u16_at, u32_at, Index, Member, ZResult, CENTRAL_SIG, ENCRYPTED, LOCAL_FIXED};
+use crate::source::zipfmt::{self, EndRecord, Extent, CENTRAL_FIXED, EOCD_SEARCH};
 
 fn read_at(file: &File, len: u64, at: u64, n: u64) -> ZResult<Vec<u8>> {
     if at.checked_add(n).is_none_or(|e| e > len) {
@@ -25,55 +20,25 @@ fn read_at(file: &File, len: u64, at: u64, n: u64) -> ZResult<Vec<u8>> {
     Ok(b)
 }
 
-/// Where the central directory is: (entries, offset, size); `None` without an end record.
-pub fn locate(file: &File, len: u64) -> ZResult<Option<(u64, u64, u64)>> {
-    if len < 22 {
-        return Ok(None);
-    }
-    let start = len - (22 + 0xFFFF).min(len);
+/// Where the central directory is; `None` without an end record.
+pub fn locate(file: &File, len: u64) -> ZResult<Option<EndRecord>> {
+    let start = len - EOCD_SEARCH.min(len);
     let tail = read_at(file, len, start, len - start)?;
-    let Some(e) = (0..=tail.len() - 22).rev().find(|&i| {
-        u32_at(&tail, i) == EOCD_SIG && i + 22 + u16_at(&tail, i + 20) as usize == tail.len()
-    }) else {
+    let Some(e) = zipfmt::find_end(&tail, start) else {
         return Ok(None);
     };
-    let mut count = u16_at(&tail, e + 10) as u64;
-    let mut size = u32_at(&tail, e + 12) as u64;
-    let mut offset = u32_at(&tail, e + 16) as u64;
-    let eocd_at = start + e as u64;
-    if count == 0xFFFF || size == 0xFFFF_FFFF || offset == 0xFFFF_FFFF {
-        // The zip64 locator sits right before the end record.
-        if eocd_at < 20 {
-            return Err("zip64 sizes without a zip64 locator".into());
-        }
-        let loc = read_at(file, len, eocd_at - 20, 20)?;
-        if u32_at(&loc, 0) != ZIP64_LOCATOR_SIG {
-            return Err("zip64 sizes without a zip64 locator".into());
-        }
-        let rec = read_at(file, len, u64_at(&loc, 8), 56)?;
-        if u32_at(&rec, 0) != ZIP64_EOCD_SIG {
-            return Err("bad zip64 end-of-central-directory record".into());
-        }
-        count = u64_at(&rec, 32);
-        size = u64_at(&rec, 40);
-        offset = u64_at(&rec, 48);
-    }
-    if offset.checked_add(size).is_none_or(|x| x > len) {
-        return Err(format!(
-            "central directory at byte {offset} (+{size}) outside the {len}-byte file"
-        ));
-    }
-    if count > size / CENTRAL_FIXED {
-        return Err(format!(
-            "{count} members claimed in a {size}-byte central directory"
-        ));
-    }
-    Ok(Some((count, offset, size)))
+    EndRecord::parse(&tail, start, e, len, |at, n| read_at(file, len, at, n)).map(Some)
 }
 
 /// Members in central-directory order, their names into `index`; `None`: no end record.
 pub fn read(file: &File, len: u64, index: &mut Index) -> ZResult<Option<Vec<Member>>> {
-    let Some((count, offset, size)) = locate(file, len)? else {
+    let Some(EndRecord {
+        entries: count,
+        cd_offset: offset,
+        cd_size: size,
+        ..
+    }) = locate(file, len)?
+    else {
         return Ok(None);
     };
     let mut f = file.try_clone().map_err(|e| format!("cannot read: {e}"))?;
@@ -103,9 +68,17 @@ pub fn read(file: &File, len: u64, index: &mut Index) -> ZResult<Option<Vec<Memb
             size: u32_at(&fixed, 24) as u64,
             crc: u32_at(&fixed, 16),
             method: u16_at(&fixed, 10),
+            name_len: n as u16,
+            name_crc: crc32fast::hash(&var[..n]),
         };
         let name = String::from_utf8_lossy(&var[..n]).into_owned();
-        zip64_extra(&var[n..n + x], &mut m, true).map_err(|e| format!("{name}: {e}"))?;
+        zipfmt::zip64_extra(
+            &var[n..n + x],
+            &mut m.size,
+            &mut m.compressed,
+            Some(&mut m.local),
+        )
+        .map_err(|e| format!("{name}: {e}"))?;
         if u16_at(&fixed, 8) & 1 != 0 {
             m.method = ENCRYPTED;
         }
@@ -116,35 +89,15 @@ pub fn read(file: &File, len: u64, index: &mut Index) -> ZResult<Option<Vec<Memb
         index.add(&name, members.len() as u32);
         members.push(m);
     }
+    let extents: Vec<Extent> = members
+        .iter()
+        .map(|m| Extent {
+            local: m.local,
+            name_len: m.name_len as u64,
+            compressed: m.compressed,
+        })
+        .collect();
+    let names = super::names_of(index, members.len());
+    zipfmt::check_extents(&extents, offset, |i| names[i].clone())?;
     Ok(Some(members))
-}
-
-/// Zip64 extended information (id 1): the 64-bit values of the fields stored as 0xFFFFFFFF, in
-/// the order size, compressed, local offset. `central`: the record may hold the offset.
-pub fn zip64_extra(mut x: &[u8], m: &mut Member, central: bool) -> ZResult<()> {
-    while x.len() >= 4 {
-        let (id, n) = (u16_at(x, 0), u16_at(x, 2) as usize);
-        if 4 + n > x.len() {
-            return Err("corrupt extra field".into());
-        }
-        if id == 1 {
-            let mut f = &x[4..4 + n];
-            let fields: Vec<&mut u64> = if central {
-                vec![&mut m.size, &mut m.compressed, &mut m.local]
-            } else {
-                vec![&mut m.size, &mut m.compressed]
-            };
-            for v in fields {
-                if *v == 0xFFFF_FFFF {
-                    if f.len() < 8 {
-                        return Err("short zip64 field".into());
-                    }
-                    *v = u64_at(f, 0);
-                    f = &f[8..];
-                }
-            }
-        }
-        x = &x[4 + n..];
-    }
-    Ok(())
 }

@@ -27,28 +27,16 @@ use crate::error::{Error, Result};
 use crate::source::calvin::archive::{self, Archive, Bytes};
 use crate::source::calvin::npz;
 
-pub(crate) const LOCAL_SIG: u32 = 0x0403_4b50;
-pub(crate) const CENTRAL_SIG: u32 = 0x0201_4b50;
-pub(crate) const EOCD_SIG: u32 = 0x0605_4b50;
-pub(crate) const ZIP64_EOCD_SIG: u32 = 0x0606_4b50;
-pub(crate) const ZIP64_LOCATOR_SIG: u32 = 0x0706_4b50;
-pub(crate) const DESCRIPTOR_SIG: u32 = 0x0807_4b50;
-pub(crate) const LOCAL_FIXED: u64 = 30;
+pub(crate) use crate::source::zipfmt::{
+    u16_at, u32_at, u64_at, ZResult, CENTRAL_SIG, DESCRIPTOR_SIG, EOCD_SIG, LOCAL_FIXED, LOCAL_SIG,
+    ZIP64_EOCD_SIG,
+};
 
 /// A frame npz (~0.3-0.6 MB in CALVIN) claiming more than this is refused before allocating.
 pub const FRAME_LIMIT: u64 = 64 << 20;
-/// A side file (`auto_lang_ann.npy` with embeddings is tens of MB).
+/// A side file (`auto_lang_ann.npy` with embeddings is tens of MB); each is bounded further by
+/// what it can hold for the frames present (`source::calvin::side_limit`).
 pub const SIDE_LIMIT: u64 = 1 << 30;
-
-pub(crate) fn u16_at(b: &[u8], i: usize) -> u16 {
-    u16::from_le_bytes([b[i], b[i + 1]])
-}
-pub(crate) fn u32_at(b: &[u8], i: usize) -> u32 {
-    u32::from_le_bytes(b[i..i + 4].try_into().expect("4 bytes"))
-}
-pub(crate) fn u64_at(b: &[u8], i: usize) -> u64 {
-    u64::from_le_bytes(b[i..i + 8].try_into().expect("8 bytes"))
-}
 
 /// One member as the central directory (or its local header) describes it.
 #[derive(Debug, Clone, Copy)]
@@ -60,6 +48,10 @@ pub struct Member {
     pub crc: u32,
     /// 0 STORED, 8 DEFLATED; [`ENCRYPTED`] for an encrypted member (never read).
     pub method: u16,
+    /// The name's length and CRC-32, as the central directory has it: the local header must
+    /// name the same member (Python's `zipfile` refuses one that does not).
+    pub name_len: u16,
+    pub name_crc: u32,
 }
 
 pub const ENCRYPTED: u16 = u16::MAX;
@@ -83,6 +75,8 @@ pub struct Index {
     files: BTreeMap<String, u32>,
     /// Names refused as paths (absolute, `..`, NUL): never CALVIN's, never looked up.
     pub refused_names: u64,
+    /// Heap bytes held, counted as members are added (a stream bounds it).
+    bytes: u64,
 }
 
 impl Index {
@@ -95,6 +89,8 @@ impl Index {
             self.dir_id(parent);
         }
         let i = self.dirs.len() as u32;
+        // The name twice (list and map) and the per-folder vectors.
+        self.bytes += 2 * dir.len() as u64 + 96;
         self.dirs.push(dir.to_string());
         self.dir_ids.insert(dir.to_string(), i);
         self.frames.push(Vec::new());
@@ -122,8 +118,10 @@ impl Index {
             Some(f) => {
                 let d = self.dir_id(dir) as usize;
                 self.frames[d].push((f as u32, m));
+                self.bytes += 8;
             }
             None => {
+                self.bytes += name.len() as u64 + 64;
                 self.files.insert(name.to_string(), m);
             }
         }
@@ -135,6 +133,11 @@ impl Index {
             v.sort_by_key(|&(f, m)| (f, std::cmp::Reverse(m)));
             v.dedup_by_key(|&mut (f, _)| f);
         }
+    }
+
+    /// Heap bytes held so far (as counted while adding; a stream's bound).
+    pub fn bytes(&self) -> u64 {
+        self.bytes
     }
 
     pub fn file(&self, name: &str) -> Option<u32> {
@@ -228,9 +231,6 @@ impl std::fmt::Debug for Zip {
     }
 }
 
-/// A zip problem phrased for the user (the caller names the file).
-pub type ZResult<T> = std::result::Result<T, String>;
-
 impl Zip {
     /// Open `path`: its central directory, or (none found) a scan of its local headers.
     pub fn open(path: &Path) -> Result<Zip> {
@@ -265,8 +265,9 @@ impl Zip {
     /// The offset of member `m`'s data, from its local header (whose name and extra field
     /// lengths may differ from the central directory's).
     fn data_at(&self, m: &Member) -> ZResult<u64> {
-        let mut h = [0u8; LOCAL_FIXED as usize];
-        if m.local + LOCAL_FIXED > self.len {
+        let fixed = LOCAL_FIXED as usize;
+        let mut h = vec![0u8; fixed + m.name_len as usize];
+        if m.local + h.len() as u64 > self.len {
             return Err(format!("local header at {} beyond the end", m.local));
         }
         self.file
@@ -274,6 +275,14 @@ impl Zip {
             .map_err(|e| format!("read failed: {e}"))?;
         if u32_at(&h, 0) != LOCAL_SIG {
             return Err(format!("no local header at byte {}", m.local));
+        }
+        let name = &h[fixed..];
+        if u16_at(&h, 26) != m.name_len || crc32fast::hash(name) != m.name_crc {
+            return Err(format!(
+                "the local header at byte {} names {:?}, not this member (the central directory and the local header differ)",
+                m.local,
+                String::from_utf8_lossy(&name[..name.len().min(u16_at(&h, 26) as usize)])
+            ));
         }
         let at = m.local + LOCAL_FIXED + u16_at(&h, 26) as u64 + u16_at(&h, 28) as u64;
         if at
@@ -404,22 +413,31 @@ impl Zip {
 
     /// Member names in member order, rebuilt from the index (frames by their file name).
     pub fn names(&self) -> Vec<String> {
-        let mut names = vec![String::new(); self.members.len()];
-        for (d, frames) in self.index.dirs.iter().zip(&self.index.frames) {
-            for &(f, m) in frames {
-                names[m as usize] = format!("{d}/episode_{f:07}.npz");
-            }
-        }
-        for (n, &m) in &self.index.files {
-            names[m as usize] = n.clone();
-        }
-        for (i, n) in names.iter_mut().enumerate() {
-            if n.is_empty() {
-                *n = format!("member {i}");
-            }
-        }
-        names
+        names_of(&self.index, self.members.len())
     }
+}
+
+/// The names of `count` members recorded in `index` (before or after [`Index::finish`]).
+pub(crate) fn names_of(index: &Index, count: usize) -> Vec<String> {
+    let mut names = vec![String::new(); count];
+    for (d, frames) in index.dirs.iter().zip(&index.frames) {
+        for &(f, m) in frames {
+            if let Some(n) = names.get_mut(m as usize) {
+                *n = format!("{d}/episode_{f:07}.npz");
+            }
+        }
+    }
+    for (n, &m) in &index.files {
+        if let Some(slot) = names.get_mut(m as usize) {
+            *slot = n.clone();
+        }
+    }
+    for (i, n) in names.iter_mut().enumerate() {
+        if n.is_empty() {
+            *n = format!("member {i}");
+        }
+    }
+    names
 }
 
 pub(crate) fn check_limits(m: &Member, limit: u64) -> ZResult<()> {
@@ -568,7 +586,7 @@ pub fn open_stdin() -> Result<crate::source::Dataset> {
             }
         }
     };
-    if s.entries_len() == 0 {
+    if s.members == 0 {
         return Err(Error::new(
             "-",
             format!(
@@ -633,6 +651,8 @@ mod tests {
             size: 1 << 40,
             crc: 0,
             method: 8,
+            name_len: 0,
+            name_crc: 0,
         };
         let e = check_limits(&m, u64::MAX).unwrap_err();
         assert!(e.contains("more than DEFLATE can hold"), "{e}");

@@ -12,9 +12,10 @@ use std::io::{BufRead, BufReader, Read, Seek};
 use flate2::{Decompress, FlushDecompress, Status};
 
 use super::{
-    central, u16_at, u32_at, u64_at, Index, Member, Truncation, ZResult, CENTRAL_SIG,
-    DESCRIPTOR_SIG, ENCRYPTED, EOCD_SIG, LOCAL_FIXED, LOCAL_SIG, ZIP64_EOCD_SIG,
+    u16_at, u32_at, u64_at, Index, Member, Truncation, ZResult, CENTRAL_SIG, DESCRIPTOR_SIG,
+    ENCRYPTED, EOCD_SIG, LOCAL_FIXED, LOCAL_SIG, ZIP64_EOCD_SIG,
 };
+use crate::source::zipfmt;
 
 /// Bytes the scan reads from: a file (data skipped by seeking) or a pipe (read and dropped).
 pub trait Input: BufRead {
@@ -160,10 +161,12 @@ impl<R: Input> Scanner<R> {
             size: u32_at(&fixed, 22) as u64,
             crc: u32_at(&fixed, 14),
             method: u16_at(&fixed, 8),
+            name_len: n as u16,
+            name_crc: crc32fast::hash(&var[..n]),
         };
         let name = String::from_utf8_lossy(&var[..n]).into_owned();
-        let zip64 = has_zip64(&var[n..]);
-        central::zip64_extra(&var[n..], &mut member, false)
+        let zip64 = zipfmt::has_zip64(&var[n..]);
+        zipfmt::zip64_extra(&var[n..], &mut member.size, &mut member.compressed, None)
             .map_err(|e| format!("{name} (byte {at}): {e}"))?;
         if flags & 1 != 0 {
             member.method = ENCRYPTED;
@@ -346,20 +349,6 @@ impl<R: Input> Scanner<R> {
             }
         }
     }
-}
-
-fn has_zip64(mut x: &[u8]) -> bool {
-    while x.len() >= 4 {
-        let (id, n) = (u16_at(x, 0), u16_at(x, 2) as usize);
-        if id == 1 {
-            return true;
-        }
-        if 4 + n > x.len() {
-            return false;
-        }
-        x = &x[4 + n..];
-    }
-    false
 }
 
 /// Scan a file without a central directory: its members (complete ones only) into `index`.

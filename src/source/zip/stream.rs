@@ -1,12 +1,19 @@
 //! DATASET `-`: a zip archive read once from standard input (`curl -s URL | calvin-tool convert -`),
 //! never stored. Members may come in any order (`zip -r` stores directory order, side files may
-//! come last), so the reader keeps what state-only outputs need and builds the dataset at the end:
+//! come last), so the reader keeps what state-only outputs need and builds the dataset at the end.
 //!
-//! - each frame's four state vectors (432 bytes a frame: frame id, RO, stored SO, actions,
-//!   relative actions), in memory up to `--stream-memory-mb` (default 512 MiB, ~1.2 M frames),
-//!   beyond it in an unlinked file beside OUT (gone with the process, whatever ends it);
-//! - the side files (`*.npy`, `*.yaml`: tens of MB), whole;
-//! - the index: 8 bytes a frame and an entry a member.
+//! Memory is bounded by `--stream-memory-mb` (M) whatever the stream holds (docs/reliability.md):
+//!
+//! - each frame's four state vectors (432 bytes a frame) and the side files a CALVIN split uses
+//!   (`ep_start_end_ids.npy`, `ep_lens.npy`, `scene_info.npy`, `statistics.yaml` in a folder,
+//!   `auto_lang_ann.npy` and `embeddings.npy` in a `lang_*` folder; at most [`MAX_SIDE_FILES`]
+//!   of them, [`SIDE_TOTAL`] bytes together) are held in memory up to M/2, beyond it in
+//!   unlinked files beside OUT (gone with the process, whatever ends it);
+//! - the index (16 bytes a frame and its folder's name; decode errors kept once per distinct
+//!   text, at most [`MAX_ERRORS`] of them) is refused past max(M/2, [`INDEX_FLOOR`]);
+//! - every other member is read past and only counted: its name is not kept;
+//! - in flight: one member (up to the 64 MiB frame limit) and a batch being parsed (at most
+//!   [`BATCH`] frames and [`BATCH_BYTES`]).
 //!
 //! Images and depth are dropped as they pass: outputs that need them say so. Frames are
 //! inflated and parsed on every core, in batches, while the pipe is read. The SHA-256 of every
@@ -27,6 +34,7 @@ use crate::error::{Error, Result};
 use crate::model::Frame;
 use crate::source::calvin::archive::{self, Archive, Bytes};
 use crate::source::calvin::npz::{self, Npz};
+use crate::source::zipfmt::{self, EOCD_SEARCH};
 
 /// Where a run that reads a pipe may spill state rows: set by commands that write OUT (the
 /// folder that holds OUT's staging), before the dataset is opened.
@@ -52,35 +60,70 @@ pub fn spill_beside(out: &Path) {
 }
 
 const RECORD: usize = 8 + 8 * (15 + 24 + 7 + 7);
+/// A state row held in memory.
+const FRAME_MEM: u64 = std::mem::size_of::<Frame>() as u64;
+
+/// Side files kept from one stream, and their bytes together: a CALVIN archive has two
+/// splits' six side files and a few `lang_*` folders (tens of MB); more is not one dataset.
+pub const MAX_SIDE_FILES: usize = 64;
+pub const SIDE_TOTAL: u64 = 2 << 30;
+/// Distinct frame-decode error texts kept (each up to [`ERROR_TEXT`] bytes); beyond, one text
+/// stands for the rest.
+pub const MAX_ERRORS: usize = 1024;
+const ERROR_TEXT: usize = 400;
+/// The index may always take this much, however small `--stream-memory-mb` is.
+pub const INDEX_FLOOR: u64 = 64 << 20;
+/// A parse batch is flushed at this many raw bytes (or [`BATCH`] frames).
+pub const BATCH_BYTES: usize = 32 << 20;
+
+/// Bytes held in memory by rows and side files, against half of `--stream-memory-mb`.
+struct Budget {
+    limit: u64,
+    used: u64,
+}
+
+impl Budget {
+    fn take(&mut self, n: u64) -> bool {
+        if self.used + n <= self.limit {
+            self.used += n;
+            true
+        } else {
+            false
+        }
+    }
+}
+
+/// An unlinked file in the spill folder, made on first use.
+fn spill_file(what: &str) -> Result<File> {
+    let dir = SPILL_DIR
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .clone()
+        .ok_or_else(|| {
+            Error::msg(format!(
+                "the stream's {what} exceed half the --stream-memory-mb limit, and this command has no OUT to spill beside: raise the limit"
+            ))
+        })?;
+    unlinked_file(&dir)
+}
 
 /// State rows: the first ones in memory, the rest in an unlinked file.
 struct Records {
     mem: Vec<Frame>,
-    cap: usize,
     spill: Option<File>,
     spilled: u64,
 }
 
 impl Records {
-    fn push(&mut self, f: Frame) -> Result<u32> {
+    fn push(&mut self, f: Frame, budget: &mut Budget) -> Result<u32> {
         let slot = self.mem.len() as u64 + self.spilled;
         let slot = u32::try_from(slot).map_err(|_| Error::msg("more than 2^32 frames"))?;
-        if self.mem.len() < self.cap {
+        if self.spilled == 0 && budget.take(FRAME_MEM) {
             self.mem.push(f);
             return Ok(slot);
         }
         if self.spill.is_none() {
-            let dir = SPILL_DIR
-                .lock()
-                .unwrap_or_else(|e| e.into_inner())
-                .clone()
-                .ok_or_else(|| {
-                    Error::msg(format!(
-                        "the stream holds more than {} frames, the --stream-memory-mb limit, and this command has no OUT to spill beside: raise the limit",
-                        self.cap
-                    ))
-                })?;
-            self.spill = Some(unlinked_file(&dir)?);
+            self.spill = Some(spill_file("state rows")?);
         }
         let mut b = [0u8; RECORD];
         b[..8].copy_from_slice(&f.frame.to_le_bytes());
@@ -148,12 +191,136 @@ fn unlinked_file(dir: &Path) -> Result<File> {
         })
 }
 
-#[derive(Debug)]
+/// Is `name` a side file a CALVIN split uses, where a split has it?
+fn is_side_file(name: &str) -> bool {
+    let mut parts = name.rsplit('/');
+    let file = parts.next().unwrap_or("");
+    let parent = parts.next().unwrap_or("");
+    match file {
+        "ep_start_end_ids.npy" | "ep_lens.npy" | "scene_info.npy" | "statistics.yaml" => true,
+        "auto_lang_ann.npy" | "embeddings.npy" => parent.starts_with("lang_"),
+        _ => false,
+    }
+}
+
+/// The side files kept: in memory within the budget, else in an unlinked file.
+#[derive(Default)]
+struct Sides {
+    names: Vec<String>,
+    held: Vec<Held>,
+    spill: Option<File>,
+    spilled: u64,
+    total: u64,
+}
+
+enum Held {
+    Mem(Vec<u8>),
+    Spilled {
+        at: u64,
+        len: u64,
+    },
+    /// Replaced by a later member of the same name (its memory given back).
+    Gone,
+}
+
+impl Sides {
+    /// Keep `bytes` as side file `name`; its id. A later copy of a name replaces the earlier.
+    fn keep(&mut self, name: &str, bytes: Vec<u8>, budget: &mut Budget) -> Result<u32> {
+        let len = bytes.len() as u64;
+        if let Some(i) = self.names.iter().position(|n| n == name) {
+            if let Held::Mem(b) = &self.held[i] {
+                budget.used -= b.len() as u64;
+            }
+            self.held[i] = Held::Gone;
+        } else if self.names.len() >= MAX_SIDE_FILES {
+            return Err(Error::msg(format!(
+                "the stream holds more than {MAX_SIDE_FILES} CALVIN side files (the last: {name}): not one CALVIN dataset"
+            )));
+        }
+        self.total += len;
+        if self.total > SIDE_TOTAL {
+            return Err(Error::msg(format!(
+                "the stream's side files hold more than {SIDE_TOTAL} bytes together (at {name}): not one CALVIN dataset"
+            )));
+        }
+        let held = if budget.take(len) {
+            Held::Mem(bytes)
+        } else {
+            if self.spill.is_none() {
+                self.spill = Some(spill_file("side files")?);
+            }
+            let f = self.spill.as_mut().expect("spill file");
+            f.write_all(&bytes)
+                .map_err(|e| Error::msg(format!("spilling side files: {e}")))?;
+            let at = self.spilled;
+            self.spilled += len;
+            Held::Spilled { at, len }
+        };
+        self.names.push(name.to_string());
+        self.held.push(held);
+        Ok(self.held.len() as u32 - 1)
+    }
+
+    fn get(&self, i: u32) -> std::result::Result<Vec<u8>, String> {
+        match &self.held[i as usize] {
+            Held::Mem(b) => Ok(b.clone()),
+            Held::Spilled { at, len } => {
+                let mut b = vec![0u8; *len as usize];
+                let f = self.spill.as_ref().ok_or("no spill file")?;
+                f.read_exact_at(&mut b, *at)
+                    .map_err(|e| format!("reading a spilled side file: {e}"))?;
+                Ok(b)
+            }
+            Held::Gone => Err("replaced by a later member of the same name".into()),
+        }
+    }
+}
+
+/// Decode errors, each distinct text once.
+#[derive(Default)]
+struct Errors {
+    texts: Vec<String>,
+    ids: std::collections::HashMap<String, u32>,
+}
+
+impl Errors {
+    fn id(&mut self, mut e: String) -> u32 {
+        if e.len() > ERROR_TEXT {
+            let mut cut = ERROR_TEXT;
+            while !e.is_char_boundary(cut) {
+                cut -= 1;
+            }
+            e.truncate(cut);
+            e.push_str("...");
+        }
+        if let Some(&i) = self.ids.get(&e) {
+            return i;
+        }
+        if self.texts.len() >= MAX_ERRORS {
+            e = format!(
+                "does not decode (more than {MAX_ERRORS} different errors in this stream: this one's text was not kept)"
+            );
+            if let Some(&i) = self.ids.get(&e) {
+                return i;
+            }
+        }
+        let i = self.texts.len() as u32;
+        self.ids.insert(e.clone(), i);
+        self.texts.push(e);
+        i
+    }
+
+    fn bytes(&self) -> u64 {
+        self.texts.iter().map(|t| 2 * t.len() as u64 + 64).sum()
+    }
+}
+
+/// What the index keeps of a member (8 bytes).
+#[derive(Debug, Clone, Copy)]
 enum Entry {
-    Skipped,
-    Side(Vec<u8>),
     Frame(u32),
-    Bad(String),
+    Side(u32),
+    Bad(u32),
 }
 
 /// What arrived through the pipe.
@@ -163,6 +330,10 @@ pub struct Streamed {
     pub index: Index,
     entries: Vec<Entry>,
     records: Records,
+    sides: Sides,
+    errors: Errors,
+    /// Members in the stream, kept or not.
+    pub members: u64,
     pub truncated: Option<Truncation>,
     /// Bytes read from the pipe, and their SHA-256 (hex).
     pub bytes: u64,
@@ -174,45 +345,34 @@ impl std::fmt::Debug for Streamed {
         write!(
             f,
             "Streamed({} bytes, {} members)",
-            self.bytes,
-            self.entries.len()
+            self.bytes, self.members
         )
     }
 }
 
 impl Streamed {
     pub fn file(&self, m: u32) -> std::result::Result<Vec<u8>, String> {
-        match &self.entries[m as usize] {
-            Entry::Side(b) => Ok(b.clone()),
-            Entry::Bad(e) => Err(e.clone()),
-            _ => Err("not kept from the stream".into()),
+        match self.entries[m as usize] {
+            Entry::Side(i) => self.sides.get(i),
+            Entry::Bad(e) => Err(self.errors.texts[e as usize].clone()),
+            Entry::Frame(_) => Err("not kept from the stream".into()),
         }
     }
 
     pub fn frame(&self, m: u32, frame: u64) -> std::result::Result<Frame, String> {
-        match &self.entries[m as usize] {
+        match self.entries[m as usize] {
             Entry::Frame(slot) => {
-                let f = self.records.get(*slot)?;
+                let f = self.records.get(slot)?;
                 debug_assert_eq!(f.frame, frame);
                 Ok(f)
             }
-            Entry::Bad(e) => Err(e.clone()),
-            _ => Err("not kept from the stream".into()),
+            Entry::Bad(e) => Err(self.errors.texts[e as usize].clone()),
+            Entry::Side(_) => Err("not kept from the stream".into()),
         }
     }
 
-    /// Frames that did not decode, by member: (member, why).
-    pub fn bad_frames(&self) -> impl Iterator<Item = (u32, &str)> {
-        self.entries
-            .iter()
-            .enumerate()
-            .filter_map(|(i, e)| match e {
-                Entry::Bad(why) => Some((i as u32, why.as_str())),
-                _ => None,
-            })
-    }
-
-    pub fn entries_len(&self) -> usize {
+    /// Members kept (frames and side files): what the index holds.
+    pub fn kept(&self) -> usize {
         self.entries.len()
     }
 
@@ -277,7 +437,7 @@ fn parse_frame(r: Raw) -> std::result::Result<Frame, String> {
 }
 
 /// Members parsed in parallel per batch: bounds the raw bytes held (~64 x 0.3 MB).
-const BATCH: usize = 64;
+pub const BATCH: usize = 64;
 
 /// Read an archive from `input` to its end. `root` names it in messages.
 pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
@@ -289,25 +449,37 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
         bar: bar.clone(),
     };
     let mut s = Scanner::new(Pipe(std::io::BufReader::with_capacity(1 << 20, hashing)));
-    let cap = (*MEMORY.lock().unwrap_or_else(|e| e.into_inner()) / RECORD as u64) as usize;
+    let memory = *MEMORY.lock().unwrap_or_else(|e| e.into_inner());
+    let mut budget = Budget {
+        limit: memory / 2,
+        used: 0,
+    };
+    let index_limit = (memory / 2).max(INDEX_FLOOR);
     let mut records = Records {
         mem: Vec::new(),
-        cap,
         spill: None,
         spilled: 0,
     };
+    let mut sides = Sides::default();
+    let mut errors = Errors::default();
     let mut index = Index::default();
     let mut entries: Vec<Entry> = Vec::new();
+    let mut members = 0u64;
     let mut batch: Vec<Raw> = Vec::new();
-    let flush = |batch: &mut Vec<Raw>, entries: &mut Vec<Entry>, records: &mut Records| {
+    let mut batch_bytes = 0usize;
+    let flush = |batch: &mut Vec<Raw>,
+                 entries: &mut Vec<Entry>,
+                 records: &mut Records,
+                 errors: &mut Errors,
+                 budget: &mut Budget| {
         let parsed: Vec<(u32, std::result::Result<Frame, String>)> = std::mem::take(batch)
             .into_par_iter()
             .map(|r| (r.member, parse_frame(r)))
             .collect();
         for (m, f) in parsed {
             entries[m as usize] = match f {
-                Ok(f) => Entry::Frame(records.push(f)?),
-                Err(e) => Entry::Bad(e),
+                Ok(f) => Entry::Frame(records.push(f, budget)?),
+                Err(e) => Entry::Bad(errors.id(e)),
             };
         }
         crate::cancel::check()
@@ -317,9 +489,10 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
             Ok(h) => h,
             Err(end) => break end,
         };
+        members += 1;
         let file = h.name.rsplit('/').next().unwrap_or("");
-        let frame = npz::frame_id(file);
-        let side = frame.is_none() && (file.ends_with(".npy") || file.ends_with(".yaml"));
+        let frame = npz::frame_id(file).filter(|&f| f <= u32::MAX as u64);
+        let side = frame.is_none() && is_side_file(&h.name);
         let want = match (frame, side) {
             (Some(_), _) => Want::Raw(FRAME_LIMIT),
             (None, true) => Want::Data(SIDE_LIMIT),
@@ -334,43 +507,71 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
                 ),
             };
         };
+        if frame.is_none() && !side {
+            // Read past and counted: nothing of it is kept, its name included.
+            continue;
+        }
         let m = entries.len() as u32;
         index.add(&h.name, m);
-        let data = match (data, frame, side) {
-            (Err(e), _, _) => {
-                entries.push(Entry::Bad(e));
-                continue;
+        // Everything the index keeps counts against the limit: a stream of empty members with
+        // long names, or of tiny broken frames, must not grow memory with the bytes piped.
+        let index_bytes = index.bytes() + 8 * entries.len() as u64 + errors.bytes();
+        if index_bytes > index_limit {
+            return Err(Error::new(
+                root,
+                format!(
+                    "the stream's index of {} frames and side files holds {index_bytes} bytes, past its share of --stream-memory-mb ({index_limit} bytes): raise the limit",
+                    entries.len()
+                ),
+            ));
+        }
+        match (data, frame) {
+            (Err(e), _) => entries.push(Entry::Bad(errors.id(e))),
+            (Ok(b), None) => {
+                let id = sides
+                    .keep(&h.name, b, &mut budget)
+                    .map_err(|e| Error::new(root, e.detail))?;
+                entries.push(Entry::Side(id));
             }
-            (Ok(b), None, true) => {
-                entries.push(Entry::Side(b));
-                continue;
-            }
-            (Ok(b), _, _) => {
-                entries.push(Entry::Skipped);
-                b
-            }
-        };
-        if let Some(frame) = frame {
-            let bytes = data;
-            batch.push(Raw {
-                member: m,
-                frame,
-                bytes,
-                inflated: h.inflated,
-                method: h.member.method,
-                size: h.member.size,
-                crc: h.member.crc,
-            });
-            if batch.len() >= BATCH {
-                flush(&mut batch, &mut entries, &mut records)?;
+            (Ok(bytes), Some(frame)) => {
+                // Filled in when the batch is parsed.
+                entries.push(Entry::Bad(u32::MAX));
+                batch_bytes += bytes.len();
+                batch.push(Raw {
+                    member: m,
+                    frame,
+                    bytes,
+                    inflated: h.inflated,
+                    method: h.member.method,
+                    size: h.member.size,
+                    crc: h.member.crc,
+                });
+                if batch.len() >= BATCH || batch_bytes >= BATCH_BYTES {
+                    flush(
+                        &mut batch,
+                        &mut entries,
+                        &mut records,
+                        &mut errors,
+                        &mut budget,
+                    )?;
+                    batch_bytes = 0;
+                }
             }
         }
     };
-    flush(&mut batch, &mut entries, &mut records)?;
+    flush(
+        &mut batch,
+        &mut entries,
+        &mut records,
+        &mut errors,
+        &mut budget,
+    )?;
     // The central directory (and anything after the members): read to the end for the digest;
-    // the end record must be last for the archive to be complete.
+    // the end record must be there for the archive to be complete.
     let mut tail: Vec<u8> = Vec::new();
+    let mut tail_at = s.pos;
     let mut buf = vec![0u8; 1 << 16];
+    let keep = EOCD_SEARCH as usize;
     loop {
         let n = match s.r.read(&mut buf) {
             Ok(0) => break,
@@ -380,28 +581,26 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
         };
         s.pos += n as u64;
         tail.extend_from_slice(&buf[..n]);
-        let keep = 0x1_0000 + 22;
         if tail.len() > 4 * keep {
-            tail.drain(..tail.len() - keep);
+            let cut = tail.len() - keep;
+            tail.drain(..cut);
+            tail_at += cut as u64;
         }
     }
+    if tail.len() > keep {
+        let cut = tail.len() - keep;
+        tail.drain(..cut);
+        tail_at += cut as u64;
+    }
     let total = s.pos;
-    let complete_end = tail.len() >= 22
-        && (0..=tail.len() - 22).rev().any(|i| {
-            super::u32_at(&tail, i) == super::EOCD_SIG
-                && i + 22 + super::u16_at(&tail, i + 20) as usize == tail.len()
-        });
+    let complete_end = zipfmt::find_end(&tail, tail_at).is_some();
     let truncated = match end {
-        super::scan::End::Central(at) if complete_end => {
-            let _ = at;
-            None
-        }
+        super::scan::End::Central(_) if complete_end => None,
         super::scan::End::Central(at) => Some(Truncation {
             at,
             len: total,
             detail: format!(
-                "the central directory (from byte {at}) is cut off at byte {total}: all {} members before it are complete",
-                entries.len()
+                "the central directory (from byte {at}) is cut off at byte {total}: all {members} members before it are complete"
             ),
         }),
         super::scan::End::Cut { at, detail } => Some(Truncation {
@@ -419,6 +618,9 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
         index,
         entries,
         records,
+        sides,
+        errors,
+        members,
         truncated,
         bytes: hashing.n,
         sha256: hex(&hashing.h.finalize()),

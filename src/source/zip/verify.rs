@@ -68,7 +68,8 @@ pub fn verify(path: &Path, bar: &indicatif::ProgressBar) -> Result<Verdict> {
 /// Digests listed in a `sha256sum.txt` (`HEX  name` or `HEX *name`), by file name.
 pub fn read_sums(path: &Path) -> Result<Vec<(String, String)>> {
     let text = crate::fsx::read_input_text(path).map_err(|e| Error::new(path, e.to_string()))?;
-    let mut out = Vec::new();
+    let mut out: Vec<(String, String)> = Vec::new();
+    let mut lines: Vec<usize> = Vec::new();
     for (i, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
@@ -87,7 +88,24 @@ pub fn read_sums(path: &Path) -> Result<Vec<(String, String)>> {
         let file = Path::new(name)
             .file_name()
             .map_or(name.to_string(), |f| f.to_string_lossy().into_owned());
-        out.push((file, hexd.to_lowercase()));
+        let hexd = hexd.to_lowercase();
+        // Two digests for one archive: whichever came first would decide the verdict.
+        if let Some((at, (_, other))) = out
+            .iter()
+            .zip(&lines)
+            .map(|(e, l)| (l, e))
+            .find(|(_, (f, h))| *f == file && *h != hexd)
+        {
+            return Err(Error::new(
+                path,
+                format!(
+                    "lines {at} and {} give {file} two digests ({other} and {hexd}): which one is right cannot be told; fix the file",
+                    i + 1
+                ),
+            ));
+        }
+        out.push((file, hexd));
+        lines.push(i + 1);
     }
     Ok(out)
 }
