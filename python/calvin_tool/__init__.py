@@ -5,7 +5,7 @@ calvin_tool.data (numpy, memmapped), calvin_tool.torch (DataLoader; needs torch)
 blind-robot backend, `python -m calvin_tool.blind_robot pretrain|probe|fewshot` (docs/training.md).
 """
 
-from .data import EPS, FewShot, Frames, OutputError, Windows
+from .data import EPS, ArgumentError, FewShot, Frames, OutputError, Windows
 
 try:
     from importlib.metadata import version as _version
@@ -14,4 +14,4 @@ try:
 except Exception:  # run from a source checkout without installing
     __version__ = "0+unknown"
 
-__all__ = ["Windows", "FewShot", "Frames", "OutputError", "EPS", "__version__"]
+__all__ = ["Windows", "FewShot", "Frames", "OutputError", "ArgumentError", "EPS", "__version__"]

@@ -30,14 +30,54 @@ class OutputError(ValueError):
     """A calvin-tool output is missing, or does not fit the rest: says which file and what to run."""
 
 
+class ArgumentError(ValueError):
+    """An argument of the caller's is not one these readers take (not a problem of the files)."""
+
+
+# What a hostile or damaged output can make numpy, json and indexing raise.
+_DAMAGE = (IndexError, KeyError, TypeError, ValueError, RecursionError, AttributeError, OverflowError,
+           MemoryError, OSError)
+
+
+def _reads(what):
+    """Constructors that read an output: whatever its files make go wrong is an OutputError naming
+    the output (and the file being read, where known), never a raw IndexError or RecursionError.
+    The caller's own mistakes (ArgumentError) pass through."""
+    import functools
+
+    def wrap(init):
+        @functools.wraps(init)
+        def guarded(self, out, *args, **kw):
+            self._reading = None
+            try:
+                init(self, out, *args, **kw)
+            except (OutputError, ArgumentError):
+                raise
+            except _DAMAGE as e:
+                seen = f", reading {self._reading}" if self._reading else ""
+                raise OutputError(f"{Path(out) / what}: not a readable calvin-tool output ({type(e).__name__}"
+                                  f"{seen}: {e}); rerun the calvin-tool command that wrote it") from None
+        return guarded
+    return wrap
+
+
 def _load_json(path, fix):
     path = Path(path)
     if not path.is_file():
         raise OutputError(f"{path}: not found; {fix}")
     try:
-        return json.loads(path.read_text())
-    except (OSError, ValueError) as e:
-        raise OutputError(f"{path}: unreadable ({e}); {fix}") from None
+        doc = json.loads(path.read_text())
+    except (OSError, ValueError, RecursionError) as e:
+        raise OutputError(f"{path}: unreadable ({type(e).__name__}: {e}); {fix}") from None
+    if not isinstance(doc, dict):
+        raise OutputError(f"{path}: holds a JSON {type(doc).__name__}, not the object calvin-tool writes; {fix}")
+    return doc
+
+
+def _load_npy(owner, path):
+    """np.load of an index or label file (never a pickle), the file noted for errors."""
+    owner._reading = path
+    return np.load(path, allow_pickle=False)
 
 
 def _windows_doc(out):
@@ -85,7 +125,7 @@ def _columns(doc, features, path):
 def _normalizer(out, doc, names, normalize, stats):
     """(mode, shift, scale) with float64 vectors, or None (see _apply)."""
     if normalize not in NORMALIZE:
-        raise ValueError(f"normalize must be one of {NORMALIZE}, not {normalize!r}")
+        raise ArgumentError(f"normalize must be one of {NORMALIZE}, not {normalize!r}")
     if normalize is None:
         return None
     fpath = Path(out) / "windows" / "features.json"
@@ -177,10 +217,11 @@ class Windows:
     last_frame, padded, pad_frames, task_id, task, annotation; -1 / "" where unlabeled).
     """
 
+    @_reads("windows")
     def __init__(self, out, split="training", kind="labeled", features=None, normalize=None,
                  ids=None, stats=None):
         if kind not in ("labeled", "unlabeled"):
-            raise ValueError(f"kind must be 'labeled' or 'unlabeled', not {kind!r}")
+            raise ArgumentError(f"kind must be 'labeled' or 'unlabeled', not {kind!r}")
         self.out, self.split, self.kind = Path(out), split, kind
         self.doc = doc = _windows_doc(out)
         base = self.out / "windows" / split
@@ -195,12 +236,12 @@ class Windows:
                               f"as features.json says; rerun `calvin-tool windows`")
         self.length = shape[1]
         index_path = base / f"{kind}_index.npy"
-        index = np.load(index_path) if index_path.is_file() else None
+        index = _load_npy(self, index_path) if index_path.is_file() else None
         if index is None or index.shape != (shape[0], len(doc["index_columns"])):
             raise OutputError(f"{index_path}: missing or not [{shape[0]}, {len(doc['index_columns'])}]; {fix}")
         labels_path = base / "labeled_labels.npy"
         if kind == "labeled":
-            labels = np.load(labels_path)
+            labels = _load_npy(self, labels_path)
             if labels.shape != (shape[0],):
                 raise OutputError(f"{labels_path}: {labels.shape[0]} labels for {shape[0]} windows; {fix}")
         else:
@@ -261,6 +302,7 @@ class Windows:
 class FewShot:
     """The N-shot training set `calvin-tool split --n N --seed S` drew: `.ids` for Windows(ids=...)."""
 
+    @_reads("splits")
     def __init__(self, out, n, seed=0):
         path = Path(out) / "splits" / f"fewshot_n{n}_seed{seed}.json"
         doc = _load_json(path, f"run `calvin-tool split DATASET --out {out} --n {n} --seed {seed}`")
@@ -280,7 +322,7 @@ class FewShot:
         # Within range is not enough: each id must be the window of the annotation it was drawn for.
         index_path = Path(out) / "windows" / self.split / "labeled_index.npy"
         if index_path.is_file() and self.ids.size:
-            index = np.load(index_path)
+            index = _load_npy(self, index_path)
             col = fdoc["index_columns"].index("annotation")
             for w in doc["windows"]:
                 if int(index[w["window_id"], col]) != w["annotation"]:
@@ -304,6 +346,7 @@ class Frames:
     """Every frame of a split's recordings (`frames.npy`, features as the windows have them), from
     which windows of any length are drawn on the fly, never across a recording."""
 
+    @_reads("windows")
     def __init__(self, out, split="training", features=None, normalize=None, stats=None):
         self.out, self.split = Path(out), split
         self.doc = doc = _windows_doc(out)
@@ -312,7 +355,7 @@ class Frames:
         shape, dtype = _npy_shape(base / "frames.npy", fix)
         if dtype != np.float32 or len(shape) != 2 or shape[1] != len(doc["features"]):
             raise OutputError(f"{base / 'frames.npy'}: is {dtype} {shape}, not float32 [n, {len(doc['features'])}]; {fix}")
-        ix = np.load(base / "frames_index.npy") if (base / "frames_index.npy").is_file() else None
+        ix = _load_npy(self, base / "frames_index.npy") if (base / "frames_index.npy").is_file() else None
         if ix is None or ix.shape != (shape[0], 2):
             raise OutputError(f"{base / 'frames_index.npy'}: missing or not [{shape[0]}, 2]; {fix}")
         self.frame_ids = ix[:, 1]
@@ -362,9 +405,9 @@ class FrameWindows:
 
     def __init__(self, frames, length, stride, offset, seed, keep_tail):
         if length <= 0 or stride <= 0:
-            raise ValueError("length and stride must be positive")
+            raise ArgumentError("length and stride must be positive")
         if offset != "random" and (not isinstance(offset, (int, np.integer)) or offset < 0):
-            raise ValueError("offset must be a non-negative int or 'random'")
+            raise ArgumentError("offset must be a non-negative int or 'random'")
         self.frames, self.length, self.stride = frames, int(length), int(stride)
         self.offset, self.seed, self.keep_tail = offset, seed, keep_tail
         self.set_epoch(0)

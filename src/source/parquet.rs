@@ -41,6 +41,26 @@ pub(crate) fn read_all(path: &Path) -> Result<Vec<RecordBatch>> {
     b.build().at(path)?.map(|r| r.at(path)).collect()
 }
 
+/// The named top-level columns of a Parquet file only (the rest is not decoded).
+pub(crate) fn read_columns(path: &Path, names: &[&str]) -> Result<Vec<RecordBatch>> {
+    let f = crate::fsx::open_input(path).at(path)?;
+    let b = ParquetRecordBatchReaderBuilder::try_new(f).at(path)?;
+    let roots: Vec<usize> = names
+        .iter()
+        .map(|n| {
+            b.schema()
+                .index_of(n)
+                .map_err(|_| Error::new(path, format!("has no column {n}")))
+        })
+        .collect::<Result<_>>()?;
+    let mask = parquet::arrow::ProjectionMask::roots(b.parquet_schema(), roots);
+    b.with_projection(mask)
+        .build()
+        .at(path)?
+        .map(|r| r.at(path))
+        .collect()
+}
+
 fn col<'a>(path: &Path, b: &'a RecordBatch, name: &str) -> Result<&'a dyn Array> {
     b.column_by_name(name)
         .map(|c| c.as_ref())

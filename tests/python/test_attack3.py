@@ -14,7 +14,7 @@ import os
 import shutil
 import struct
 import subprocess
-import threading
+import sys
 import time
 import zipfile
 import zlib
@@ -27,28 +27,32 @@ import xxhash
 from test_reliability import EXE, MINI, run, tree
 
 
+# Peak RSS through a small launcher: a child forked from the test's own (large) Python would
+# count the parent's pages in its ru_maxrss, and so would one it execs through vfork.
+LAUNCHER = """
+import os, sys
+pid = os.fork()
+if pid == 0:
+    os.execv(sys.argv[1], sys.argv[1:])
+_, status, ru = os.wait4(pid, 0)
+os.write(2, b"\\nRSS_KB=%d\\n" % ru.ru_maxrss)
+code = os.waitstatus_to_exitcode(status)
+os._exit(code if code >= 0 else 128 - code)
+"""
+
+
+def measured(*args, stdin=None, timeout=120):
+    """calvin-tool (stdin from the file `stdin`); (rc, stdout, stderr, its peak RSS in KiB)."""
+    with open(stdin or os.devnull, "rb") as f:
+        p = subprocess.run([sys.executable, "-S", "-I", "-c", LAUNCHER, EXE, *map(str, args)], stdin=f,
+                           capture_output=True, timeout=timeout)
+    err = p.stderr.decode()
+    err, _, rss = err.rpartition("\nRSS_KB=")
+    return p.returncode, p.stdout.decode(), err, int(rss)
+
+
 def run_stdin(data_path: Path, *args, timeout=120):
-    """calvin-tool with `data_path` on standard input; (rc, stdout, stderr, peak RSS in KiB)."""
-    with open(data_path, "rb") as f:
-        p = subprocess.Popen([EXE, *map(str, args)], stdin=f, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-        bufs = {}
-        ts = [threading.Thread(target=lambda k, s: bufs.__setitem__(k, s.read()), args=(k, s))
-              for k, s in (("out", p.stdout), ("err", p.stderr))]
-        for t in ts:
-            t.start()
-        t0 = time.monotonic()
-        while True:
-            pid, status, ru = os.wait4(p.pid, os.WNOHANG)
-            if pid:
-                break
-            if time.monotonic() - t0 > timeout:
-                p.kill()
-                pid, status, ru = os.wait4(p.pid, 0)
-                break
-            time.sleep(0.005)
-        for t in ts:
-            t.join()
-    return os.waitstatus_to_exitcode(status), bufs["out"].decode(), bufs["err"].decode(), ru.ru_maxrss
+    return measured(*args, stdin=data_path, timeout=timeout)
 
 
 def frames_table(out: Path):
@@ -120,6 +124,32 @@ def test_a_streams_side_files_stay_within_the_memory_limit(tmp_path):
     assert rc == 2 and "more than 64 CALVIN side files" in err, err
 
 
+# --- 4. a stream's index does not grow with what it does not keep --------------------------------
+
+def test_a_streams_index_stays_bounded_whatever_it_holds(tmp_path):
+    plain = zip_of(MINI, tmp_path / "plain.zip")
+    rc, out, err, base = run_stdin(plain, "info", "-", "--json")
+    assert rc == 0, err
+    want = json.loads(out)["splits"]
+    # 60,000 empty members with 1,000-character names: 60 MB of names (kept whole before)
+    names = zip_of(MINI, tmp_path / "names.zip", extra=lambda z: [
+        z.writestr(f"junk/{i:06d}-" + "n" * 993, b"") for i in range(60_000)])
+    rc, out, err, rss = run_stdin(names, "info", "-", "--json")
+    assert rc == 0, err
+    assert json.loads(out)["splits"] == want and json.loads(out)["archive"]["members"] > 60_000
+    assert rss - base < 16 << 10, f"+{(rss - base) >> 10} MiB"
+    # 300,000 tiny frames that do not decode (their error texts were kept once a frame): the
+    # index they need (16 bytes each) counts against the limit, and past it is a clear error
+    broken = zip_of(MINI, tmp_path / "broken.zip", extra=lambda z: [
+        z.writestr(f"task_D_D/training/episode_{1_000_000 + i:07d}.npz", b"garbage!") for i in range(300_000)])
+    out = tmp_path / "out"
+    rc, _, err, rss = run_stdin(broken, "convert", "-", "--to", "parquet", "--out", out, "--stream-memory-mb", 0)
+    assert rc == 2 and "past its share of --stream-memory-mb" in err, err
+    assert not out.exists()
+    rc, out, err, rss = run_stdin(broken, "info", "-", "--json", "--stream-memory-mb", 16)
+    assert rc == 0, err
+
+
 # --- 2. a side file is bounded by the frames present ---------------------------------------------
 
 def test_a_lying_episode_table_is_refused_before_allocating(tmp_path):
@@ -132,9 +162,9 @@ def test_a_lying_episode_table_is_refused_before_allocating(tmp_path):
     assert z.stat().st_size < 2 << 20
     for cmd in (["info", z, "--json"], ["validate", z, "--quiet"],
                 ["convert", z, "--out", tmp_path / "out", "--to", "parquet", "--quiet"]):
-        r = run(*cmd, timeout=60)
-        assert r.rc in (1, 2) and "ep_start_end_ids.npy" in r.err and "cannot be CALVIN's" in r.err, r.err
-        assert r.rss_kb < 200 << 10, f"{cmd[0]}: {r.rss_kb >> 10} MiB"
+        rc, _, err, rss = measured(*cmd, timeout=60)
+        assert rc in (1, 2) and "ep_start_end_ids.npy" in err and "cannot be CALVIN's" in err, err
+        assert rss < 100 << 10, f"{cmd[0]}: {rss >> 10} MiB"
     assert not (tmp_path / "out").exists()
 
 
@@ -309,6 +339,27 @@ def test_merge_refuses_shard_tensors_that_would_not_load(tmp_path):
     rehash(shard, "windows/training/labeled_index.npy", "windows/features.json")
     r = run("merge", bad, "--out", tmp_path / "out_ep", "--quiet", timeout=60)
     assert r.rc == 2 and "labeled_index" in r.err and "disagree" in r.err, r.err
+
+
+def test_merge_refuses_a_lerobot_data_file_of_another_split(tmp_path):
+    root = shard_run(tmp_path, "convert", MINI, "--to", "lerobot", "--images", "none")
+    assert run("merge", root, "--out", tmp_path / "good", "--quiet", timeout=60).rc == 0
+    shard = root / "shard-0000-of-0002"
+    rel = "lerobot/training/data/chunk-000/file-000.parquet"
+    other = shard / "lerobot/validation/data/chunk-000/file-000.parquet"
+    import pyarrow.parquet as pq
+    rows = pq.read_metadata(other).num_rows
+    shutil.copy(other, shard / rel)
+    rehash(shard, rel, "manifest.json")
+    m = json.loads((shard / "manifest.json").read_text())
+    for f in m["files"]:  # the attacker makes the row count agree too
+        if f["path"] == rel:
+            f["rows"] = rows
+    (shard / "manifest.json").write_text(json.dumps(m))
+    out = tmp_path / "merged"
+    r = run("merge", root, "--out", out, "--quiet", timeout=60)
+    assert r.rc == 2 and "file-000.parquet" in r.err and "not this shard's data" in r.err, r.err
+    assert not out.exists()
 
 
 # --- 7. frame-name twins --------------------------------------------------------------------------

@@ -254,3 +254,52 @@ def test_memmapped_not_copied(prepared):
     import pickle
     clone = pickle.loads(pickle.dumps(ds))  # what a spawned worker gets: paths, no open maps
     assert clone._arrays._open is None and clone[0][0].tobytes() == ds[0][0].tobytes()
+
+
+def test_hostile_outputs_are_output_errors_naming_the_file(prepared, tmp_path):
+    """Files edited or damaged by hand (issue 32): never a raw IndexError, ValueError or
+    RecursionError from numpy, json or indexing, but an OutputError naming the file."""
+    import shutil
+    _, out = prepared("mini_D")
+
+    def copy(name):
+        d = tmp_path / name
+        shutil.copytree(out, d)
+        return d
+
+    # JSON nested past Python's recursion limit
+    deep = copy("deep")
+    (deep / "windows" / "features.json").write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(OutputError, match=r"features\.json: unreadable \(RecursionError"):
+        Windows(deep)
+    # a JSON value of another type where an object is written
+    (deep / "windows" / "features.json").write_text("[1, 2]")
+    with pytest.raises(OutputError, match=r"features\.json: holds a JSON list"):
+        Windows(deep)
+    # features that are not a list of {"name": ...}
+    feats = copy("feats")
+    doc = json.loads((feats / "windows" / "features.json").read_text())
+    doc["features"] = 7
+    (feats / "windows" / "features.json").write_text(json.dumps(doc))
+    with pytest.raises(OutputError, match=r"windows: not a readable calvin-tool output \(TypeError"):
+        Windows(feats)
+    # a few-shot split whose window ids lie past the index (the window count edited to match)
+    shot = copy("shot")
+    fdoc = json.loads((shot / "windows" / "features.json").read_text())
+    fdoc["counts"]["training"]["labeled"] = 10 ** 7
+    (shot / "windows" / "features.json").write_text(json.dumps(fdoc))
+    doc = json.loads((shot / "splits" / "fewshot_n1_seed0.json").read_text())
+    doc["windows"][0]["window_id"] = doc["window_ids"][0] = 10 ** 6
+    (shot / "splits" / "fewshot_n1_seed0.json").write_text(json.dumps(doc))
+    with pytest.raises(OutputError, match=r"IndexError, reading .*labeled_index\.npy"):
+        FewShot(shot, 1)
+    # a label file that numpy can only read as a pickle
+    pick = copy("pick")
+    np.save(pick / "windows" / "training" / "labeled_labels.npy", np.array([{"a": 1}], dtype=object),
+            allow_pickle=True)
+    with pytest.raises(OutputError, match=r"labeled_labels\.npy"):
+        Windows(pick)
+    # the caller's own mistakes stay ValueErrors of their own kind
+    from calvin_tool.data import ArgumentError
+    with pytest.raises(ArgumentError):
+        Windows(out, kind="both")

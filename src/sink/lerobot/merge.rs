@@ -100,6 +100,69 @@ fn float_column<'a>(p: &Path, b: &'a RecordBatch, name: &str) -> Result<&'a Floa
         .ok_or_else(|| Error::new(p, format!("has no float64 column {name}")))
 }
 
+/// Each shard's data files hold the rows the plan gives it, and nothing else: as many rows as
+/// its manifest says, frame numbers (`index`) continuing the shard before it without a gap,
+/// and episodes of its own range only. The content hashes catch accidents, not edits (a shard
+/// edited by hand can be rehashed): a data file swapped for another split's or shard's, or
+/// rows dropped or repeated, is refused here. Reads two int64 columns of each file.
+fn check_numbering(parts: &[Part]) -> Result<()> {
+    let total = parts[0].rec["total_frames"].as_u64();
+    let mut next = 0i64;
+    for p in parts {
+        let e = &p.rec["episodes"];
+        let (lo, hi) = (e[0].as_i64().unwrap_or(0), e[1].as_i64().unwrap_or(0));
+        let mut files: Vec<&(String, u64)> = p
+            .files
+            .iter()
+            .filter(|f| f.0.starts_with("data/"))
+            .collect();
+        files.sort();
+        for (f, rows) in files {
+            let path = p.root.join(f);
+            let mut n = 0u64;
+            for b in crate::source::parquet::read_columns(&path, &["index", "episode_index"])? {
+                let (ix, ep) = (
+                    int_column(&path, &b, "index")?,
+                    int_column(&path, &b, "episode_index")?,
+                );
+                for r in 0..b.num_rows() {
+                    let (i, e) = (ix.value(r), ep.value(r));
+                    if i != next {
+                        return Err(Error::new(
+                            &path,
+                            format!("row {n} is frame {i} where the shards before it end at frame {next}: not this shard's data (a file of another split or shard?)"),
+                        ));
+                    }
+                    if e < lo || e >= hi {
+                        return Err(Error::new(
+                            &path,
+                            format!("row {n} belongs to episode {e}, outside this shard's episodes {lo}..{hi}: not this shard's data"),
+                        ));
+                    }
+                    next += 1;
+                    n += 1;
+                }
+            }
+            if n != *rows {
+                return Err(Error::new(
+                    &path,
+                    format!("has {n} rows, its shard's manifest says {rows}: damaged"),
+                ));
+            }
+        }
+    }
+    if total.is_some_and(|t| t as i64 != next) {
+        return Err(Error::new(
+            &parts[parts.len() - 1].root,
+            format!(
+                "the shards' data holds {next} of the dataset's {} frames",
+                total.unwrap_or(0)
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// Merge split `split` of the shards (`(shard folder, its files relative to it)`, in shard
 /// order) into `out` (the merge's staging folder); returns the files written.
 pub fn merge_split(
@@ -161,6 +224,7 @@ pub fn merge_split(
             ),
         ));
     }
+    check_numbering(&parts)?;
     let first = &parts[0].rec;
     let video = first["video"].as_bool().unwrap_or(false);
     let action: Action = serde_json::from_value(first["action"].clone())

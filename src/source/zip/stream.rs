@@ -29,7 +29,7 @@ use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
 use super::scan::{Pipe, Scanner, Want};
-use super::{Index, Truncation, FRAME_LIMIT, SIDE_LIMIT};
+use super::{Index, Truncation, FRAME_LIMIT};
 use crate::error::{Error, Result};
 use crate::model::Frame;
 use crate::source::calvin::archive::{self, Archive, Bytes};
@@ -67,12 +67,15 @@ const FRAME_MEM: u64 = std::mem::size_of::<Frame>() as u64;
 /// splits' six side files and a few `lang_*` folders (tens of MB); more is not one dataset.
 pub const MAX_SIDE_FILES: usize = 64;
 pub const SIDE_TOTAL: u64 = 2 << 30;
+/// One side file read from a stream, held whole while it arrives: the largest CALVIN has is
+/// tens of MB (`auto_lang_ann.npy` with embeddings); a larger one needs the seekable `.zip`.
+pub const STREAM_SIDE_LIMIT: u64 = 256 << 20;
 /// Distinct frame-decode error texts kept (each up to [`ERROR_TEXT`] bytes); beyond, one text
 /// stands for the rest.
 pub const MAX_ERRORS: usize = 1024;
 const ERROR_TEXT: usize = 400;
-/// The index may always take this much, however small `--stream-memory-mb` is.
-pub const INDEX_FLOOR: u64 = 64 << 20;
+/// The index may always take this much (~250,000 frames), however small `--stream-memory-mb` is.
+pub const INDEX_FLOOR: u64 = 4 << 20;
 /// A parse batch is flushed at this many raw bytes (or [`BATCH`] frames).
 pub const BATCH_BYTES: usize = 32 << 20;
 
@@ -495,7 +498,7 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
         let side = frame.is_none() && is_side_file(&h.name);
         let want = match (frame, side) {
             (Some(_), _) => Want::Raw(FRAME_LIMIT),
-            (None, true) => Want::Data(SIDE_LIMIT),
+            (None, true) => Want::Data(STREAM_SIDE_LIMIT),
             _ => Want::Skip,
         };
         let Some(data) = s.data(&mut h, want).map_err(|e| Error::new(root, e))? else {
