@@ -226,13 +226,10 @@ pub(crate) fn end_commit(committed: bool) {
 /// lock while holding it: a waiting run sees the inode change and locks anew).
 pub(crate) fn remove_if_only_lock(out: &Path) {
     let only_lock = std::fs::read_dir(out)
-        .map(|rd| {
-            rd.flatten()
-                .all(|e| e.file_name() == crate::sink::output::LOCK)
-        })
+        .map(|rd| rd.flatten().all(|e| e.file_name() == crate::fsx::LOCK))
         .unwrap_or(false);
     if only_lock {
-        let _ = std::fs::remove_file(out.join(crate::sink::output::LOCK));
+        let _ = std::fs::remove_file(out.join(crate::fsx::LOCK));
         let _ = std::fs::remove_dir(out);
     }
 }

@@ -47,6 +47,10 @@ fn kind(ft: std::fs::FileType) -> &'static str {
     }
 }
 
+/// The lock file a writing command holds in OUT (`sink::output`), which the signal handler
+/// (`cancel`) also knows: here, below both, so neither imports the other for it.
+pub const LOCK: &str = ".calvin-tool.lock";
+
 /// What `path` is when it is neither a regular file nor a folder (a FIFO, a socket, a
 /// device), following links; `None` for those two and for a path that does not exist.
 pub fn special_kind(path: &Path) -> Option<&'static str> {

@@ -11,13 +11,18 @@
 //!   staging, commit). A new output: a module here with a `Sink` impl and a `--to` value.
 //! - `derive`: values computed from frames: features and scene diffs, poses, windows, stats,
 //!   few-shot draws, defects, the report's numbers.
-//! - `msg`: MCAP topics and message encodings. `schema`: the field lists (one source of truth).
 //! - `source`: every readable form of a dataset as one `Dataset` (`source/calvin` npz and
 //!   pickles, read from a folder, a zip archive or a pipe through `calvin::Tree`; `source/zip`
 //!   the archives themselves: central directory, local-header scan, stream, verify;
-//!   `source/mcap`, `source/parquet`). A new source: a `FrameStore` variant here.
-//! - `model`: the frame model (Frame, Episode, Annotation, Piece, Scene, tasks).
-//! - beside them: `error`, `fsx` (file-system rules), `cancel` (signals), `progress`.
+//!   `source/zipfmt` the zip records both zip readers parse; `source/mcap`, `source/parquet`).
+//!   A new source: a `FrameStore` variant here.
+//! - `msg`: MCAP topics and message encodings (our MCAP is written by `sink` and read back by
+//!   `source`). `schema`: the field lists (one source of truth).
+//! - `model`: the frame model (Frame, Episode, Annotation, Piece, Scene, Shard, tasks).
+//! - below them all, in this order: `progress`, `cancel` (signals), `fsx` (file-system rules and
+//!   the OUT lock's name), `error`; `testing` for tests.
+//!
+//! `tests/layers.rs` checks this order on every `crate::` reference outside tests.
 
 pub mod cancel;
 pub mod cli;

@@ -199,3 +199,11 @@ pub struct Piece {
     pub first: u64,
     pub last: u64,
 }
+
+/// Which shard of a sharded run this is (`--num-shards`, a Slurm array task): shard `index` of
+/// `count`. A pair of numbers every layer passes on; `pipeline::shard` plans the cut.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Shard {
+    pub index: usize,
+    pub count: usize,
+}

@@ -15,12 +15,7 @@ use crate::error::{Error, Result};
 use crate::model::Episode;
 use crate::source::Split;
 
-/// Which shard this run is.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct Shard {
-    pub index: usize,
-    pub count: usize,
-}
+pub use crate::model::Shard;
 
 /// Where a shard writes: `OUT/shard-0003-of-0016`.
 pub fn dir_name(index: usize, count: usize) -> String {

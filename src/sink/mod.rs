@@ -38,7 +38,7 @@ pub trait Feed: Sync {
     /// The source as outputs record it (its canonical path).
     fn source(&self) -> &str;
     /// The shard this run is, if any (a sink that cuts by its own units, LeRobot's episodes).
-    fn shard(&self) -> Option<crate::pipeline::shard::Shard>;
+    fn shard(&self) -> Option<crate::model::Shard>;
     /// The pieces' frames in order with their feature rows, a chunk at a time, read ahead in
     /// parallel (`crate::pipeline::stream::rows`).
     fn rows(&self, order: BlockOrder, diff: DiffDirection, f: &mut RowsFn) -> Result<()>;

@@ -33,7 +33,7 @@ use serde_json::json;
 use crate::cancel;
 use crate::error::{Error, IoContext, Result};
 
-pub const LOCK: &str = ".calvin-tool.lock";
+pub use crate::fsx::LOCK;
 pub const INTENT: &str = ".calvin-tool-commit.json";
 
 /// What a command writes: its manifest (relative to OUT, moved last) and the top-level names it

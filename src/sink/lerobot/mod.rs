@@ -26,8 +26,8 @@ use rayon::prelude::*;
 use serde_json::{json, Value};
 
 use crate::error::{Error, Result};
+use crate::model::Shard;
 use crate::model::{BlockOrder, Frame};
-use crate::pipeline::shard::Shard;
 use crate::schema;
 use crate::sink::parquet::TableWriter;
 use crate::sink::{write_json, Written};

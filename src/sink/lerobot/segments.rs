@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use super::video::{self, Encoder, VideoOptions};
 use super::{At, Version, FPS};
 use crate::error::{IoContext, Result};
-use crate::pipeline::shard::Shard;
+use crate::model::Shard;
 use crate::sink::Written;
 
 /// Frames per segment by default: 1,024 (ffmpeg starts in ~0.2 s; 1,500 segments for

@@ -439,6 +439,32 @@ fn parse_frame(r: Raw) -> std::result::Result<Frame, String> {
     z.frame(r.frame).map_err(|e| e.detail)
 }
 
+/// What the read keeps of the frames: an entry a kept member, the state rows, the error texts,
+/// and the memory they take.
+struct Kept {
+    entries: Vec<Entry>,
+    records: Records,
+    errors: Errors,
+    budget: Budget,
+}
+
+impl Kept {
+    /// Parse a batch of frame members on every core and fill in their entries.
+    fn flush(&mut self, batch: &mut Vec<Raw>) -> Result<()> {
+        let parsed: Vec<(u32, std::result::Result<Frame, String>)> = std::mem::take(batch)
+            .into_par_iter()
+            .map(|r| (r.member, parse_frame(r)))
+            .collect();
+        for (m, f) in parsed {
+            self.entries[m as usize] = match f {
+                Ok(f) => Entry::Frame(self.records.push(f, &mut self.budget)?),
+                Err(e) => Entry::Bad(self.errors.id(e)),
+            };
+        }
+        crate::cancel::check()
+    }
+}
+
 /// Members parsed in parallel per batch: bounds the raw bytes held (~64 x 0.3 MB).
 pub const BATCH: usize = 64;
 
@@ -453,40 +479,26 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
     };
     let mut s = Scanner::new(Pipe(std::io::BufReader::with_capacity(1 << 20, hashing)));
     let memory = *MEMORY.lock().unwrap_or_else(|e| e.into_inner());
-    let mut budget = Budget {
+    let budget = Budget {
         limit: memory / 2,
         used: 0,
     };
     let index_limit = (memory / 2).max(INDEX_FLOOR);
-    let mut records = Records {
-        mem: Vec::new(),
-        spill: None,
-        spilled: 0,
+    let mut held = Kept {
+        entries: Vec::new(),
+        records: Records {
+            mem: Vec::new(),
+            spill: None,
+            spilled: 0,
+        },
+        errors: Errors::default(),
+        budget,
     };
     let mut sides = Sides::default();
-    let mut errors = Errors::default();
     let mut index = Index::default();
-    let mut entries: Vec<Entry> = Vec::new();
     let mut members = 0u64;
     let mut batch: Vec<Raw> = Vec::new();
     let mut batch_bytes = 0usize;
-    let flush = |batch: &mut Vec<Raw>,
-                 entries: &mut Vec<Entry>,
-                 records: &mut Records,
-                 errors: &mut Errors,
-                 budget: &mut Budget| {
-        let parsed: Vec<(u32, std::result::Result<Frame, String>)> = std::mem::take(batch)
-            .into_par_iter()
-            .map(|r| (r.member, parse_frame(r)))
-            .collect();
-        for (m, f) in parsed {
-            entries[m as usize] = match f {
-                Ok(f) => Entry::Frame(records.push(f, budget)?),
-                Err(e) => Entry::Bad(errors.id(e)),
-            };
-        }
-        crate::cancel::check()
-    };
     let end = loop {
         let mut h = match s.next_header().map_err(|e| Error::new(root, e))? {
             Ok(h) => h,
@@ -514,31 +526,34 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
             // Read past and counted: nothing of it is kept, its name included.
             continue;
         }
-        let m = entries.len() as u32;
+        let m = held.entries.len() as u32;
         index.add(&h.name, m);
         // Everything the index keeps counts against the limit: a stream of empty members with
         // long names, or of tiny broken frames, must not grow memory with the bytes piped.
-        let index_bytes = index.bytes() + 8 * entries.len() as u64 + errors.bytes();
+        let index_bytes = index.bytes() + 8 * held.entries.len() as u64 + held.errors.bytes();
         if index_bytes > index_limit {
             return Err(Error::new(
                 root,
                 format!(
                     "the stream's index of {} frames and side files holds {index_bytes} bytes, past its share of --stream-memory-mb ({index_limit} bytes): raise the limit",
-                    entries.len()
+                    held.entries.len()
                 ),
             ));
         }
         match (data, frame) {
-            (Err(e), _) => entries.push(Entry::Bad(errors.id(e))),
+            (Err(e), _) => {
+                let e = held.errors.id(e);
+                held.entries.push(Entry::Bad(e));
+            }
             (Ok(b), None) => {
                 let id = sides
-                    .keep(&h.name, b, &mut budget)
+                    .keep(&h.name, b, &mut held.budget)
                     .map_err(|e| Error::new(root, e.detail))?;
-                entries.push(Entry::Side(id));
+                held.entries.push(Entry::Side(id));
             }
             (Ok(bytes), Some(frame)) => {
                 // Filled in when the batch is parsed.
-                entries.push(Entry::Bad(u32::MAX));
+                held.entries.push(Entry::Bad(u32::MAX));
                 batch_bytes += bytes.len();
                 batch.push(Raw {
                     member: m,
@@ -550,25 +565,13 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
                     crc: h.member.crc,
                 });
                 if batch.len() >= BATCH || batch_bytes >= BATCH_BYTES {
-                    flush(
-                        &mut batch,
-                        &mut entries,
-                        &mut records,
-                        &mut errors,
-                        &mut budget,
-                    )?;
+                    held.flush(&mut batch)?;
                     batch_bytes = 0;
                 }
             }
         }
     };
-    flush(
-        &mut batch,
-        &mut entries,
-        &mut records,
-        &mut errors,
-        &mut budget,
-    )?;
+    held.flush(&mut batch)?;
     // The central directory (and anything after the members): read to the end for the digest;
     // the end record must be there for the archive to be complete.
     let mut tail: Vec<u8> = Vec::new();
@@ -619,10 +622,10 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
     Ok(Streamed {
         root: root.to_path_buf(),
         index,
-        entries,
-        records,
+        entries: held.entries,
+        records: held.records,
         sides,
-        errors,
+        errors: held.errors,
         members,
         truncated,
         bytes: hashing.n,
