@@ -1,5 +1,5 @@
 //! Per-frame feature rows of one episode: RO, SO, actions, relative actions and the scene diffs,
-//! and the named feature groups that windows select from (../shared/reference/schemas.md).
+//! and the named feature groups that windows select from (docs/spec/schemas.md).
 
 use crate::derive::scene_diff;
 use crate::error::{Error, Result};

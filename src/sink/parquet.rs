@@ -1,7 +1,7 @@
 //! Parquet tables (arrow-rs): frames, episodes, annotations, task embeddings.
 //!
 //! Floats are written without dictionaries and with BYTE_STREAM_SPLIT, zstd(3): measured in
-//! ../shared/reference/crates.md at -35 % size and 3.5x faster reads than the defaults for
+//! docs/spec/crates.md at -35 % size and 3.5x faster reads than the defaults for
 //! sensor-like float data. Page statistics stay on.
 
 use std::collections::HashMap;
