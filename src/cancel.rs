@@ -122,7 +122,13 @@ pub fn install() {
         for out in outs {
             remove_if_only_lock(&out);
         }
-        eprintln!("error: {}", outcome(sig));
+        // Said apart from a run that stopped itself, so that a test (or a user) can tell.
+        let why = if again {
+            "a second signal"
+        } else {
+            "the run did not stop within 5 s"
+        };
+        eprintln!("error: {} (stopped by force: {why})", outcome(sig));
         std::process::exit(128 + sig);
     });
 }

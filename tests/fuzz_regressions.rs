@@ -34,8 +34,10 @@ fn every_fuzz_finding_returns_cleanly() {
             let data = std::fs::read(e.path()).unwrap();
             let t0 = Instant::now();
             f(&data);
+            // A hang guard, not a speed test: on 2 loaded cores a slow input may take seconds,
+            // a hang never returns.
             assert!(
-                t0.elapsed() < Duration::from_secs(5),
+                t0.elapsed() < Duration::from_secs(60),
                 "{name}/{}: {:?}",
                 e.file_name().to_string_lossy(),
                 t0.elapsed()

@@ -476,6 +476,21 @@ fn fault_point(step: &mut u32) {
     }
 }
 
+/// Test hook: `CALVIN_TOOL_FAULT=wait:FILE` holds a run, its output staged and OUT locked, until
+/// FILE exists (or a signal arrives), so that tests act on a run known to be live and holding
+/// the lock instead of guessing with sleeps. Inert unless the variable is set.
+fn wait_point() {
+    let Ok(v) = std::env::var("CALVIN_TOOL_FAULT") else {
+        return;
+    };
+    let Some(flag) = v.strip_prefix("wait:") else {
+        return;
+    };
+    while !Path::new(flag).exists() && cancel::check().is_ok() {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
 impl Output {
     /// Lock OUT and open a staging folder for the run. Without `force`, OUT must not hold this
     /// command's output from an earlier run.
@@ -688,6 +703,7 @@ impl Output {
 
     /// Move the staged output into OUT (see the module docs for the order).
     pub fn commit(mut self) -> Result<()> {
+        wait_point();
         cancel::check()?;
         let new = walk(&self.staging, &self.staging)?;
         for sp in &self.specs {

@@ -211,13 +211,23 @@ def wait_for_lock(p, out, deadline=10):
         time.sleep(0.001)
 
 
+def start_held(flag, *args):
+    """A run that stages its output, then holds OUT's lock until `flag` exists (the fault hook
+    CALVIN_TOOL_FAULT=wait:FILE): live and locked for as long as the test needs, no sleeps."""
+    env = dict(os.environ, CALVIN_TOOL_FAULT=f"wait:{flag}")
+    return subprocess.Popen([EXE, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+
+
 def test_ten_concurrent_pairs_one_wins_the_other_gets_the_lock_error(tmp_path):
     out = tmp_path / "out"
     for trial in range(10):
-        a = start("convert", MINI, "--out", out, "--force", "--tactile", "--quiet")
+        flag = tmp_path / f"go{trial}"
+        a = start_held(flag, "convert", MINI, "--out", out, "--force", "--tactile", "--quiet")
         wait_for_lock(a, out)
         b = start("convert", MINI, "--out", out, "--force", "--tactile", "--quiet")
         eb = b.communicate(timeout=60)[1].decode()
+        assert a.poll() is None, "a finished before b tried the lock"
+        flag.touch()
         ea = a.communicate(timeout=60)[1].decode()
         assert a.returncode == 0, ea
         assert b.returncode == 2, (trial, eb)
@@ -238,11 +248,16 @@ def good_output(tmp_path, name="out"):
 def test_sigkill_mid_run_leaves_the_old_output_and_a_rerun_equals_a_clean_run(tmp_path):
     out = good_output(tmp_path)
     before = tree(out)
-    p = start("convert", MINI, "--out", out, "--force", "--tactile", "--quiet")
+    # Held at its commit (the output staged, OUT locked): the kill lands on a live run.
+    p = start_held(tmp_path / "never", "convert", MINI, "--out", out, "--force", "--tactile", "--quiet")
     wait_for_lock(p, out)
-    time.sleep(0.05)
+    t0 = time.monotonic()
+    while not staging_left(out):
+        assert p.poll() is None and time.monotonic() - t0 < 30
+        time.sleep(0.005)
     p.kill()
     p.wait()
+    assert p.returncode == -signal.SIGKILL, "the run was not alive when it was killed"
     assert tree(out) == before
     r = run("convert", MINI, "--out", out, "--force", "--tactile", "--quiet")
     assert r.rc == 0, r.err
@@ -271,6 +286,19 @@ def test_sigint_and_sigterm_clean_up_and_exit_128_plus_signal(tmp_path, sig, cod
     assert p.returncode == code and not fresh.exists() and not staging_left(fresh)
 
 
+def ffmpegs_under(path):
+    """Live ffmpeg processes whose command line names a path below `path`."""
+    found = []
+    for c in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            cmd = c.read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if "ffmpeg" in cmd and str(path) in cmd:
+            found.append(c.parent.name)
+    return found
+
+
 def test_sigint_during_a_video_export_stops_ffmpeg_and_leaves_nothing(tmp_path):
     if not shutil.which("ffmpeg"):
         pytest.skip("ffmpeg not on PATH (.ci/run installs Debian's ffmpeg)")
@@ -278,13 +306,16 @@ def test_sigint_during_a_video_export_stops_ffmpeg_and_leaves_nothing(tmp_path):
     # AV1 at a slow preset: many seconds of encoding for mini_D, so the signal lands mid-episode
     p = start("convert", MINI, "--out", out, "--to", "lerobot", "--video-preset", "6", "--quiet")
     wait_for_lock(p, out)
-    time.sleep(1.0)
-    assert p.poll() is None, "finished before the signal"
-    p.send_signal(signal.SIGINT)
+    # The signal lands while an encoder runs: wait for an ffmpeg writing under tmp_path.
     t0 = time.monotonic()
+    while not ffmpegs_under(tmp_path):
+        assert p.poll() is None, "finished before any encoder started"
+        assert time.monotonic() - t0 < 60
+        time.sleep(0.01)
+    p.send_signal(signal.SIGINT)
     err = p.communicate(timeout=20)[1].decode()
     assert p.returncode == 130 and "interrupted by SIGINT" in err, err
-    assert time.monotonic() - t0 < 4, "stopped by the 5 s fallback, not by the run itself"
+    assert "stopped by force" not in err, "stopped by the 5 s fallback, not by the run itself"
     assert not out.exists() and not staging_left(out)
     # no ffmpeg left behind writing into the staging folder
     left = []

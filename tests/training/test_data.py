@@ -193,7 +193,7 @@ def test_no_evaluation_window_shares_a_frame_with_a_training_window(any_out):
     """Frame ids, and the state rows themselves (a copied frame would repeat its values)."""
     name, data, out = any_out
     if "validation" not in splits_of(out):
-        pytest.skip(f"{name} has no validation split")
+        pytest.skip(f"n/a: {name} has no validation split")
     train = set()
     for kind in ("labeled", "unlabeled"):
         train |= frame_keys(Windows(out, "training", kind))
