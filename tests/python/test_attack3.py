@@ -422,10 +422,11 @@ def test_validate_finds_a_flipped_byte_in_a_stored_frame(tmp_path):
     b = bytearray(z.read_bytes())
     with zipfile.ZipFile(z) as zf:
         info = zf.getinfo("task_D_D/training/episode_0000075.npz")
-    # a byte of the inner npz's central directory comment area: no inner member's CRC covers it
+    # the modification time in the inner npz's first local header: no inner member's CRC covers
+    # it and no reader uses it, but the outer CRC-32 does (zipfile refuses the member)
     start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
-    at = start + info.file_size - 23  # the byte before the inner end record
-    b[at] ^= 0xFF
+    assert bytes(b[start:start + 4]) == b"PK\x03\x04"
+    b[start + 10] ^= 0xFF
     bad = tmp_path / "flipped.zip"
     bad.write_bytes(bytes(b))
     with zipfile.ZipFile(bad) as zf, pytest.raises(zipfile.BadZipFile):
