@@ -517,6 +517,8 @@ impl Split {
     /// its own frames; `merge` computes it again from the source as it is then and requires it
     /// equal, so a source changed between array tasks is refused, while a frame repaired before
     /// its failed shard is rerun is not. One `stat` per frame file (in parallel), no frame read.
+    /// Files are named relative to the split (what the data is), never by the path the dataset
+    /// was opened as (how it was named).
     pub fn fingerprint(&self, ranges: &[(u64, u64)]) -> String {
         use std::hash::Hasher;
         use std::os::unix::fs::MetadataExt;
@@ -558,8 +560,11 @@ impl Split {
                 for p in &side {
                     let bytes = crate::fsx::read_input(p).unwrap_or_default();
                     let (len, ..) = meta(p);
+                    // Named inside the split, not by the path DATASET was given as: a shard
+                    // run on `fixtures/mini_D` and a merge reopening its absolute path read the
+                    // same files.
                     item(
-                        &p.to_string_lossy(),
+                        &p.strip_prefix(dir).unwrap_or(p).to_string_lossy(),
                         len,
                         0,
                         twox_hash::XxHash3_64::oneshot(&bytes) as i64,
