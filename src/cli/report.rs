@@ -62,6 +62,7 @@ fn json_in(dir: Option<&Path>, rel: &str) -> Result<Option<Value>> {
 
 pub fn run(a: Args) -> Result<ExitCode> {
     check_target(&a.out, a.force)?;
+    crate::pipeline::refuse_out_inside(&a.dataset, &a.out, true)?;
     // info's numbers describe the dataset as it is on disk, before --skip-bad cuts anything
     let info = describe::document(&Dataset::open_lenient(&a.dataset)?)?;
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;

@@ -111,7 +111,7 @@ fn cuts(sinks: &[Box<dyn Sink>], splits: &[&Split]) -> Cuts {
 /// `Ok(false)`: a shard that was complete already (nothing to do).
 pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
     let shard = shard::from_args(req.num_shards, req.shard_index, req.skip_bad)?;
-    refuse_out_inside(&req.dataset, &req.out)?;
+    super::refuse_out_inside(&req.dataset, &req.out, false)?;
     let keys = keys(&sinks);
     super::before_reading(&req.dataset, &req.out, req.quiet, &keys, shard.is_some())?;
     let (ds, problems) = Dataset::open_frames(&req.dataset, req.skip_bad, &keys, req.quiet)?;
@@ -240,43 +240,4 @@ pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
     }
     super::report_skipped(&problems, &req.out.join("problems.json"));
     Ok(true)
-}
-
-/// OUT inside DATASET (or equal to it) would write into the dataset being read: refused.
-fn refuse_out_inside(dataset: &Path, out: &Path) -> Result<()> {
-    // A file (one MCAP) cannot hold OUT; a missing DATASET is the source's error to give.
-    let Ok(ds) = dataset.canonicalize() else {
-        return Ok(());
-    };
-    if !ds.is_dir() {
-        return Ok(());
-    }
-    // OUT may not exist yet: its nearest existing ancestor, resolved, plus the rest.
-    let mut existing = out.to_path_buf();
-    let mut rest = Vec::new();
-    while !existing.exists() {
-        match (existing.file_name(), existing.parent()) {
-            (Some(n), Some(p)) => {
-                rest.push(n.to_owned());
-                existing = if p.as_os_str().is_empty() {
-                    ".".into()
-                } else {
-                    p.to_path_buf()
-                };
-            }
-            _ => break,
-        }
-    }
-    let mut full = existing.canonicalize().unwrap_or(existing);
-    full.extend(rest.iter().rev());
-    if full.starts_with(&ds) {
-        return Err(Error::new(
-            out,
-            format!(
-                "is inside the dataset being converted ({}): choose an --out outside it",
-                ds.display()
-            ),
-        ));
-    }
-    Ok(())
 }

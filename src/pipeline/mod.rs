@@ -81,10 +81,80 @@ pub(crate) fn before_reading(
     Ok(())
 }
 
+/// OUT inside DATASET (or equal to it) would write into the dataset being read, which no
+/// command does (docs/reliability.md): refused by every command that writes, before reading.
+/// With `own_output`, a DATASET that is calvin-tool's own output (Parquet or MCAP, no CALVIN
+/// split marker) protects only the folders it is read from (`parquet/`, `mcap/`), so that
+/// `windows out/D --out out/D` adds windows beside the convert output it reads; `convert`
+/// (which would replace those folders) passes false and protects all of DATASET.
+pub(crate) fn refuse_out_inside(dataset: &Path, out: &Path, own_output: bool) -> Result<()> {
+    // A file (an archive, one MCAP) cannot hold OUT; a missing DATASET is the source's error.
+    let Ok(ds) = dataset.canonicalize() else {
+        return Ok(());
+    };
+    if !ds.is_dir() {
+        return Ok(());
+    }
+    let calvin = std::iter::once(ds.clone())
+        .chain(crate::source::SPLITS.iter().map(|s| ds.join(s)))
+        .any(|d| d.join("ep_start_end_ids.npy").is_file());
+    let mut protect: Vec<std::path::PathBuf> = Vec::new();
+    if own_output && !calvin {
+        protect.extend(
+            ["parquet", "mcap"]
+                .iter()
+                .map(|d| ds.join(d))
+                .filter(|d| d.is_dir()),
+        );
+    }
+    if protect.is_empty() {
+        protect.push(ds.clone());
+    }
+    // A split folder of a CALVIN root: the root is the download too.
+    if let Some(root) = ds.parent().filter(|r| {
+        calvin
+            && crate::source::SPLITS
+                .iter()
+                .any(|s| r.join(s).join("ep_start_end_ids.npy").is_file())
+    }) {
+        protect.push(root.to_path_buf());
+    }
+    // OUT may not exist yet: its nearest existing ancestor, resolved, plus the rest.
+    let mut existing = out.to_path_buf();
+    let mut rest = Vec::new();
+    while !existing.exists() {
+        match (existing.file_name(), existing.parent()) {
+            (Some(n), Some(p)) => {
+                rest.push(n.to_owned());
+                existing = if p.as_os_str().is_empty() {
+                    ".".into()
+                } else {
+                    p.to_path_buf()
+                };
+            }
+            _ => break,
+        }
+    }
+    let mut full = existing.canonicalize().unwrap_or(existing);
+    full.extend(rest.iter().rev());
+    if let Some(p) = protect.iter().find(|p| full.starts_with(p)) {
+        return Err(crate::error::Error::new(
+            out,
+            format!(
+                "is inside the dataset being read ({}), which calvin-tool never writes into: choose an --out outside it",
+                p.display()
+            ),
+        ));
+    }
+    Ok(())
+}
+
 pub fn write_problems(path: &Path, problems: &[Problem]) -> Result<Written> {
     let frames: u64 = problems
         .iter()
-        .filter(|p| p.kind != "annotation")
+        // Frames only: the `archive` and `side file` lines name no frame, an annotation's
+        // frames stay in the output.
+        .filter(|p| matches!(p.kind, "frames" | "episode"))
         .map(|p| p.last_frame - p.first_frame + 1)
         .sum();
     write_json(

@@ -63,6 +63,7 @@ fn record(id: usize, a: &Annotation, rank: Option<usize>) -> serde_json::Value {
 
 /// Draw the splits of `a.dataset`'s labeled windows into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
+    super::refuse_out_inside(&a.dataset, &a.out, true)?;
     let ds = Dataset::open(&a.dataset)?;
     let train = ds
         .split("training")

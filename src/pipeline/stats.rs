@@ -39,6 +39,7 @@ pub struct Request {
 /// Describe one split of `a.dataset` into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
     let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
+    super::refuse_out_inside(&a.dataset, &a.out, true)?;
     super::before_reading(&a.dataset, &a.out, a.quiet, &npz::STATE, shard.is_some())?;
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let s = match &a.split {

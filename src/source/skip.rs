@@ -22,7 +22,7 @@ use crate::progress;
 #[derive(Debug, Clone, Serialize)]
 pub struct Problem {
     pub split: String,
-    /// "frames", "annotation" or "episode"
+    /// "frames", "episode" (frames left out), "annotation", "archive" or "side file" (none)
     pub kind: &'static str,
     pub file: String,
     pub first_frame: u64,
