@@ -280,6 +280,7 @@ pub fn open(path: &Path) -> Result<Dataset> {
     if files.is_empty() {
         return Err(Error::new(path, "no .mcap files"));
     }
+    let single = path.is_file();
     // (split) -> episode index -> (scene, first, last, slices)
     type Ep = (Scene, u64, u64, Vec<(u64, u64, PathBuf)>);
     let mut splits: BTreeMap<String, BTreeMap<usize, Ep>> = BTreeMap::new();
@@ -301,6 +302,9 @@ pub fn open(path: &Path) -> Result<Dataset> {
             field(f, m, "first_frame")?,
             field(f, m, "last_frame")?,
         );
+        // One file given as DATASET is a dataset of what it holds: its recording (or slice of
+        // one) is that dataset's episode 0, wherever it sat in the split it was written from.
+        let (idx, e0, e1) = if single { (0, s0, s1) } else { (idx, e0, e1) };
         let ep = splits
             .entry(split.clone())
             .or_default()
