@@ -43,6 +43,14 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let len = std::fs::metadata(path)
             .map_err(|e| Error::new(path, e.to_string()))?
             .len();
+        if len > 0 && !crate::source::zip::is_zip(path) {
+            ok = false;
+            println!(
+                "{}: NOT A ZIP ARCHIVE: it does not start with a zip header (nothing to verify)",
+                path.display()
+            );
+            continue;
+        }
         let bar = crate::progress::bytes_bar_of(2 * len, &name, a.quiet);
         let v = verify::verify(path, &bar)?;
         bar.finish_and_clear();

@@ -514,10 +514,20 @@ impl Output {
                 .filter(|n| out.join(n).exists())
                 .collect();
             if let Some(first) = existing.first() {
-                return Err(Error::new(
-                    out.join(first),
-                    "exists: OUT holds output of an earlier run (use --force to replace calvin-tool's files in it)",
-                ));
+                // No manifest (nor an unfinished commit's record) lists anything in OUT: what is
+                // there is not calvin-tool's, and --force would not replace it either.
+                let ours = o
+                    .specs
+                    .iter()
+                    .map(|sp| sp.manifest)
+                    .chain([INTENT])
+                    .any(|m| out.join(m).exists());
+                let why = if ours {
+                    "exists: OUT holds output of an earlier run (use --force to replace calvin-tool's files in it)"
+                } else {
+                    "exists and was not written by calvin-tool (OUT holds no manifest of this command listing it; --force replaces only calvin-tool's own files): move it away or choose another --out"
+                };
+                return Err(Error::new(out.join(first), why));
             }
         }
         recover(out)?;

@@ -174,6 +174,21 @@ impl Split {
     }
 }
 
+/// What `windows`, `stats` or `split` wrote into a folder that holds no frames (no CALVIN
+/// split, no Parquet, no MCAP): `Some("calvin-tool's windows and stats output")`.
+fn derived_only(path: &Path) -> Option<String> {
+    let found: Vec<&str> = [
+        ("windows/features.json", "windows"),
+        ("stats.json", "stats"),
+        ("splits/manifest.json", "split"),
+    ]
+    .iter()
+    .filter(|(f, _)| path.join(f).is_file())
+    .map(|&(_, c)| c)
+    .collect();
+    (!found.is_empty()).then(|| format!("calvin-tool's {} output", found.join(", ")))
+}
+
 impl Dataset {
     /// Open and require a consistent dataset: no side-file problem, no missing frame.
     pub fn open(path: &Path) -> Result<Dataset> {
@@ -284,7 +299,12 @@ impl Dataset {
                 .parent()
                 .filter(|p| !p.as_os_str().is_empty())
                 .unwrap_or(Path::new("."));
-            let hint = if calvin::npz::frame_id(&name).is_some() {
+            let zip_named = path
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("zip"));
+            let hint = if zip_named {
+                "not a zip archive (it does not start with a zip header): a CALVIN download is read as the .zip file it came as; check the file, or download it again".to_string()
+            } else if calvin::npz::frame_id(&name).is_some() {
                 format!(
                     "one frame of a split: give its folder ({}) or the dataset root",
                     parent.display()
@@ -304,6 +324,11 @@ impl Dataset {
             parquet::open(path)
         } else if mcap::is_mcap_input(path) {
             mcap::open(path)
+        } else if let Some(what) = derived_only(path) {
+            return Err(Error::new(
+                path,
+                format!("holds only {what}, which keep no frames: give the DATASET it was made from, or write the frames here first with `calvin-tool convert DATASET --out {}` (our Parquet and MCAP are a DATASET)", path.display()),
+            ));
         } else {
             calvin::open(path)
         }?;
