@@ -128,10 +128,21 @@ pub fn run(a: &Request) -> Result<()> {
             .iter()
             .map(|(n, s)| format!("N={n}: {} of 34 tasks short ({})", s.len(), first_few(s)))
             .collect();
+        // The value that fits the data: the largest N every task has (often 0 on a small
+        // dataset, which lacks most of CALVIN's 34 tasks).
+        let fewest = by_task.iter().map(|v| v.len()).min().unwrap_or(0);
+        let fits = if fewest == 0 {
+            format!(
+                "{} of 34 tasks have no window here, so every N needs --allow-short",
+                by_task.iter().filter(|v| v.is_empty()).count()
+            )
+        } else {
+            format!("every task has at least {fewest} windows here: --n up to {fewest} needs no --allow-short")
+        };
         return Err(Error::new(
             &ds.root,
             format!(
-                "tasks with fewer windows than N (use --allow-short to keep what they have): {}",
+                "tasks with fewer windows than N (use --allow-short to keep what they have): {}; {fits}",
                 msg.join("; ")
             ),
         ));

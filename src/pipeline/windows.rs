@@ -186,6 +186,12 @@ pub fn run(a: &Request) -> Result<()> {
     super::warn_notes(&splits);
     // An empty tensor is almost always a wrong flag: say which, unless asked for.
     if !a.allow_empty {
+        // The value that fits every split read: the shortest of their longest recordings.
+        let fits = splits
+            .iter()
+            .map(|s| s.episodes.iter().map(|e| e.len()).max().unwrap_or(0))
+            .min()
+            .unwrap_or(0);
         for s in &splits {
             let anns = s
                 .lang_folder(&a.lang_folder)
@@ -203,7 +209,7 @@ pub fn run(a: &Request) -> Result<()> {
                 let longest = s.episodes.iter().map(|e| e.len()).max().unwrap_or(0);
                 return Err(Error::new(
                     &s.dir,
-                    format!("no {} episode is as long as --unlabeled-len {} (the longest has {longest} frames): pass a smaller --unlabeled-len, --keep-tail, or --allow-empty to write an empty tensor", s.name, a.unlabeled_len),
+                    format!("no {} episode is as long as --unlabeled-len {} (the longest has {longest} frames): pass --unlabeled-len {fits} (the longest window the recordings of every split read allow) or less, --keep-tail, or --allow-empty to write an empty tensor", s.name, a.unlabeled_len),
                 ));
             }
             if windows::labeled_order(s, anns).is_empty() {
