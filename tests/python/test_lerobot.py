@@ -488,6 +488,15 @@ def test_depth_cameras_as_lerobot_stores_depth(tool, tmp_path, name):
             raw = subprocess.run(["ffmpeg", "-v", "error", "-i", str(mp4), "-f", "rawvideo", "-pix_fmt", "gray12le",
                                   "-"], capture_output=True, check=True).stdout
             got.append(np.frombuffer(raw, dtype="<u2").reshape(-1, size, size))
+            # no B-frames (as the AV1 cameras): any frame decodes first, in any order
+            probe = subprocess.run(["ffprobe", "-v", "error", "-select_streams", "v:0", "-show_entries",
+                                    "stream=has_b_frames", "-of", "csv=p=0", str(mp4)],
+                                   capture_output=True, text=True, check=True).stdout.strip()
+            assert probe == "0", (mp4, probe)
+            for k in sorted({min(5, len(got[-1]) - 1), len(got[-1]) - 1, len(got[-1]) // 2}, reverse=True):
+                one = subprocess.run(["ffmpeg", "-v", "error", "-ss", f"{k / 30:.6f}", "-i", str(mp4), "-frames:v", "1",
+                                      "-f", "rawvideo", "-pix_fmt", "gray12le", "-"], capture_output=True, check=True).stdout
+                assert np.array_equal(np.frombuffer(one, dtype="<u2").reshape(size, size), got[-1][k]), (mp4, k)
         codes = np.concatenate(got)
         assert codes.shape == want.shape
         q = depth_codes_numpy(want)

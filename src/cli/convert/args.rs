@@ -17,7 +17,7 @@ pub enum Target {
     Lerobot,
 }
 
-/// Convert CALVIN npz episodes (or our MCAP) to MCAP and Parquet.
+/// Convert a CALVIN dataset (folder or zip archive, or our Parquet or MCAP) to MCAP, Parquet and LeRobot datasets.
 #[derive(clap::Args)]
 pub struct Args {
     #[arg(help = crate::cli::DATASET_HELP)]
@@ -109,7 +109,8 @@ pub struct Args {
     #[arg(long, default_value = "3.0")]
     pub lerobot_version: crate::sink::lerobot::Version,
     /// LeRobot: the depth cameras too, as upstream LeRobot stores depth (12-bit log codes,
-    /// HEVC lossless, depth_unit m; read by lerobot 0.6+; docs/lerobot.md)
+    /// HEVC lossless, no B-frames, depth_unit m). Read as metres by lerobot 0.6 and later only:
+    /// 0.4.4 and older load them as [3, H, W] images in [0, 1], not metres (docs/lerobot.md)
     #[arg(long)]
     pub depth: bool,
     /// LeRobot videos: segments encoded at once, one ffmpeg per camera each (0: one per core);

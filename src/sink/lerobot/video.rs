@@ -82,7 +82,7 @@ impl Encoder {
                 "-g",
                 &o.gop.to_string(),
                 "-x265-params",
-                "lossless=1:log-level=error",
+                "lossless=1:bframes=0:log-level=error",
             ]);
         } else {
             cmd.args(["-c:v", &o.codec, "-pix_fmt", &o.pix_fmt]).args([
