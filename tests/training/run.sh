@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
 # The training side (docs/training.md): installs this checkout's `calvin_tool` package with pip
-# (maturin builds the calvin-tool binary, reusing target/) into a venv that has torch, then runs
+# (maturin builds the calvin-tool binary, in target/training/) into a venv that has torch, then runs
 # tests/training: the readers against numpy and Parquet, the DataLoader, leakage, the reference
 # backend's CPU smoke training, a fresh `pip install .`, the README's training lines and the
 # loader benchmark's smoke run. The venv is .venv-training, or $CALVIN_TRAINING_VENV (.ci/run keeps
-# it in its cache: torch is ~2.5 GB of wheels).
+# it in its cache: torch makes it a 5.9 GB venv).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 VENV="${CALVIN_TRAINING_VENV:-$PWD/.venv-training}"
+# maturin's cargo builds in a target folder of its own: never target/release/calvin-tool, which
+# tests/run.sh's other stages (and any test running beside) use.
+export CARGO_TARGET_DIR="${CALVIN_TRAINING_TARGET:-$PWD/target/training}"
 PY="$VENV/bin/python"
 if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, pyarrow, yaml, pytest, maturin" 2>/dev/null; then
-  echo "tests/training/run.sh: creating $VENV with torch from PyPI (~2.5 GB of CUDA wheels; ~4 min the first time)" >&2
+  echo "tests/training/run.sh: creating $VENV with torch from PyPI (a 5.9 GB venv with its CUDA wheels; ~5 min the first time)" >&2
   python3 -m venv "$VENV"
   "$PY" -m pip install --quiet --disable-pip-version-check -r tests/training/requirements.txt
 fi
