@@ -88,3 +88,25 @@ def test_clear_errors(prepared, tmp_path):
     p = subprocess.run([sys.executable, "-m", "calvin_tool.blind_robot", "pretrain", "--out", out, "--run", tmp_path,
                         "--config", "thesis", "--steps", "1"], capture_output=True, text=True)
     assert p.returncode == 2 and "no training recording is as long as the config's window 1024" in p.stderr
+
+
+def test_probe_and_fewshot_take_steps(pretrained, tmp_path):
+    """--steps bounds a probe's time as it bounds pretraining: the optimizer steps taken."""
+    out, run = pretrained
+    for cmd, extra in (("probe", []), ("fewshot", ["--n", "1", "--n", "2"])):
+        p = subprocess.run([sys.executable, "-m", "calvin_tool.blind_robot", cmd, "--out", out, "--config", "tiny",
+                            "--run", run, "--steps", "7", *extra], capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr
+    doc = json.loads((run / "probe.json").read_text())
+    assert doc["steps"] == 7 and doc["config"]["steps"] == 7
+    few = json.loads((run / "fewshot.json").read_text())
+    assert [r["steps"] for r in few["results"]] == [7, 7]
+    # without it, the config's epochs: many more steps
+    full = br.probe(out, run, "tiny")
+    assert full["steps"] > 7
+    # a baseline too
+    base = br.probe(out, tmp_path, "tiny", encoder="mlp", steps=3)
+    assert base["steps"] == 3
+    p = subprocess.run([sys.executable, "-m", "calvin_tool.blind_robot", "probe", "--out", out, "--run", run,
+                        "--steps", "0"], capture_output=True, text=True)
+    assert p.returncode == 2 and "--steps 0" in p.stderr, p.stderr

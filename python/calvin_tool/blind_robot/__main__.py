@@ -21,9 +21,10 @@ def main(argv=None):
         c.add_argument("--config", default="thesis", help="thesis (default), tiny, or a JSON file")
         c.add_argument("--seed", type=int, default=0)
         c.add_argument("--device", default="auto", help="auto (CUDA if present), cpu, cuda, cuda:1, ...")
-        if name == "pretrain":
-            c.add_argument("--steps", type=int, help="optimizer steps (default: the config's epochs)")
-        else:
+        c.add_argument("--steps", type=int,
+                       help="optimizer steps (default: the config's epochs); bounds a run's time"
+                            + ("" if name == "pretrain" else ", for each probe trained"))
+        if name != "pretrain":
             c.add_argument("--encoder", default="pretrained", choices=["pretrained", "mlp", "lstm", "transformer"],
                            help="the pretrained encoder of RUN (frozen), or a baseline trained from scratch")
         if name == "probe":
@@ -46,11 +47,13 @@ def main(argv=None):
             log(f"wrote {a.run}/pretrain.json and encoder.pt: {doc['steps']} steps, loss "
                 f"{sum(doc['loss'][:k]) / k:.5f} -> {sum(doc['loss'][-k:]) / k:.5f} (first/last 10 %)")
         elif a.command == "probe":
-            doc = probe(a.out, a.run, a.config, a.seed, a.device, a.shuffle_labels, a.encoder)
+            doc = probe(a.out, a.run, a.config, a.seed, a.device, a.shuffle_labels, a.encoder, a.steps)
             log(f"probe ({a.encoder}{', shuffled labels' if a.shuffle_labels else ''}): validation accuracy "
-                f"{doc['val_accuracy']:.3f} on {doc['val_windows']} windows (train {doc['train_accuracy']:.3f})")
+                f"{doc['val_accuracy']:.3f} on {doc['val_windows']} windows (train {doc['train_accuracy']:.3f}, "
+                f"{doc['steps']} steps)")
         else:
-            doc = fewshot(a.out, a.run, a.config, a.seed, a.device, a.n or [1, 2, 4], a.split_seed or [0], a.encoder)
+            doc = fewshot(a.out, a.run, a.config, a.seed, a.device, a.n or [1, 2, 4], a.split_seed or [0], a.encoder,
+                          a.steps)
             log("few-shot validation accuracy: " + json.dumps(doc["val_accuracy"]))
     except OutputError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -135,18 +135,30 @@ def _embed(encoder, ds, pooling, dev, batch=64):
     return torch.cat(outs) if outs else torch.zeros(0, encoder.width)
 
 
+def _steps(x, y, pc, gen):
+    """The probe's batches: the config's epochs, cut at `pc["steps"]` optimizer steps when set
+    (`--steps`: a bound on a probe's time). Counts the steps taken in `pc["steps_taken"]`."""
+    limit = pc.get("steps")
+    pc["steps_taken"] = 0
+    for _ in range(pc["epochs"]):
+        for idx in _batches(x, y, pc["batch"], gen):
+            if limit is not None and pc["steps_taken"] >= limit:
+                return
+            pc["steps_taken"] += 1
+            yield idx
+
+
 def _fit_linear(z, y, val_z, val_y, pc, seed, dev):
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     lin = torch.nn.Linear(z.shape[1], CLASSES).to(dev)
     opt = torch.optim.AdamW(lin.parameters(), lr=pc["lr"], weight_decay=pc["weight_decay"])
     z, y = z.to(dev), y.to(dev)
-    for _ in range(pc["epochs"]):
-        for idx in _batches(z, y, pc["batch"], gen):
-            loss = F.cross_entropy(lin(z[idx]), y[idx])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+    for idx in _steps(z, y, pc, gen):
+        loss = F.cross_entropy(lin(z[idx]), y[idx])
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
     with torch.no_grad():
         acc = lambda zz, yy: float((lin(zz.to(dev)).argmax(1).cpu() == yy).float().mean()) if len(yy) else None
         return acc(z.cpu(), y.cpu()), acc(val_z, val_y)
@@ -163,12 +175,11 @@ def _fit_baseline(kind, train, val, mc, pc, seed, dev):
     x = torch.from_numpy(np.stack([train.window(i) for i in range(len(train))]))
     y = torch.from_numpy(train.labels)
     gen = torch.Generator().manual_seed(seed)
-    for _ in range(pc["epochs"]):
-        for idx in _batches(x, y, pc["batch"], gen):
-            loss = F.cross_entropy(model(x[idx].to(dev)), y[idx].to(dev))
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+    for idx in _steps(x, y, pc, gen):
+        loss = F.cross_entropy(model(x[idx].to(dev)), y[idx].to(dev))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
     model.eval()
     with torch.no_grad():
         vx = torch.from_numpy(np.stack([val.window(i) for i in range(len(val))]))
@@ -177,9 +188,13 @@ def _fit_baseline(kind, train, val, mc, pc, seed, dev):
     return tr, va
 
 
-def _probe(out, run, config, seed, device, ids, shuffle_labels, encoder):
+def _probe(out, run, config, seed, device, ids, shuffle_labels, encoder, steps=None):
     cfg = load_config(config)
-    pc = cfg["probe"]
+    pc = dict(cfg["probe"])
+    if steps is not None:
+        if int(steps) < 1:
+            raise OutputError(f"--steps {steps}: give at least 1 optimizer step")
+        pc["steps"] = int(steps)
     seed_all(seed)
     dev = device_of(device)
     train = Windows(out, "training", "labeled", normalize="mean_std", ids=ids)
@@ -201,12 +216,13 @@ def _probe(out, run, config, seed, device, ids, shuffle_labels, encoder):
             train.labels = y.numpy()
         tr, va = _fit_baseline(encoder, train, val, cfg["model"], pc, seed, dev)
     return {"encoder": encoder, "train_windows": len(train), "val_windows": len(val), "train_accuracy": tr,
-            "val_accuracy": va, "shuffled_labels": bool(shuffle_labels), "seed": seed, "config": pc,
+            "val_accuracy": va, "shuffled_labels": bool(shuffle_labels), "seed": seed,
+            "steps": pc.pop("steps_taken", 0), "config": pc,
             "chance": 1.0 / max(1, len(set(val.labels.tolist())))}
 
 
-def probe(out, run, config="tiny", seed=0, device="auto", shuffle_labels=False, encoder="pretrained"):
-    doc = _probe(out, run, config, seed, device, None, shuffle_labels, encoder)
+def probe(out, run, config="tiny", seed=0, device="auto", shuffle_labels=False, encoder="pretrained", steps=None):
+    doc = _probe(out, run, config, seed, device, None, shuffle_labels, encoder, steps)
     Path(run).mkdir(parents=True, exist_ok=True)
     name = "probe.json" if encoder == "pretrained" and not shuffle_labels else \
         f"probe_{encoder}{'_shuffled' if shuffle_labels else ''}.json"
@@ -215,12 +231,12 @@ def probe(out, run, config="tiny", seed=0, device="auto", shuffle_labels=False, 
 
 
 def fewshot(out, run, config="tiny", seed=0, device="auto", ns=(1, 2, 4), split_seeds=(0,),
-            encoder="pretrained"):
+            encoder="pretrained", steps=None):
     results = []
     for n in ns:
         for s in split_seeds:
             shot = FewShot(out, n, s)
-            r = _probe(out, run, config, seed, device, shot.ids, False, encoder)
+            r = _probe(out, run, config, seed, device, shot.ids, False, encoder, steps)
             results.append(dict(r, n=n, split_seed=s, short_tasks=shot.short_tasks))
     acc = {str(n): float(np.mean([r["val_accuracy"] for r in results if r["n"] == n])) for n in ns}
     doc = {"encoder": encoder, "val_accuracy": acc, "results": results}
