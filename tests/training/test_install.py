@@ -54,6 +54,21 @@ def test_the_readme_training_lines_run_as_written(tmp_path):
         p = subprocess.run(["bash", "-c", line], cwd=work, env=env, capture_output=True, text=True)
         assert p.returncode == 0, f"{line}\n{p.stderr[-3000:]}"
     assert (work / "out" / "run" / "probe.json").is_file() and (work / "out" / "run" / "encoder.pt").is_file()
+    # what the README says the lines give: a result that means something
+    import json
+    doc = json.loads((work / "out" / "run" / "probe.json").read_text())
+    assert doc["val_windows"] == 72 and doc["val_accuracy"] >= 0.9, doc
+    readme = (REPO / "README.md").read_text()
+    assert "validation\naccuracy 1.000 on 72 windows" in readme or "validation accuracy 1.000 on 72 windows" in readme
+
+
+def test_one_venv_serves_the_readme_and_the_tests():
+    """The README's venv is the tests' (tests/training/run.sh's default), with measured figures."""
+    readme = (REPO / "README.md").read_text()
+    run_sh = (REPO / "tests" / "training" / "run.sh").read_text()
+    assert "$PWD/.venv-training" in run_sh
+    assert "python3 -m venv .venv-training" in readme and ".venv-train " not in readme
+    assert "~2.5 GB" not in readme and "~2.5 GB" not in (REPO / "docs" / "training.md").read_text()
 
 
 def test_loader_benchmark_smoke(tmp_path):
