@@ -10,7 +10,7 @@ use clap::{Parser, Subcommand};
 #[command(
     name = "calvin-tool",
     version,
-    about = "CALVIN dataset toolkit: inspect, validate and convert CALVIN to MCAP and Parquet"
+    about = "CALVIN dataset toolkit: inspect, validate and verify CALVIN (folders or zip archives), convert it to MCAP, Parquet and LeRobot, cut windows, stats and few-shot splits, report, merge shards"
 )]
 struct Cli {
     #[command(subcommand)]
