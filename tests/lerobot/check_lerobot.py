@@ -151,6 +151,8 @@ def main():
             check(tmp / f"merged-{layout}" / "lerobot" / "training", cases[0][0] / "training", layout, "lossless")
         if DEPTH:
             check_depth(tool, tmp)
+        elif VERSION == "3.0":
+            check_depth_random_access_old(tool, tmp)
     print("LeRobot's loader read every export")
 
 
@@ -165,7 +167,13 @@ def check_depth(tool, tmp):
     check(root, src / "training", "recordings", "lossless", depth=True)
     exp = ref.expected_episodes(src / "training", "recordings")
     ids = ref.expected_frames(src / "training", exp, "relative")[3]
+    # random order first (no B-frames: any frame decodes first), then every frame in order
+    first = LeRobotDataset("calvin/depth", root=root)
+    order = np.random.default_rng(33).permutation(len(first))[:24]
+    early = {int(i): first[int(i)]["observation.images.depth_static"].numpy().copy() for i in order}
     ds = LeRobotDataset("calvin/depth", root=root)
+    for i, v in early.items():
+        assert np.array_equal(ds[i]["observation.images.depth_static"].numpy(), v), i
     lo, hi = np.log(0.01 + 3.5), np.log(10.0 + 3.5)
     step = np.exp(hi) - np.exp(hi - (hi - lo) / 4095)  # the largest code step, at 10 m
     worst = {}
@@ -185,6 +193,27 @@ def check_depth(tool, tmp):
     print(f"  ok depth (lerobot {lerobot.__version__}): {len(ds)} frames, max |err| "
           + ", ".join(f"{k.split('.')[-1]} {v:.3f} mm" for k, v in worst.items())
           + f" (bound: half a code, at most {step / 2 * 1000:.2f} mm at 10 m, + 0.5 mm of rounding)")
+
+
+def check_depth_random_access_old(tool, tmp):
+    """A --depth export in a LeRobot without depth support (0.4.x): any frame loads first, in any
+    order (the HEVC depth videos have no B-frames; with them ds[5] as the first access raised
+    FrameTimestampError), and depth comes back as docs/lerobot.md says: a [3, H, W] image in
+    [0, 1], not metres."""
+    src = REPO / "fixtures" / "mini_D"
+    out = tmp / "depth-old"
+    subprocess.run([tool, "convert", src, "--out", out, "--to", "lerobot", "--quiet", *LOSSLESS, "--depth",
+                    "--splits", "training", "--lerobot-episodes", "recordings"], check=True)
+    root = out / "lerobot" / "training"
+    ds = LeRobotDataset("calvin/depth", root=root)
+    order = [5] + [int(i) for i in np.random.default_rng(33).permutation(len(ds))[:24]]
+    for i in order:
+        for key, size in (("observation.images.depth_static", 200), ("observation.images.depth_gripper", 84)):
+            v = ds[i][key]
+            assert tuple(v.shape) == (3, size, size), (key, tuple(v.shape))
+            assert 0.0 <= float(v.min()) and float(v.max()) <= 1.0, (key, float(v.min()), float(v.max()))
+    print(f"  ok depth (lerobot {lerobot.__version__}, no depth support): {len(order)} frames in random order "
+          "first, each a [3, H, W] image in [0, 1]")
 
 
 if __name__ == "__main__":
