@@ -254,7 +254,7 @@ pub fn run(a: &Request) -> Result<()> {
         &out.dir().join(SPEC.manifest),
         &json!({
             "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
-            "source": ds.root.display().to_string(), "n": a.n, "seed": a.seed,
+            "source": ds.source_path().display().to_string(), "n": a.n, "seed": a.seed,
             "allow_short": a.allow_short, "lang_folder": a.lang_folder, "labeled_windows": wins.len(),
             "windows": windows_note, "files": files,
         }),

@@ -391,7 +391,7 @@ pub fn run(a: &Request) -> Result<()> {
         .collect();
     let doc = json!({
         "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
-        "source": ds.root.display().to_string(),
+        "source": ds.source_path().display().to_string(),
         "dtype": "float32", "layout": "[N, T, F], C order",
         "features": feats,
         "groups": a.features,

@@ -78,7 +78,15 @@ def test_a_relative_dataset_path_shards_and_merges(work, dataset, cwd):
     assert len(mcaps) > 1 and sorted(p.name for p in (merged / "mcap" / "training").glob("*.mcap")) == mcaps
     # the shards record the dataset as resolved once: its absolute path, whatever it was given as
     m = json.loads((at / "shards" / "shard-0000-of-0002" / "manifest.json").read_text())
-    assert m["shard"]["run"]["source"] == str((work / "data" / "mini_D").resolve())
+    absolute = str((work / "data" / "mini_D").resolve())
+    assert m["shard"]["run"]["source"] == absolute
+    # and so do the merged manifests, equal to the single run's
+    for f in ("manifest.json", "windows/features.json", "stats.json"):
+        got, want = json.loads((merged / f).read_text()), json.loads((single / f).read_text())
+        assert got["source"] == want["source"] == absolute, f
+    ok("split", dataset, "--out", "all", "--n", "1", "--allow-short", "-q", cwd=at)
+    sp = json.loads((at / "all" / "splits" / "manifest.json").read_text())
+    assert sp["source"] == absolute, sp["source"]
 
 
 def test_a_relative_dataset_path_still_sees_a_changed_source(work):

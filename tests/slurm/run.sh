@@ -122,10 +122,12 @@ wait_jobs() {
   return 1
 }
 # Submit the array (4 tasks) and the merge with examples/slurm/submit.sh itself; small sizes so
-# that the 4 tasks run side by side on this node. Prints "ARRAY_ID MERGE_ID".
+# that the 4 tasks run side by side on this node. Prints "ARRAY_ID MERGE_ID". DATASET, OUT and
+# FINAL are given relative to the jobs' working folder (--chdir), as docs/cluster.md allows.
+rel() { realpath -m --relative-to="$DIR/jobs" "$1"; }
 submit() {
   local out="$1" final="$2"
-  OUT="$out" DATASET="$DATA" FINAL="$final" CALVIN_TOOL="$EXE" SBATCH_OPTS="--chdir=$DIR/jobs" \
+  OUT="$(rel "$out")" DATASET="$(rel "$DATA")" FINAL="$(rel "$final")" CALVIN_TOOL="$EXE" SBATCH_OPTS="--chdir=$DIR/jobs" \
     SHARD_CPUS=1 SHARD_MEM=400M MERGE_CPUS=1 MERGE_MEM=400M bash examples/slurm/submit.sh 4 | tail -1
 }
 
