@@ -159,6 +159,7 @@ fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
 /// Cut the windows of `a.dataset` into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
     let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
+    super::refuse_out_inside(&a.dataset, &a.out, true)?;
     super::before_reading(&a.dataset, &a.out, a.quiet, &npz::STATE, shard.is_some())?;
     let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
     let splits = ds.select(&a.splits)?;
@@ -185,6 +186,12 @@ pub fn run(a: &Request) -> Result<()> {
     super::warn_notes(&splits);
     // An empty tensor is almost always a wrong flag: say which, unless asked for.
     if !a.allow_empty {
+        // The value that fits every split read: the shortest of their longest recordings.
+        let fits = splits
+            .iter()
+            .map(|s| s.episodes.iter().map(|e| e.len()).max().unwrap_or(0))
+            .min()
+            .unwrap_or(0);
         for s in &splits {
             let anns = s
                 .lang_folder(&a.lang_folder)
@@ -202,7 +209,7 @@ pub fn run(a: &Request) -> Result<()> {
                 let longest = s.episodes.iter().map(|e| e.len()).max().unwrap_or(0);
                 return Err(Error::new(
                     &s.dir,
-                    format!("no {} episode is as long as --unlabeled-len {} (the longest has {longest} frames): pass a smaller --unlabeled-len, --keep-tail, or --allow-empty to write an empty tensor", s.name, a.unlabeled_len),
+                    format!("no {} episode is as long as --unlabeled-len {} (the longest has {longest} frames): pass --unlabeled-len {fits} (the longest window the recordings of every split read allow) or less, --keep-tail, or --allow-empty to write an empty tensor", s.name, a.unlabeled_len),
                 ));
             }
             if windows::labeled_order(s, anns).is_empty() {
@@ -384,7 +391,7 @@ pub fn run(a: &Request) -> Result<()> {
         .collect();
     let doc = json!({
         "tool": "calvin-tool", "version": env!("CARGO_PKG_VERSION"),
-        "source": ds.root.display().to_string(),
+        "source": ds.source_path().display().to_string(),
         "dtype": "float32", "layout": "[N, T, F], C order",
         "features": feats,
         "groups": a.features,
