@@ -33,7 +33,13 @@ stage() {
   echo "tests/run.sh: $name took $dt s" >&2
 }
 skipped() {
-  SUMMARY+=("$(printf '%-34s skipped: %s' "$1" "$2")")
+  # CI (CALVIN_REQUIRE_ALL=1, .ci/run) installs what every stage needs: there a skip is a failure.
+  if [ "${CALVIN_REQUIRE_ALL:-}" = 1 ]; then
+    FAILED=1
+    SUMMARY+=("$(printf '%-34s FAILED (skipped under CALVIN_REQUIRE_ALL=1: %s)' "$1" "$2")")
+  else
+    SUMMARY+=("$(printf '%-34s skipped: %s' "$1" "$2")")
+  fi
   echo "tests/run.sh: $1 skipped ($2)" >&2
 }
 
