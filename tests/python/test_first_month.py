@@ -357,6 +357,7 @@ exit 9
     (fake / "cargo").chmod(0o755)
     # no Slurm on this PATH: that stage is skipped, and said so
     env = dict(os.environ, PATH=f"{fake}:/usr/bin:/bin")
+    env.pop("CALVIN_REQUIRE_ALL", None)
     p = subprocess.run(["bash", tmp_path / "tests" / "run.sh"], cwd=tmp_path, env=env, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 1, p.stderr
@@ -380,6 +381,10 @@ exit 9
     p = subprocess.run(["bash", tmp_path / "tests" / "run.sh"], cwd=tmp_path, env=env, capture_output=True,
                        text=True, timeout=60)
     assert p.returncode == 0 and "all stages passed" in p.stderr, p.stderr
+    # in CI (CALVIN_REQUIRE_ALL=1) a skipped stage is a failed one
+    p = subprocess.run(["bash", tmp_path / "tests" / "run.sh"], cwd=tmp_path, env=dict(env, CALVIN_REQUIRE_ALL="1"),
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1 and "FAILED (skipped under CALVIN_REQUIRE_ALL=1" in p.stderr, p.stderr
 
 
 # --- 12. our Lichtblick / Foxglove layout ------------------------------------------------------
