@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The training side (docs/training.md): installs this checkout's `calvin_tool` package with pip
-# (maturin builds the calvin-tool binary, in target/training/) into a venv that has torch, then runs
+# (maturin builds the calvin-tool binary, in target/) into a venv that has torch, then runs
 # tests/training: the readers against numpy and Parquet, the DataLoader, leakage, the reference
 # backend's CPU smoke training, a fresh `pip install .`, the README's training lines and the
 # loader benchmark's smoke run. The venv is .venv-training, or $CALVIN_TRAINING_VENV (.ci/run keeps
@@ -8,9 +8,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 VENV="${CALVIN_TRAINING_VENV:-$PWD/.venv-training}"
-# maturin's cargo builds in a target folder of its own: never target/release/calvin-tool, which
-# tests/run.sh's other stages (and any test running beside) use.
-export CARGO_TARGET_DIR="${CALVIN_TRAINING_TARGET:-$PWD/target/training}"
+# maturin's cargo builds in target/ (the release build's artifacts are reused: no second cold
+# build); tests/run.sh's pytest and Slurm stages run their own copy of the binary
+# (target/tests-bin/), so a rebuild here cannot replace it under them.
+export CARGO_TARGET_DIR="${CALVIN_TRAINING_TARGET:-$PWD/target}"
 PY="$VENV/bin/python"
 if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, pyarrow, yaml, pytest, maturin" 2>/dev/null; then
   echo "tests/training/run.sh: creating $VENV with torch from PyPI (a 5.9 GB venv with its CUDA wheels; ~5 min the first time)" >&2
