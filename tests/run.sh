@@ -9,7 +9,7 @@ set -uo pipefail
 cd "$(dirname "$0")/.."
 
 PY=.venv/bin/python
-if [ ! -x "$PY" ] || ! "$PY" -c "import numpy, pyarrow, polars, yaml, omegaconf, pytest, pandas, datasets, mcap, mcap_ros2, rerun, zstandard, foxglove_schemas_protobuf, mcap_protobuf, playwright, PIL" 2>/dev/null; then
+if [ ! -x "$PY" ] || ! "$PY" -c "import numpy, pyarrow, polars, yaml, omegaconf, pytest, pandas, datasets, mcap, mcap_ros2, rerun, zstandard, foxglove_schemas_protobuf, mcap_protobuf, playwright, PIL, xdist, xxhash" 2>/dev/null; then
   echo "tests/run.sh: creating .venv and installing tests/python/requirements.txt (numpy, pyarrow, polars, pandas, datasets, mcap, rerun-sdk, playwright, ...): about a minute the first time" >&2
   python3 -m venv .venv && "$PY" -m pip install --quiet --disable-pip-version-check -r tests/python/requirements.txt \
     || { echo "tests/run.sh: could not set up .venv" >&2; exit 1; }
@@ -51,7 +51,9 @@ stage "cargo test" cargo test --release --locked
 TOOL="$PWD/target/tests-bin/calvin-tool"
 mkdir -p target/tests-bin && cp -f target/release/calvin-tool "$TOOL.tmp" && mv -f "$TOOL.tmp" "$TOOL" \
   || TOOL="$PWD/target/release/calvin-tool"
-stage "pytest tests/python" env CALVIN_TOOL="$TOOL" "$PY" -m pytest -q -rs tests/python
+# On every core (pytest-xdist): each test has its own temporary folders, and session fixtures are
+# made once per worker. CALVIN_TEST_WORKERS=0 runs them in this process, one after another.
+stage "pytest tests/python" env CALVIN_TOOL="$TOOL" "$PY" -m pytest -q -rs -n "${CALVIN_TEST_WORKERS:-2}" tests/python
 # Sharded runs through a real one-node Slurm (needs root and Debian's slurm packages; .ci/run
 # installs them): a 4-task array and a dependent merge, equal to a single run; a fault case.
 if [ "$(id -u)" = 0 ] && command -v slurmctld >/dev/null && command -v sbatch >/dev/null && command -v munged >/dev/null; then
