@@ -33,24 +33,28 @@ pub struct Args {
     pub quiet: bool,
 }
 
-/// A frame's problems, and (decoding, when it has none) its state key for the check across splits.
-fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option<u64>) {
+/// A frame's problems, its state key for the check across splits (decoding, when it has no
+/// problem), and the documented keys it lacks: a dataset whose frames all lack the same keys is
+/// valid (`convert --to calvin --keys`), a key only some frames lack is a problem.
+type Checked = (Vec<Error>, Option<u64>, Vec<&'static str>);
+
+fn check_frame(s: &Split, frame: u64, headers_only: bool) -> Checked {
     let path = &frame_file(&s.dir, frame);
     if let Tree::Stream(_) = s.tree {
         // From a pipe: the state vectors, parsed as they arrived, are all there is.
         return match s.tree.read_frame(&s.dir, frame) {
-            Ok(fr) => (Vec::new(), Some(state_key(&fr))),
-            Err(e) => (vec![e], None),
+            Ok(fr) => (Vec::new(), Some(state_key(&fr)), Vec::new()),
+            Err(e) => (vec![e], None, Vec::new()),
         };
     }
     if !headers_only {
         if let Err(e) = s.tree.check_member_crc(&s.dir, frame) {
-            return (vec![e], None);
+            return (vec![e], None, Vec::new());
         }
     }
     let mut npz = match s.tree.npz(&s.dir, frame) {
         Ok(n) => n,
-        Err(e) => return (vec![e], None),
+        Err(e) => return (vec![e], None, Vec::new()),
     };
     let present = npz.keys();
     let mut out: Vec<Error> = npz
@@ -63,9 +67,10 @@ fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option
             )
         })
         .collect();
+    let mut lacks = Vec::new();
     for key in KEYS {
         if !present.iter().any(|k| k == key.name) {
-            out.push(Error::new(path, format!("missing member {}.npy", key.name)));
+            lacks.push(key.name);
             continue;
         }
         let r = if headers_only {
@@ -81,7 +86,7 @@ fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option
     let key = (out.is_empty() && !headers_only)
         .then(|| npz.frame(frame).ok().map(|fr| state_key(&fr)))
         .flatten();
-    (out, key)
+    (out, key, lacks)
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
@@ -113,14 +118,50 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let ids = s.present_frames();
         frames = frames.saturating_add(s.frame_count());
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
-        let checked: Vec<(u64, Vec<Error>, Option<u64>)> = ids
-            .par_iter()
-            .map(|&f| {
-                let (errs, key) = check_frame(s, f, a.headers_only);
-                pb.inc(1);
-                (f, errs, key)
+        let checked: Vec<(u64, Vec<Error>, Option<u64>)> =
+            ids.par_iter()
+                .map(|&f| {
+                    let (mut errs, key, lacks) = check_frame(s, f, a.headers_only);
+                    pb.inc(1);
+                    errs.extend(lacks.into_iter().map(|k| {
+                        Error::new(frame_file(&s.dir, f), format!("missing member {k}.npy"))
+                    }));
+                    (f, errs, key)
+                })
+                .collect();
+        // Members every frame lacks: a subset (`convert --to calvin --keys`), not a problem.
+        let lacked_by_all: Vec<&str> = KEYS
+            .iter()
+            .map(|k| k.name)
+            .filter(|k| {
+                let want = format!("missing member {k}.npy");
+                !checked.is_empty()
+                    && checked
+                        .iter()
+                        .all(|(_, e, _)| e.iter().any(|x| x.detail == want))
             })
             .collect();
+        let checked: Vec<(u64, Vec<Error>, Option<u64>)> = checked
+            .into_iter()
+            .map(|(f, e, k)| {
+                let e: Vec<Error> = e
+                    .into_iter()
+                    .filter(|x| {
+                        !lacked_by_all
+                            .iter()
+                            .any(|k| x.detail == format!("missing member {k}.npy"))
+                    })
+                    .collect();
+                (f, e, k)
+            })
+            .collect();
+        if !lacked_by_all.is_empty() && !a.quiet {
+            eprintln!(
+                "note: {}: every frame lacks {} (a subset of CALVIN's members, as convert --to calvin --keys writes)",
+                s.name,
+                lacked_by_all.join(", ")
+            );
+        }
         pb.finish_and_clear();
         // Interrupted: every frame after the signal "failed"; report the signal, not them.
         crate::cancel::check()?;

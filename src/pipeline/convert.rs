@@ -127,6 +127,9 @@ pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
         ));
     }
     super::warn_notes(&splits);
+    for s in sinks.iter_mut() {
+        s.check(&splits)?;
+    }
     // Converting OUT/mcap (or OUT/parquet) into the same OUT with --force would replace the very
     // files being read, once the run succeeds: refuse before reading a frame.
     if req.force {

@@ -5,6 +5,7 @@
 //! and hands each sink one split at a time through a [`Feed`], which owns the reading threads, their
 //! order and the parallel writers; the sink says what to write. A new output is a module here with
 //! a `Sink` impl, and a `--to` value in `cli/convert.rs`.
+pub mod calvin;
 pub mod lerobot;
 pub mod mcap;
 pub mod npy;
@@ -64,6 +65,11 @@ pub trait Sink {
     }
     /// Told the planned shard sizes (frames) before anything is read or written.
     fn planned(&self, _shard_frames: Option<&[u64]>) -> Result<()> {
+        Ok(())
+    }
+    /// Told the selected splits once they are opened, before OUT is touched: a sink refuses
+    /// here what it cannot write (`--to calvin`'s selection), so that an error leaves no OUT.
+    fn check(&mut self, _splits: &[&Split]) -> Result<()> {
         Ok(())
     }
     /// Write one split under `out` (the staging folder), the files in manifest order.

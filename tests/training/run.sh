@@ -9,7 +9,7 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 VENV="${CALVIN_TRAINING_VENV:-$PWD/.venv-training}"
 PY="$VENV/bin/python"
-if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, pyarrow, yaml, pytest, maturin" 2>/dev/null; then
+if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, pyarrow, yaml, pytest, maturin, omegaconf" 2>/dev/null; then
   echo "tests/training/run.sh: creating $VENV with torch from PyPI (~2.5 GB of CUDA wheels; ~4 min the first time)" >&2
   python3 -m venv "$VENV"
   "$PY" -m pip install --quiet --disable-pip-version-check -r tests/training/requirements.txt

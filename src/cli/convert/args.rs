@@ -15,6 +15,8 @@ pub enum Target {
     Mcap,
     /// LeRobot v3.0 datasets, OUT/lerobot/<split> (docs/lerobot.md)
     Lerobot,
+    /// CALVIN's own npz layout, OUT/calvin/<split>, whole or a selection (docs/calvin-out.md)
+    Calvin,
 }
 
 /// Convert CALVIN npz episodes (or our MCAP) to MCAP and Parquet.
@@ -43,6 +45,18 @@ pub struct Args {
     /// Language folder for annotations.parquet (lang_annotations or lang_<model>)
     #[arg(long, default_value = DEFAULT_LANG)]
     pub lang_folder: String,
+    /// calvin: the npz members to keep (default: every member, frames copied whole)
+    #[arg(long, value_delimiter = ',')]
+    pub keys: Vec<String>,
+    /// calvin: every frame, or only the frames inside a language annotation of --lang-folder
+    #[arg(long, value_enum, default_value = "all")]
+    pub frames: crate::sink::calvin::Frames,
+    /// calvin: the scenes to keep, A,B,C,D (scene D is validation's; default: all)
+    #[arg(long, value_delimiter = ',', value_parser = parse_scene)]
+    pub scenes: Vec<crate::model::Scene>,
+    /// calvin: a selection that keeps no frame writes an empty output instead of an error
+    #[arg(long)]
+    pub allow_empty: bool,
     /// Rows per Parquet row group (8192: measured fastest and a third of the memory of 65536)
     #[arg(long, default_value_t = 8192)]
     pub row_group_rows: usize,
@@ -132,4 +146,9 @@ pub struct Args {
     /// No progress bar, no summary line
     #[arg(long, short)]
     pub quiet: bool,
+}
+
+fn parse_scene(s: &str) -> Result<crate::model::Scene, String> {
+    crate::model::Scene::from_calvin(s.trim())
+        .ok_or_else(|| format!("{s:?} is not a CALVIN scene (A, B, C or D)"))
 }

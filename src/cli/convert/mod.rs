@@ -25,7 +25,7 @@ use crate::error::{Error, Result};
 
 mod args;
 use crate::pipeline::convert::{self as pipeline, Request};
-use crate::sink::{lerobot, mcap as mcap_sink, parquet as pq, Sink};
+use crate::sink::{calvin, lerobot, mcap as mcap_sink, parquet as pq, Sink};
 pub use args::{Args, Target};
 
 pub fn run(a: Args) -> Result<ExitCode> {
@@ -51,6 +51,15 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 "--depth needs --lerobot-version 3.0: LeRobot reads depth from 0.6 on, which reads only v3.0",
             ));
         }
+    }
+    let selects = !a.keys.is_empty()
+        || a.frames != calvin::Frames::All
+        || !a.scenes.is_empty()
+        || a.allow_empty;
+    if selects && !has(Target::Calvin) {
+        return Err(Error::msg(
+            "--keys, --frames, --scenes and --allow-empty select what --to calvin writes: add --to calvin (the other outputs take --splits only)",
+        ));
     }
     let video = (has(Target::Lerobot) && a.images == mcap_sink::Images::Raw).then(|| {
         lerobot::video::VideoOptions {
@@ -101,6 +110,28 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 source: String::new(),
             },
         }));
+    }
+    if has(Target::Calvin) {
+        let mut keys: Vec<String> = Vec::new();
+        for k in &a.keys {
+            let k = k.trim().trim_end_matches(".npy").to_string();
+            if k.is_empty() {
+                return Err(Error::msg("--keys: an empty key name"));
+            }
+            if !keys.contains(&k) {
+                keys.push(k);
+            }
+        }
+        let mut scenes = a.scenes.clone();
+        scenes.sort();
+        scenes.dedup();
+        sinks.push(Box::new(calvin::CalvinSink::new(calvin::Options {
+            keys,
+            frames: a.frames,
+            lang_folder: a.lang_folder.clone(),
+            scenes,
+            allow_empty: a.allow_empty,
+        })));
     }
     if has(Target::Parquet) {
         sinks.push(Box::new(pq::ParquetSink {
@@ -179,6 +210,7 @@ fn fingerprint(a: &Args) -> Value {
         "images": format!("{:?}", a.images).to_lowercase(),
         "tactile": a.tactile,
         "mcap_max_frames": mcap_max(a),
+        "calvin": [&a.keys, a.frames, a.scenes.iter().map(|s| s.letter()).collect::<Vec<_>>(), a.allow_empty],
         "mcap_compression": format!("{:?}", a.mcap_compression).to_lowercase(),
         "mcap_zstd_level": a.mcap_zstd_level,
         "lerobot": {

@@ -334,6 +334,75 @@ impl Archive {
     }
 }
 
+/// One member as it is stored: its compressed bytes untouched, with what its central-directory
+/// record says of them (`--to calvin` copies members without inflating them).
+#[derive(Debug, Clone)]
+pub struct RawMember {
+    pub name: String,
+    /// 0 STORED, 8 DEFLATED.
+    pub method: u16,
+    pub crc: u32,
+    pub size: u64,
+    pub data: Vec<u8>,
+}
+
+impl Archive {
+    /// The named entries' stored bytes (not inflated, so not CRC-checked: the CRC goes along),
+    /// results in the order asked; members near each other are fetched by one read.
+    pub fn raw_members(&self, wanted: &[&Entry]) -> ZResult<Vec<RawMember>> {
+        let mut order: Vec<usize> = (0..wanted.len()).collect();
+        order.sort_by_key(|&i| wanted[i].local_offset);
+        let mut out: Vec<Option<RawMember>> = vec![None; wanted.len()];
+        let mut k = 0;
+        while k < order.len() {
+            let lo = wanted[order[k]].local_offset;
+            let mut hi = self.record_end_guess(wanted[order[k]]);
+            let mut j = k + 1;
+            while j < order.len() && wanted[order[j]].local_offset <= hi + COALESCE_GAP {
+                hi = hi.max(self.record_end_guess(wanted[order[j]]));
+                j += 1;
+            }
+            let span = self.read_at(lo, hi - lo)?;
+            for &i in &order[k..j] {
+                let e = wanted[i];
+                let s = (e.local_offset - lo) as usize;
+                if s + LOCAL_FIXED > span.len() || u32_at(&span, s) != LOCAL_SIG {
+                    return Err(format!("{}: bad local header", e.name));
+                }
+                self.check_local_name(e, &span[s..])?;
+                if !matches!(e.method, 0 | 8) {
+                    return Err(format!(
+                        "{}: compression method {} (npz uses DEFLATE)",
+                        e.name, e.method
+                    ));
+                }
+                if e.method == 0 && e.compressed != e.size {
+                    return Err(format!("{}: stored member with two sizes", e.name));
+                }
+                let hdr =
+                    LOCAL_FIXED + u16_at(&span, s + 26) as usize + u16_at(&span, s + 28) as usize;
+                let data = if s + hdr + e.compressed as usize <= span.len() {
+                    span[s + hdr..s + hdr + e.compressed as usize].to_vec()
+                } else {
+                    self.read_at(e.local_offset + hdr as u64, e.compressed)?
+                };
+                out[i] = Some(RawMember {
+                    name: e.name.clone(),
+                    method: e.method,
+                    crc: e.crc,
+                    size: e.size,
+                    data,
+                });
+            }
+            k = j;
+        }
+        Ok(out
+            .into_iter()
+            .map(|m| m.expect("every member read"))
+            .collect())
+    }
+}
+
 impl Archive {
     /// The local header (`local`: its bytes from the signature on, as many as were read) names
     /// the member the central directory described, as Python's `zipfile` demands.

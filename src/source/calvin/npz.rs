@@ -183,6 +183,16 @@ impl Npz {
             .collect()
     }
 
+    /// The named members (`<name>.npy`) as stored, compressed bytes untouched, in the order
+    /// asked (`--to calvin`).
+    pub fn raw_members(&self, names: &[&str]) -> Result<Vec<super::archive::RawMember>> {
+        let wanted = names
+            .iter()
+            .map(|n| self.find(n))
+            .collect::<Result<Vec<_>>>()?;
+        self.zip.raw_members(&wanted).map_err(|e| self.err(e))
+    }
+
     /// Member names stored more than once (numpy reads the last; so do we).
     pub fn duplicate_members(&self) -> Vec<String> {
         self.zip
@@ -208,9 +218,26 @@ impl Npz {
 
     /// The member `<name>.npy`, or the error naming it.
     fn find(&self, name: &str) -> Result<&Entry> {
-        self.zip
-            .npy_entry(name)
-            .ok_or_else(|| self.err(format!("missing member {name}.npy")))
+        self.zip.npy_entry(name).ok_or_else(|| {
+            self.err(format!(
+                "missing member {name}.npy{}",
+                self.subset_hint(name)
+            ))
+        })
+    }
+
+    /// For a frame that holds some of CALVIN's members but not `name` (a `--to calvin --keys`
+    /// subset): which it holds, and the `--keys` that would have kept `name`.
+    fn subset_hint(&self, name: &str) -> String {
+        let present = self.keys();
+        if present.is_empty() || !KEYS.iter().any(|k| k.name == name) {
+            return String::new();
+        }
+        format!(
+            " (the frame holds only {}: a subset, as convert --to calvin --keys writes; convert the source again with --keys {},{name})",
+            present.join(", "),
+            present.join(",")
+        )
     }
 
     /// Inflate one member whole, refusing more than `limit` bytes.

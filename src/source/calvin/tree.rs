@@ -187,6 +187,25 @@ impl Tree {
         }
     }
 
+    /// A frame file's bytes whole, as they are (from an archive: its member inflated and
+    /// CRC-checked; the npz inside is not opened). `--to calvin` copies frames this way.
+    pub fn frame_bytes(&self, dir: &Path, frame: u64) -> Result<Vec<u8>> {
+        let path = npz::frame_file(dir, frame);
+        match self {
+            Tree::Disk => crate::fsx::read_input(&path).at(&path),
+            Tree::Zip(z) => {
+                crate::cancel::check()?;
+                let m = self.member(dir, frame)?;
+                z.read(m, crate::source::zip::FRAME_LIMIT)
+                    .map_err(|e| Error::new(&path, e))
+            }
+            Tree::Stream(_) => Err(Error::new(
+                &path,
+                "an archive read from a pipe keeps only the state vectors: whole frames need a seekable archive (give the .zip file)",
+            )),
+        }
+    }
+
     /// A frame's whole member checked against the archive's CRC-32. A STORED member is read as
     /// a window (only the inner members a command needs, each with its own CRC-32), so a flipped
     /// byte elsewhere in it is not seen by a conversion, whose output it cannot change; `validate`

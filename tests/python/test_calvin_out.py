@@ -1,0 +1,284 @@
+"""`convert --to calvin`: CALVIN's own layout written back, whole or selected (docs/calvin-out.md).
+
+Every expectation is computed here from the source with numpy, independently of calvin-tool:
+the frames kept, the runs of kept frames, scene_info, the annotations kept, each member's values,
+and (without re-compression) each member's stored size and CRC-32.
+"""
+
+import warnings
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import dataset_path
+
+pl = pytest.importorskip("polars")
+
+STATE = ["actions", "rel_actions", "robot_obs", "scene_obs"]
+
+
+def load_obj(p: Path):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # numpy 2 must load our pickles without a deprecation warning
+        return np.load(p, allow_pickle=True).item()
+
+
+def same(a, b, where="") -> None:
+    """Equal values of equal types, recursively (dict order included)."""
+    assert type(a) is type(b), f"{where}: {type(a).__name__} != {type(b).__name__}"
+    if isinstance(a, dict):
+        assert list(a) == list(b), f"{where}: keys {list(a)} != {list(b)}"
+        for k in a:
+            same(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b), f"{where}: {len(a)} != {len(b)} items"
+        for i, (x, y) in enumerate(zip(a, b)):
+            same(x, y, f"{where}[{i}]")
+    elif isinstance(a, np.ndarray):
+        assert a.dtype == b.dtype and a.shape == b.shape, f"{where}: {a.dtype}{a.shape} != {b.dtype}{b.shape}"
+        assert np.array_equal(a, b), where
+    else:
+        assert a == b, f"{where}: {a!r} != {b!r}"
+
+
+def splits_of(root: Path):
+    return [s for s in ("training", "validation") if (root / s / "ep_start_end_ids.npy").is_file()]
+
+
+def episodes(split: Path):
+    """Sorted inclusive (start, end) with each episode's scene letter."""
+    rows = sorted(map(tuple, np.load(split / "ep_start_end_ids.npy").tolist()))
+    si = split / "scene_info.npy"
+    info = load_obj(si) if si.is_file() else {}
+    out = []
+    for a, b in rows:
+        scene = next((k[-1] for k, (x, y) in info.items() if x <= a <= y), "D")
+        out.append((a, b, scene))
+    return out
+
+
+def expected(split: Path, frames="all", scenes=None, lang="lang_annotations"):
+    """What a selection keeps of one split: runs, scenes kept, annotations kept per folder."""
+    eps = [e for e in episodes(split) if scenes is None or e[2] in scenes]
+    keep = set()
+    ann_ranges = []
+    if frames == "annotated" and (split / lang / "auto_lang_ann.npy").is_file():
+        for s, e in load_obj(split / lang / "auto_lang_ann.npy")["info"]["indx"]:
+            ep = next((x for x in episodes(split) if x[0] <= s <= x[1]), None)
+            if ep:
+                ann_ranges.append((int(s), min(int(e), ep[1])))
+    for a, b, _ in eps:
+        for f in range(a, b + 1):
+            if frames == "all" or any(s <= f <= e for s, e in ann_ranges):
+                keep.add(f)
+    runs = []
+    for f in sorted(keep):
+        ep = next(x for x in eps if x[0] <= f <= x[1])
+        if runs and runs[-1][1] == f - 1 and ep[0] <= runs[-1][0]:
+            runs[-1][1] = f
+        else:
+            runs.append([f, f])
+    kept_scenes = {x[2] for x in eps if any(x[0] <= f <= x[1] for f in keep)}
+    anns = {}
+    for d in sorted(split.glob("lang_*/auto_lang_ann.npy")):
+        kept = []
+        for i, (s, e) in enumerate(load_obj(d)["info"]["indx"]):
+            ep = next((x for x in episodes(split) if x[0] <= s <= x[1]), None)
+            if ep and all(f in keep for f in range(int(s), min(int(e), ep[1]) + 1)):
+                kept.append(i)
+        anns[d.parent.name] = kept
+    return sorted(keep), runs, kept_scenes, anns
+
+
+def check_output(src: Path, out: Path, keys=None, frames="all", scenes=None):
+    """OUT/calvin against the source, split by split."""
+    got_splits = sorted(p.name for p in (out / "calvin").iterdir())
+    want_splits = []
+    for name in splits_of(src):
+        s, o = src / name, out / "calvin" / name
+        keep, runs, kept_scenes, anns = expected(s, frames, scenes)
+        if not keep:
+            assert not o.exists(), f"{name} keeps nothing but was written"
+            continue
+        want_splits.append(name)
+        files = sorted(int(p.stem.split("_")[1]) for p in o.glob("episode_*.npz"))
+        assert files == keep, name
+        for f in keep:
+            a, b = s / f"episode_{f:07d}.npz", o / f"episode_{f:07d}.npz"
+            with np.load(a) as x, np.load(b) as y:
+                want = [k for k in x.files if keys is None or k in keys]
+                assert y.files == want, f"{b}: members {y.files}, expected {want} (source order)"
+                for k in want:
+                    assert x[k].dtype == y[k].dtype and np.array_equal(x[k], y[k]), f"{b}:{k}"
+            if keys is None:
+                assert a.read_bytes() == b.read_bytes(), f"{b}: a whole frame is copied as it is"
+            else:  # stored as the source stores it: same method, compressed size and CRC-32
+                with zipfile.ZipFile(a) as za, zipfile.ZipFile(b) as zb:
+                    for i in zb.infolist():
+                        j = za.getinfo(i.filename)
+                        assert (i.compress_type, i.compress_size, i.CRC) == (j.compress_type, j.compress_size, j.CRC)
+        ids = np.load(o / "ep_start_end_ids.npy")
+        lens = np.load(o / "ep_lens.npy")
+        if frames == "all" and scenes is None:
+            same(ids, np.load(s / "ep_start_end_ids.npy"), "ep_start_end_ids")
+            same(lens, np.load(s / "ep_lens.npy"), "ep_lens")
+        else:
+            assert ids.dtype == np.int64 and sorted(map(list, ids.tolist())) == runs, name
+            assert lens.dtype == np.int64 and lens.tolist() == [b - a + 1 for a, b in ids.tolist()]
+        if (s / "scene_info.npy").is_file():
+            si = load_obj(s / "scene_info.npy")
+            same(load_obj(o / "scene_info.npy"), {k: v for k, v in si.items() if k[-1] in kept_scenes}, "scene_info")
+        else:
+            assert not (o / "scene_info.npy").exists()
+        for folder, kept in anns.items():
+            full = load_obj(s / folder / "auto_lang_ann.npy")
+            n = len(full["info"]["indx"])
+            want = {
+                top: {k: ([v[i] for i in kept] if isinstance(v, list) and len(v) == n else
+                          v[kept] if isinstance(v, np.ndarray) and len(v) == n else v)
+                      for k, v in d.items()}
+                for top, d in full.items()
+            }
+            same(load_obj(o / folder / "auto_lang_ann.npy"), want, f"{name}/{folder}")
+            if (s / folder / "embeddings.npy").is_file():
+                assert (o / folder / "embeddings.npy").read_bytes() == (s / folder / "embeddings.npy").read_bytes()
+        for f in ["statistics.yaml", *[p.relative_to(s).as_posix() for p in (s / ".hydra").rglob("*") if p.is_file()]]:
+            if (s / f).is_file():
+                assert (o / f).read_bytes() == (s / f).read_bytes(), f
+    assert got_splits == want_splits
+
+
+def files_of(root: Path):
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def make_zip(src: Path, dest: Path, method) -> Path:
+    with zipfile.ZipFile(dest, "w", method) as z:
+        for p in sorted(src.rglob("*")):
+            if p.is_file():
+                z.write(p, f"{src.name}/{p.relative_to(src).as_posix()}")
+    return dest
+
+
+@pytest.mark.parametrize("name", ["mini_D", "mini_ABC", "sim_sample"])
+def test_whole_copy_equals_the_source(tool, tmp_path, name):
+    src = dataset_path(name)
+    tool("convert", src, "--out", tmp_path, "--to", "calvin", "--quiet")
+    check_output(src, tmp_path)
+    assert tool("validate", tmp_path / "calvin", "--quiet", check=False).returncode == 0
+
+
+@pytest.mark.parametrize("name", ["mini_D", "sim_sample"])
+@pytest.mark.parametrize("method", [zipfile.ZIP_DEFLATED, zipfile.ZIP_STORED])
+def test_from_a_zip_equals_from_the_folder(tool, tmp_path, name, method):
+    src = dataset_path(name)
+    zp = make_zip(src, tmp_path / f"{name}.zip", method)
+    for extra in [[], ["--keys", "rgb_static,actions,robot_obs,scene_obs,rel_actions", "--frames", "annotated"]]:
+        a, b = tmp_path / f"dir{len(extra)}", tmp_path / f"zip{len(extra)}"
+        tool("convert", src, "--out", a, "--to", "calvin", "--quiet", *extra)
+        tool("convert", zp, "--out", b, "--to", "calvin", "--quiet", *extra)
+        fa, fb = files_of(a / "calvin"), files_of(b / "calvin")
+        assert fa.keys() == fb.keys()
+        assert all(fa[k] == fb[k] for k in fa), [k for k in fa if fa[k] != fb[k]]
+
+
+SELECTIONS = [
+    (["--keys", "rgb_static,actions,rel_actions,robot_obs,scene_obs", "--frames", "annotated"],
+     dict(keys=["rgb_static", "actions", "rel_actions", "robot_obs", "scene_obs"], frames="annotated")),
+    (["--scenes", "A,C"], dict(scenes={"A", "C"})),
+    (["--scenes", "C", "--frames", "annotated", "--keys", "robot_obs,scene_obs,actions,rel_actions,depth_gripper"],
+     dict(scenes={"C"}, frames="annotated", keys=["robot_obs", "scene_obs", "actions", "rel_actions", "depth_gripper"])),
+    (["--keys", "rgb_gripper,rel_actions,robot_obs,scene_obs,actions", "--frames", "annotated", "--scenes", "D"],
+     dict(keys=["rgb_gripper", "rel_actions", "robot_obs", "scene_obs", "actions"], frames="annotated", scenes={"D"})),
+]
+
+
+def parquet_rows(tool, src: Path, out: Path):
+    tool("convert", src, "--out", out, "--to", "parquet", "--quiet")
+    df = pl.read_parquet(out / "parquet" / "frames" / "**" / "*.parquet", hive_partitioning=False)
+    cols = [c for c in df.columns if c != "episode" and not c.startswith(("diff_", "sdiff_"))]
+    return df.select(cols).sort(["split", "frame"])
+
+
+@pytest.mark.parametrize("name", ["mini_ABC", "sim_sample", "mini_D"])
+@pytest.mark.parametrize("sel", range(len(SELECTIONS)))
+def test_selections(tool, tmp_path, name, sel):
+    src = dataset_path(name)
+    args, want = SELECTIONS[sel]
+    present = {e[2] for s in splits_of(src) for e in episodes(src / s)}
+    out = tmp_path / "out"
+    p = tool("convert", src, "--out", out, "--to", "calvin", "--quiet", *args, check=False)
+    if not want.get("scenes", set()) <= present:
+        missing = sorted(want["scenes"] - present)
+        assert p.returncode != 0 and f"scene {', '.join(missing)} is not in the data" in p.stderr, p.stderr
+        assert not out.exists(), "a refused selection leaves no OUT"
+        return
+    assert p.returncode == 0, p.stderr
+    check_output(src, out, **want)
+    v = tool("validate", out / "calvin", check=False)
+    assert v.returncode == 0, v.stdout + v.stderr
+    # The output converts like any dataset: the source's rows for the kept frames.
+    got = parquet_rows(tool, out / "calvin", tmp_path / "pq_out")
+    full = parquet_rows(tool, src, tmp_path / "pq_src")
+    kept = [(s, f) for s in splits_of(src) for f in expected(src / s, want.get("frames", "all"), want.get("scenes"))[0]]
+    want_rows = full.join(pl.DataFrame(kept, schema=["split", "frame"], orient="row"), on=["split", "frame"], how="semi")
+    assert got.equals(want_rows)
+
+
+def test_unknown_key_names_it_and_the_members(tool, tmp_path):
+    out = tmp_path / "out"
+    p = tool("convert", dataset_path("mini_D"), "--out", out, "--to", "calvin", "--keys", "robot_obs,rgb_statik",
+             check=False)
+    assert p.returncode != 0
+    with np.load(dataset_path("mini_D") / "training" / "episode_0000070.npz") as z:
+        members = z.files
+    assert "rgb_statik" in p.stderr and ", ".join(members) in p.stderr, p.stderr
+    assert not out.exists()
+
+
+def test_empty_selection_is_an_error_unless_allowed(tool, tmp_path):
+    # mini_ABC with its only annotations in scene B: --scenes A --frames annotated keeps nothing.
+    import shutil
+    src = tmp_path / "abc"
+    shutil.copytree(dataset_path("mini_ABC"), src)
+    f = src / "training" / "lang_annotations" / "auto_lang_ann.npy"
+    d = load_obj(f)
+    keep = [i for i, (s, _) in enumerate(d["info"]["indx"]) if s < 100]
+    assert keep, "mini_ABC has an annotation in scene B"
+    d["language"] = {k: ([v[i] for i in keep] if isinstance(v, list) else v[keep]) for k, v in d["language"].items()}
+    d["info"]["indx"] = [d["info"]["indx"][i] for i in keep]
+    np.save(f, d, allow_pickle=True)
+    out = tmp_path / "out"
+    p = tool("convert", src, "--out", out, "--to", "calvin", "--scenes", "A", "--frames", "annotated", check=False)
+    assert p.returncode != 0 and "keeps no frame" in p.stderr and "--scenes A" in p.stderr, p.stderr
+    assert not out.exists()
+    tool("convert", src, "--out", out, "--to", "calvin", "--scenes", "A", "--frames", "annotated", "--allow-empty",
+         "--quiet")
+    assert not (out / "calvin").exists() or not any((out / "calvin").iterdir())
+    assert (out / "manifest.json").is_file()
+
+
+def test_selection_flags_need_to_calvin(tool, tmp_path):
+    p = tool("convert", dataset_path("mini_D"), "--out", tmp_path / "o", "--to", "parquet", "--keys", "robot_obs",
+             check=False)
+    assert p.returncode != 0 and "--to calvin" in p.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_missing_member_names_the_keys_to_add(tool, tmp_path):
+    out = tmp_path / "out"
+    tool("convert", dataset_path("mini_D"), "--out", out, "--to", "calvin", "--keys", "robot_obs,scene_obs,actions",
+         "--quiet")
+    p = tool("convert", out / "calvin", "--out", tmp_path / "pq", "--to", "parquet", check=False)
+    assert p.returncode != 0 and "rel_actions" in p.stderr and "--keys" in p.stderr, p.stderr
+    # validate: the same subset in every frame is valid; a frame lacking one more member is not.
+    assert tool("validate", out / "calvin", check=False).returncode == 0
+    f = out / "calvin" / "training" / "episode_0000070.npz"
+    with np.load(f) as z:
+        kept = {k: z[k] for k in z.files if k != "actions"}
+    f.unlink()
+    np.savez_compressed(f, **kept)
+    p = tool("validate", out / "calvin", check=False)
+    assert p.returncode == 1 and "episode_0000070.npz: missing member actions.npy" in p.stdout, p.stdout
