@@ -460,6 +460,55 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
                 listed.push(file_entry(out, Path::new(&w.path), w.rows)?);
             }
         }
+        // CALVIN's layout (--to calvin): frames are files, moved as they are (linked); the side
+        // files are the whole split's in every shard, one copy taken.
+        let calvin_prefix = format!("calvin/{split}/");
+        let is_frame = |r: &str| {
+            r.rsplit('/')
+                .next()
+                .and_then(crate::source::calvin::npz::frame_id)
+                .is_some()
+        };
+        for l in shards {
+            for (rel, _, _) in files(&l.doc)
+                .iter()
+                .filter(|(r, _, _)| r.starts_with(&calvin_prefix) && is_frame(r))
+            {
+                let dst = dir.join(rel);
+                if dst.exists() {
+                    return Err(Error::new(
+                        l.shard.dir.join(rel),
+                        "is in two shards: their frames overlap",
+                    ));
+                }
+                link_or_copy(&l.shard.dir.join(rel), &dst)?;
+                listed.push(file_entry(out, &dst, rows_of(l, rel))?);
+            }
+        }
+        let sides: Vec<String> = files(first)
+            .into_iter()
+            .map(|(r, _, _)| r)
+            .filter(|r| r.starts_with(&calvin_prefix) && !is_frame(r))
+            .collect();
+        for rel in sides {
+            let src = shards[0].shard.dir.join(&rel);
+            let want = std::fs::read(&src).at(&src)?;
+            for l in &shards[1..] {
+                let p = l.shard.dir.join(&rel);
+                if std::fs::read(&p).at(&p)? != want {
+                    return Err(Error::new(
+                        &p,
+                        format!(
+                            "differs from {}: the shards saw different side files",
+                            src.display()
+                        ),
+                    ));
+                }
+            }
+            let dst = dir.join(&rel);
+            link_or_copy(&src, &dst)?;
+            listed.push(file_entry(out, &dst, rows_of(&shards[0], &rel))?);
+        }
         let pq_prefix = format!("parquet/frames/split={split}/");
         let mut part = 0;
         for l in shards {

@@ -282,3 +282,77 @@ def test_missing_member_names_the_keys_to_add(tool, tmp_path):
     np.savez_compressed(f, **kept)
     p = tool("validate", out / "calvin", check=False)
     assert p.returncode == 1 and "episode_0000070.npz: missing member actions.npy" in p.stdout, p.stdout
+
+
+def test_truncated_zip_with_skip_bad_gives_the_complete_frames(tool, tmp_path):
+    """A download cut short: side files first (as they arrive), then the frames; --skip-bad writes the
+    frames that arrived whole, exactly as from the folder a user would extract from it."""
+    src = dataset_path("mini_D")
+    files = sorted((p for p in src.rglob("*") if p.is_file()), key=lambda p: (p.suffix == ".npz", p.as_posix()))
+    zp = tmp_path / "mini_D.zip"
+    with zipfile.ZipFile(zp, "w", zipfile.ZIP_DEFLATED) as z:
+        for p in files:
+            z.write(p, f"mini_D/{p.relative_to(src).as_posix()}")
+    with zipfile.ZipFile(zp) as z:
+        infos = z.infolist()
+    frames = [i for i in infos if i.filename.endswith(".npz")]
+    cut_at = frames[len(frames) // 3].header_offset + 40  # inside a frame of training
+    part = tmp_path / "part.zip"
+    part.write_bytes(zp.read_bytes()[:cut_at])
+    out = tmp_path / "strict"
+    p = tool("convert", part, "--out", out, "--to", "calvin", check=False)
+    assert p.returncode != 0 and "--skip-bad" in p.stderr and not out.exists()
+    # The folder extracted from the members that arrived whole.
+    ref_src = tmp_path / "extracted"
+    with zipfile.ZipFile(zp) as z:
+        for i in infos:
+            if i.header_offset + 30 + len(i.filename.encode()) + i.compress_size <= cut_at:
+                z.extract(i, ref_src)
+    for keys in [[], ["--keys", "robot_obs,scene_obs,rgb_static"]]:
+        got, ref = tmp_path / f"got{len(keys)}", tmp_path / f"ref{len(keys)}"
+        tool("convert", part, "--out", got, "--to", "calvin", "--skip-bad", "--quiet", *keys)
+        tool("convert", ref_src / "mini_D", "--out", ref, "--to", "calvin", "--skip-bad", "--quiet", *keys)
+        fg, fr = files_of(got / "calvin"), files_of(ref / "calvin")
+        assert fg.keys() == fr.keys() and all(fg[k] == fr[k] for k in fg)
+        arrived = sorted(int(Path(i.filename).stem.split("_")[1]) for i in frames
+                         if i.header_offset + 30 + len(i.filename.encode()) + i.compress_size <= cut_at)
+        written = sorted(int(Path(k).stem.split("_")[1]) for k in fg if k.endswith(".npz"))
+        in_episodes = [f for f in arrived if any(a <= f <= b for a, b in np.load(src / "training" / "ep_start_end_ids.npy"))]
+        assert written == in_episodes and written
+        ids = np.load(got / "calvin" / "training" / "ep_start_end_ids.npy").tolist()
+        assert sum(b - a + 1 for a, b in ids) == len(written)
+        assert tool("validate", got / "calvin", check=False).returncode == 0
+
+
+def test_sources_without_npz_members_are_refused(tool, tmp_path, converted):
+    pq = converted("mini_D")
+    out = tmp_path / "o"
+    p = tool("convert", pq, "--out", out, "--to", "calvin", check=False)
+    assert p.returncode != 0 and "our Parquet" in p.stderr and not out.exists(), p.stderr
+    import subprocess
+    from conftest import tool_path
+    zp = make_zip(dataset_path("mini_D"), tmp_path / "mini_D.zip", zipfile.ZIP_DEFLATED)
+    with open(zp, "rb") as f:
+        p = subprocess.run([str(tool_path()), "convert", "-", "--out", str(out), "--to", "calvin", "--keys",
+                            "robot_obs"], stdin=f, capture_output=True, text=True, timeout=60)
+    assert p.returncode != 0 and "pipe" in p.stderr and not out.exists(), p.stderr
+
+
+@pytest.mark.parametrize("n", [2, 3])
+@pytest.mark.parametrize("args", [[], ["--keys", "robot_obs,scene_obs,rgb_gripper", "--frames", "annotated"]])
+def test_merged_shards_equal_the_single_run(tool, tmp_path, n, args):
+    import json
+    src = dataset_path("mini_D")
+    single = tmp_path / "single"
+    tool("convert", src, "--out", single, "--to", "calvin", "--quiet", *args)
+    shards = tmp_path / "shards"
+    for i in range(n):
+        tool("convert", src, "--out", shards, "--to", "calvin", "--quiet", "--num-shards", n, "--shard-index", i, *args)
+    per_shard = [sorted((shards / f"shard-{i:04d}-of-{n:04d}" / "calvin").rglob("*.npz")) for i in range(n)]
+    assert all(per_shard) and sum(map(len, per_shard)) == len(list((single / "calvin").rglob("*.npz")))
+    tool("merge", shards, "--out", tmp_path / "merged")
+    a, b = files_of(single / "calvin"), files_of(tmp_path / "merged" / "calvin")
+    assert a.keys() == b.keys() and all(a[k] == b[k] for k in a)
+    ma = json.loads((single / "manifest.json").read_text())
+    mb = json.loads((tmp_path / "merged" / "manifest.json").read_text())
+    assert ma["files"] == mb["files"] and ma["calvin"] == mb["calvin"]

@@ -190,15 +190,6 @@ impl Sink for CalvinSink {
             .collect()
     }
 
-    fn planned(&self, shard_frames: Option<&[u64]>) -> Result<()> {
-        if shard_frames.is_some() {
-            return Err(Error::msg(
-                "--to calvin does not shard yet: run it without --num-shards (it copies frames, no decoding: one run is fast)",
-            ));
-        }
-        Ok(())
-    }
-
     fn check(&mut self, splits: &[&Split]) -> Result<()> {
         for s in splits {
             let not_npz = match (&s.store, &s.tree) {
@@ -301,7 +292,19 @@ impl Sink for CalvinSink {
         }
         let dir = out.dir().join(TARGET).join(&s.name);
         crate::fsx::create_dir_all(&dir)?;
-        let frames: Vec<u64> = plan.runs.iter().flat_map(|&(a, b)| a..=b).collect();
+        // This run's share: the kept frames inside its pieces (a shard's, or every episode).
+        // Side files are the whole split's, the same in every shard (merge takes one copy).
+        let pieces = feed.pieces();
+        let mine = |f: u64| {
+            let i = pieces.partition_point(|p| p.first <= f);
+            i > 0 && pieces[i - 1].last >= f
+        };
+        let frames: Vec<u64> = plan
+            .runs
+            .iter()
+            .flat_map(|&(a, b)| a..=b)
+            .filter(|&f| mine(f))
+            .collect();
         let bar = feed.bar(frames.len() as u64, "calvin frames");
         let batches: Vec<&[u64]> = frames.chunks(64).collect();
         let written: Vec<Vec<Written>> = batches
