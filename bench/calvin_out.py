@@ -11,7 +11,8 @@ Data: bench/make_data.py (CALVIN-sized npz with real renders of the simulator sa
 frame) under /tmp/calvin-bench-<frames>. Each command is one whole process (its output folder
 removed first, inside the timed command for every row alike), median of --runs after a warm-up,
 page cache warm; peak RSS from GNU time. `cp -r` and `unzip` do not fsync; calvin-tool does unless
-CALVIN_TOOL_FSYNC=0, so both are shown.
+CALVIN_TOOL_FSYNC=0: each is shown without (beside the plain tool) and with (beside the tool then
+`sync`).
 """
 import argparse
 import datetime
@@ -70,18 +71,21 @@ def main():
         o = lambda n: os.path.join(work, n)  # noqa: E731
         conv = lambda src, out, *x, env="": sh(  # noqa: E731
             f"rm -rf {o(out)} && {env}{TOOL} convert {src} --out {o(out)} --to calvin -q {' '.join(x)}")
+        nf = "CALVIN_TOOL_FSYNC=0 "
         cases = [
             ("whole", "`cp -r` the folder", sh(f"rm -rf {o('cp')} && cp -r {data} {o('cp')}")),
-            ("whole", "`--to calvin` from the folder", conv(data, "w-dir")),
-            ("whole", "`--to calvin` from the folder, CALVIN_TOOL_FSYNC=0", conv(data, "w-dir0", env="CALVIN_TOOL_FSYNC=0 ")),
+            ("whole", "`--to calvin` from the folder (no fsync)", conv(data, "w-dir", env=nf)),
+            ("whole", "`cp -r` the folder, then `sync`", sh(f"rm -rf {o('cp')} && cp -r {data} {o('cp')} && sync")),
+            ("whole", "`--to calvin` from the folder (fsync, the default)", conv(data, "w-dir1")),
             ("whole", "`unzip` the deflated zip", sh(f"rm -rf {o('uz')} && unzip -q {zd} -d {o('uz')}")),
-            ("whole", "`--to calvin` from the deflated zip", conv(zd, "w-zip")),
-            ("whole", "`--to calvin` from the deflated zip, CALVIN_TOOL_FSYNC=0", conv(zd, "w-zip0", env="CALVIN_TOOL_FSYNC=0 ")),
-            ("keys", "`--to calvin --keys` from the folder", conv(data, "k-dir", "--keys", KEYS)),
+            ("whole", "`--to calvin` from the deflated zip (no fsync)", conv(zd, "w-zip", env=nf)),
             ("keys", "`unzip` the deflated zip (all of it)", sh(f"rm -rf {o('uz2')} && unzip -q {zd} -d {o('uz2')}")),
-            ("keys", "`--to calvin --keys` from the deflated zip", conv(zd, "k-zip", "--keys", KEYS)),
-            ("keys", "`--to calvin --keys --frames annotated` from the deflated zip",
-             conv(zd, "ka-zip", "--keys", KEYS, "--frames", "annotated")),
+            ("keys", "`--to calvin --keys` from the deflated zip (no fsync)", conv(zd, "k-zip", "--keys", KEYS, env=nf)),
+            ("keys", "`unzip` the deflated zip, then `sync`", sh(f"rm -rf {o('uz2')} && unzip -q {zd} -d {o('uz2')} && sync")),
+            ("keys", "`--to calvin --keys` from the deflated zip (fsync, the default)", conv(zd, "k-zip1", "--keys", KEYS)),
+            ("keys", "`--to calvin --keys` from the folder (no fsync)", conv(data, "k-dir", "--keys", KEYS, env=nf)),
+            ("keys", "`--to calvin --keys --frames annotated` from the deflated zip (no fsync)",
+             conv(zd, "ka-zip", "--keys", KEYS, "--frames", "annotated", env=nf)),
         ]
         rows = []
         for sec, label, cmd in cases:
@@ -128,7 +132,7 @@ def render(rows, a, zip_size, sizes):
     heads = {"whole": "Whole copy (ratio to `cp -r`)", "keys": "A `--keys` subset (ratio to `unzip`)"}
     for sec, head in heads.items():
         sel = [r for r in rows if r[0] == sec]
-        base = sel[0][2] if sec == "whole" else next(r[2] for r in sel if r[1].startswith("`unzip`"))
+        base = sel[0][2]
         lines += [f"**{head}**", "", "| | s | frames/s | peak RSS | ratio |", "|---|---:|---:|---:|---:|"]
         for _, label, t, rss in sel:
             lines.append(f"| {label} | {t:.2f} | {a.frames / t:,.0f} | {rss:.0f} MiB | {t / base:.2f}x |")

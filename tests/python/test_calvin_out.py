@@ -356,3 +356,17 @@ def test_merged_shards_equal_the_single_run(tool, tmp_path, n, args):
     ma = json.loads((single / "manifest.json").read_text())
     mb = json.loads((tmp_path / "merged" / "manifest.json").read_text())
     assert ma["files"] == mb["files"] and ma["calvin"] == mb["calvin"]
+
+
+def test_the_output_zipped_reads_as_the_folder(tool, tmp_path):
+    src = dataset_path("mini_ABC")
+    out = tmp_path / "out"
+    tool("convert", src, "--out", out, "--to", "calvin", "--quiet", "--keys", "robot_obs,scene_obs,actions,rel_actions",
+         "--scenes", "A,C")
+    zp = make_zip(out / "calvin", tmp_path / "calvin.zip", zipfile.ZIP_DEFLATED)
+    assert tool("validate", zp, "--quiet", check=False).returncode == 0
+    a = parquet_rows(tool, out / "calvin", tmp_path / "pa")
+    b = parquet_rows(tool, zp, tmp_path / "pb")
+    assert a.equals(b) and a.height == 100
+    info = tool("info", zp).stdout
+    assert "robot_obs" in info and "rgb_static" not in info, info
