@@ -34,27 +34,27 @@ pub struct Args {
 }
 
 /// A frame's problems, its state key for the check across splits (decoding, when it has no
-/// problem), and the documented keys it lacks: a dataset whose frames all lack the same keys is
-/// valid (`convert --to calvin --keys`), a key only some frames lack is a problem.
-type Checked = (Vec<Error>, Option<u64>, Vec<&'static str>);
+/// problem), and the documented keys it lacks (`None`: it did not open): a dataset whose frames
+/// all lack the same keys is valid (`convert --to calvin --keys`), a key only some lack is not.
+type Checked = (Vec<Error>, Option<u64>, Option<Vec<&'static str>>);
 
 fn check_frame(s: &Split, frame: u64, headers_only: bool) -> Checked {
     let path = &frame_file(&s.dir, frame);
     if let Tree::Stream(_) = s.tree {
         // From a pipe: the state vectors, parsed as they arrived, are all there is.
         return match s.tree.read_frame(&s.dir, frame) {
-            Ok(fr) => (Vec::new(), Some(state_key(&fr)), Vec::new()),
-            Err(e) => (vec![e], None, Vec::new()),
+            Ok(fr) => (Vec::new(), Some(state_key(&fr)), Some(Vec::new())),
+            Err(e) => (vec![e], None, None),
         };
     }
     if !headers_only {
         if let Err(e) = s.tree.check_member_crc(&s.dir, frame) {
-            return (vec![e], None, Vec::new());
+            return (vec![e], None, None);
         }
     }
     let mut npz = match s.tree.npz(&s.dir, frame) {
         Ok(n) => n,
-        Err(e) => return (vec![e], None, Vec::new()),
+        Err(e) => return (vec![e], None, None),
     };
     let present = npz.keys();
     let mut out: Vec<Error> = npz
@@ -86,7 +86,7 @@ fn check_frame(s: &Split, frame: u64, headers_only: bool) -> Checked {
     let key = (out.is_empty() && !headers_only)
         .then(|| npz.frame(frame).ok().map(|fr| state_key(&fr)))
         .flatten();
-    (out, key, lacks)
+    (out, key, Some(lacks))
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
@@ -118,41 +118,23 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let ids = s.present_frames();
         frames = frames.saturating_add(s.frame_count());
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
-        let checked: Vec<(u64, Vec<Error>, Option<u64>)> =
-            ids.par_iter()
-                .map(|&f| {
-                    let (mut errs, key, lacks) = check_frame(s, f, a.headers_only);
-                    pb.inc(1);
-                    errs.extend(lacks.into_iter().map(|k| {
-                        Error::new(frame_file(&s.dir, f), format!("missing member {k}.npy"))
-                    }));
-                    (f, errs, key)
-                })
-                .collect();
-        // Members every frame lacks: a subset (`convert --to calvin --keys`), not a problem.
+        let read: Vec<(u64, Vec<Error>, Option<u64>, Option<Vec<&str>>)> = ids
+            .par_iter()
+            .map(|&f| {
+                let (errs, key, lacks) = check_frame(s, f, a.headers_only);
+                pb.inc(1);
+                (f, errs, key, lacks)
+            })
+            .collect();
+        pb.finish_and_clear();
+        // Members every frame that opened lacks: a subset (`convert --to calvin --keys`), not a
+        // problem; a member only some frames lack is one.
         let lacked_by_all: Vec<&str> = KEYS
             .iter()
             .map(|k| k.name)
             .filter(|k| {
-                let want = format!("missing member {k}.npy");
-                !checked.is_empty()
-                    && checked
-                        .iter()
-                        .all(|(_, e, _)| e.iter().any(|x| x.detail == want))
-            })
-            .collect();
-        let checked: Vec<(u64, Vec<Error>, Option<u64>)> = checked
-            .into_iter()
-            .map(|(f, e, k)| {
-                let e: Vec<Error> = e
-                    .into_iter()
-                    .filter(|x| {
-                        !lacked_by_all
-                            .iter()
-                            .any(|k| x.detail == format!("missing member {k}.npy"))
-                    })
-                    .collect();
-                (f, e, k)
+                let mut opened = read.iter().filter_map(|r| r.3.as_ref()).peekable();
+                opened.peek().is_some() && opened.all(|l| l.contains(k))
             })
             .collect();
         if !lacked_by_all.is_empty() && !a.quiet {
@@ -162,7 +144,19 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 lacked_by_all.join(", ")
             );
         }
-        pb.finish_and_clear();
+        let checked: Vec<(u64, Vec<Error>, Option<u64>)> =
+            read.into_iter()
+                .map(|(f, mut errs, key, lacks)| {
+                    let missing = lacks
+                        .into_iter()
+                        .flatten()
+                        .filter(|k| !lacked_by_all.contains(k));
+                    errs.extend(missing.map(|k| {
+                        Error::new(frame_file(&s.dir, f), format!("missing member {k}.npy"))
+                    }));
+                    (f, errs, key)
+                })
+                .collect();
         // Interrupted: every frame after the signal "failed"; report the signal, not them.
         crate::cancel::check()?;
         keys.add(

@@ -370,3 +370,13 @@ def test_the_output_zipped_reads_as_the_folder(tool, tmp_path):
     assert a.equals(b) and a.height == 100
     info = tool("info", zp).stdout
     assert "robot_obs" in info and "rgb_static" not in info, info
+
+
+def test_validate_a_subset_with_an_unreadable_frame_names_only_that_frame(tool, tmp_path):
+    out = tmp_path / "out"
+    tool("convert", dataset_path("mini_D"), "--out", out, "--to", "calvin", "--keys", "robot_obs,scene_obs", "--quiet")
+    f = out / "calvin" / "training" / "episode_0000071.npz"
+    f.write_bytes(f.read_bytes()[:40])
+    p = tool("validate", out / "calvin", check=False)
+    assert p.returncode == 1 and p.stdout.strip().splitlines() and all(
+        "episode_0000071.npz" in line for line in p.stdout.strip().splitlines()), p.stdout
