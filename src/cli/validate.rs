@@ -118,12 +118,12 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let ids = s.present_frames();
         frames = frames.saturating_add(s.frame_count());
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
-        let read: Vec<(u64, Vec<Error>, Option<u64>, Option<Vec<&str>>)> = ids
+        let read: Vec<(u64, Checked)> = ids
             .par_iter()
             .map(|&f| {
-                let (errs, key, lacks) = check_frame(s, f, a.headers_only);
+                let c = check_frame(s, f, a.headers_only);
                 pb.inc(1);
-                (f, errs, key, lacks)
+                (f, c)
             })
             .collect();
         pb.finish_and_clear();
@@ -133,7 +133,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             .iter()
             .map(|k| k.name)
             .filter(|k| {
-                let mut opened = read.iter().filter_map(|r| r.3.as_ref()).peekable();
+                let mut opened = read.iter().filter_map(|(_, c)| c.2.as_ref()).peekable();
                 opened.peek().is_some() && opened.all(|l| l.contains(k))
             })
             .collect();
@@ -146,7 +146,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         }
         let checked: Vec<(u64, Vec<Error>, Option<u64>)> =
             read.into_iter()
-                .map(|(f, mut errs, key, lacks)| {
+                .map(|(f, (mut errs, key, lacks))| {
                     let missing = lacks
                         .into_iter()
                         .flatten()
