@@ -7,7 +7,7 @@
 //!   transaction), `windows`, `stats`, `split`; `stream`, the reading half they share (ordered,
 //!   bounded, parallel; units written one per core); `shard` and `merge` for sharded runs.
 //! - `sink`: outputs. `Sink` + `Feed` (sink/mod.rs) are what a convert output implements
-//!   (`mcap`, `parquet`, `lerobot`); `npy`, `report`; `output`, the transaction (lock,
+//!   (`mcap`, `parquet`, `lerobot`, `calvin`); `npy`, `report`; `output`, the transaction (lock,
 //!   staging, commit). A new output: a module here with a `Sink` impl and a `--to` value.
 //! - `derive`: values computed from frames: features and scene diffs, poses, windows, stats,
 //!   few-shot draws, defects, the report's numbers.
