@@ -311,6 +311,14 @@ impl Dataset {
             parquet::open(path)
         } else if mcap::is_mcap_input(path) {
             mcap::open(path)
+        } else if SPLITS.iter().any(|s| {
+            path.join("calvin")
+                .join(s)
+                .join("ep_start_end_ids.npy")
+                .is_file()
+        }) {
+            // A convert OUT holding `--to calvin`'s output (and no Parquet): its CALVIN dataset.
+            calvin::open(&path.join("calvin"))
         } else {
             calvin::open(path)
         }?;

@@ -380,3 +380,11 @@ def test_validate_a_subset_with_an_unreadable_frame_names_only_that_frame(tool, 
     p = tool("validate", out / "calvin", check=False)
     assert p.returncode == 1 and p.stdout.strip().splitlines() and all(
         "episode_0000071.npz" in line for line in p.stdout.strip().splitlines()), p.stdout
+
+
+def test_commands_given_out_read_its_calvin_folder(tool, tmp_path):
+    out = tmp_path / "out"
+    tool("convert", dataset_path("mini_D"), "--out", out, "--to", "calvin", "--quiet", "--frames", "annotated")
+    assert tool("validate", out, "--quiet", check=False).returncode == 0
+    a = tool("dump", out).stdout
+    assert a == tool("dump", out / "calvin").stdout and a.count("\n") == len(list((out / "calvin").rglob("*.npz")))
