@@ -33,24 +33,28 @@ pub struct Args {
     pub quiet: bool,
 }
 
-/// A frame's problems, and (decoding, when it has none) its state key for the check across splits.
-fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option<u64>) {
+/// A frame's problems, its state key for the check across splits (decoding, when it has no
+/// problem), and the documented keys it lacks (`None`: it did not open): a dataset whose frames
+/// all lack the same keys is valid (`convert --to calvin --keys`), a key only some lack is not.
+type Checked = (Vec<Error>, Option<u64>, Option<Vec<&'static str>>);
+
+fn check_frame(s: &Split, frame: u64, headers_only: bool) -> Checked {
     let path = &frame_file(&s.dir, frame);
     if let Tree::Stream(_) = s.tree {
         // From a pipe: the state vectors, parsed as they arrived, are all there is.
         return match s.tree.read_frame(&s.dir, frame) {
-            Ok(fr) => (Vec::new(), Some(state_key(&fr))),
-            Err(e) => (vec![e], None),
+            Ok(fr) => (Vec::new(), Some(state_key(&fr)), Some(Vec::new())),
+            Err(e) => (vec![e], None, None),
         };
     }
     if !headers_only {
         if let Err(e) = s.tree.check_member_crc(&s.dir, frame) {
-            return (vec![e], None);
+            return (vec![e], None, None);
         }
     }
     let mut npz = match s.tree.npz(&s.dir, frame) {
         Ok(n) => n,
-        Err(e) => return (vec![e], None),
+        Err(e) => return (vec![e], None, None),
     };
     let present = npz.keys();
     let mut out: Vec<Error> = npz
@@ -63,9 +67,10 @@ fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option
             )
         })
         .collect();
+    let mut lacks = Vec::new();
     for key in KEYS {
         if !present.iter().any(|k| k == key.name) {
-            out.push(Error::new(path, format!("missing member {}.npy", key.name)));
+            lacks.push(key.name);
             continue;
         }
         let r = if headers_only {
@@ -81,7 +86,7 @@ fn check_frame(s: &Split, frame: u64, headers_only: bool) -> (Vec<Error>, Option
     let key = (out.is_empty() && !headers_only)
         .then(|| npz.frame(frame).ok().map(|fr| state_key(&fr)))
         .flatten();
-    (out, key)
+    (out, key, Some(lacks))
 }
 
 pub fn run(a: Args) -> Result<ExitCode> {
@@ -113,15 +118,45 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let ids = s.present_frames();
         frames = frames.saturating_add(s.frame_count());
         let pb = progress::bar(ids.len() as u64, &s.name, a.quiet);
-        let checked: Vec<(u64, Vec<Error>, Option<u64>)> = ids
+        let read: Vec<(u64, Checked)> = ids
             .par_iter()
             .map(|&f| {
-                let (errs, key) = check_frame(s, f, a.headers_only);
+                let c = check_frame(s, f, a.headers_only);
                 pb.inc(1);
-                (f, errs, key)
+                (f, c)
             })
             .collect();
         pb.finish_and_clear();
+        // Members every frame that opened lacks: a subset (`convert --to calvin --keys`), not a
+        // problem; a member only some frames lack is one.
+        let lacked_by_all: Vec<&str> = KEYS
+            .iter()
+            .map(|k| k.name)
+            .filter(|k| {
+                let mut opened = read.iter().filter_map(|(_, c)| c.2.as_ref()).peekable();
+                opened.peek().is_some() && opened.all(|l| l.contains(k))
+            })
+            .collect();
+        if !lacked_by_all.is_empty() && !a.quiet {
+            eprintln!(
+                "note: {}: every frame lacks {} (a subset of CALVIN's members, as convert --to calvin --keys writes)",
+                s.name,
+                lacked_by_all.join(", ")
+            );
+        }
+        let checked: Vec<(u64, Vec<Error>, Option<u64>)> =
+            read.into_iter()
+                .map(|(f, (mut errs, key, lacks))| {
+                    let missing = lacks
+                        .into_iter()
+                        .flatten()
+                        .filter(|k| !lacked_by_all.contains(k));
+                    errs.extend(missing.map(|k| {
+                        Error::new(frame_file(&s.dir, f), format!("missing member {k}.npy"))
+                    }));
+                    (f, errs, key)
+                })
+                .collect();
         // Interrupted: every frame after the signal "failed"; report the signal, not them.
         crate::cancel::check()?;
         keys.add(

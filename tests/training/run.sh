@@ -13,7 +13,7 @@ VENV="${CALVIN_TRAINING_VENV:-$PWD/.venv-training}"
 # (target/tests-bin/), so a rebuild here cannot replace it under them.
 export CARGO_TARGET_DIR="${CALVIN_TRAINING_TARGET:-$PWD/target}"
 PY="$VENV/bin/python"
-if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, pyarrow, yaml, pytest, maturin" 2>/dev/null; then
+if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, pyarrow, yaml, pytest, maturin, omegaconf" 2>/dev/null; then
   echo "tests/training/run.sh: creating $VENV with torch from PyPI (a 5.9 GB venv with its CUDA wheels; ~5 min the first time)" >&2
   python3 -m venv "$VENV"
   "$PY" -m pip install --quiet --disable-pip-version-check -r tests/training/requirements.txt
