@@ -855,8 +855,19 @@ impl Drop for Output {
         }
         // Removed while still registered: a forced stop that lands now removes it too (and
         // exits) instead of leaving this removal half done.
+        // Tried again while it is still there: a worker that was writing into it when the run
+        // stopped can make one removal fail (ENOTEMPTY), and an unregistered folder that is left
+        // is one a forced stop no longer knows to remove (seen once in a CI run of
+        // test_signals_at_any_moment: a double SIGINT into a fresh OUT left a staging folder).
         if !self.staging.as_os_str().is_empty() {
-            let _ = std::fs::remove_dir_all(&self.staging);
+            for _ in 0..50 {
+                if std::fs::remove_dir_all(&self.staging).is_ok()
+                    || std::fs::symlink_metadata(&self.staging).is_err()
+                {
+                    break;
+                }
+                std::thread::sleep(std::time::Duration::from_millis(10));
+            }
         }
         cancel::unregister(&self.staging);
         // A run that created OUT and failed leaves nothing: not even the folder. (Unlink the
