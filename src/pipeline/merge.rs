@@ -405,6 +405,28 @@ fn merged_doc(first: &Value, shards: &[Loaded], files: Vec<Value>) -> Value {
     doc
 }
 
+/// A file every shard wrote alike (a dataset-wide table, a side file): checked equal in every
+/// shard, then one copy into OUT; its manifest entry.
+fn one_copy(shards: &[Loaded], rel: &str, out: &Output, rows: u64) -> Result<Value> {
+    let src = shards[0].shard.dir.join(rel);
+    let want = std::fs::read(&src).at(&src)?;
+    for l in &shards[1..] {
+        let p = l.shard.dir.join(rel);
+        if std::fs::read(&p).at(&p)? != want {
+            return Err(Error::new(
+                &p,
+                format!(
+                    "differs from {}: the shards saw different side files",
+                    src.display()
+                ),
+            ));
+        }
+    }
+    let dst = out.dir().join(rel);
+    link_or_copy(&src, &dst)?;
+    file_entry(out, &dst, rows)
+}
+
 fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
     let dir = out.dir().to_path_buf();
     let first = &shards[0].doc;
@@ -491,23 +513,7 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
             .filter(|r| r.starts_with(&calvin_prefix) && !is_frame(r))
             .collect();
         for rel in sides {
-            let src = shards[0].shard.dir.join(&rel);
-            let want = std::fs::read(&src).at(&src)?;
-            for l in &shards[1..] {
-                let p = l.shard.dir.join(&rel);
-                if std::fs::read(&p).at(&p)? != want {
-                    return Err(Error::new(
-                        &p,
-                        format!(
-                            "differs from {}: the shards saw different side files",
-                            src.display()
-                        ),
-                    ));
-                }
-            }
-            let dst = dir.join(&rel);
-            link_or_copy(&src, &dst)?;
-            listed.push(file_entry(out, &dst, rows_of(&shards[0], &rel))?);
+            listed.push(one_copy(shards, &rel, out, rows_of(&shards[0], &rel))?);
         }
         let pq_prefix = format!("parquet/frames/split={split}/");
         let mut part = 0;
@@ -538,26 +544,10 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
         } else {
             format!("parquet/{name}")
         };
-        let src = shards[0].shard.dir.join(&rel);
         if !files(first).iter().any(|(r, _, _)| *r == rel) {
             continue;
         }
-        let want = std::fs::read(&src).at(&src)?;
-        for l in &shards[1..] {
-            let p = l.shard.dir.join(&rel);
-            if std::fs::read(&p).at(&p)? != want {
-                return Err(Error::new(
-                    &p,
-                    format!(
-                        "differs from {}: the shards saw different side files",
-                        src.display()
-                    ),
-                ));
-            }
-        }
-        let dst = dir.join(&rel);
-        link_or_copy(&src, &dst)?;
-        listed.push(file_entry(out, &dst, rows_of(&shards[0], &rel))?);
+        listed.push(one_copy(shards, &rel, out, rows_of(&shards[0], &rel))?);
     }
     let doc = merged_doc(first, shards, listed);
     write_json(&dir.join(CONVERT.manifest), &doc)
