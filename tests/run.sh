@@ -69,6 +69,7 @@ stage "training (tests/training/run.sh)" bash tests/training/run.sh
 # agree; nothing is timed (docs/BENCHMARKS.md has the real run).
 stage "benchmark smoke (bench/run.py)" "$PY" bench/run.py --smoke
 stage "benchmark smoke (bench/archive.py)" "$PY" bench/archive.py --smoke
+stage "benchmark smoke (bench/calvin_out.py)" "$PY" bench/calvin_out.py --smoke
 
 echo "tests/run.sh: summary" >&2
 for l in "${SUMMARY[@]}"; do echo "  $l" >&2; done

@@ -71,7 +71,7 @@ pub(crate) fn before_reading(
         return Err(crate::error::Error::new(
             dataset,
             format!(
-                "an archive read from a pipe keeps only each frame's state vectors, and this output also needs {}: give the .zip file (seekable), or pass --images none for state-only MCAP or LeRobot",
+                "an archive read from a pipe keeps only each frame's state vectors, and this output also needs {}: give the .zip file (seekable), or pass --images none for state-only MCAP or LeRobot, --keys actions,rel_actions,robot_obs,scene_obs for --to calvin",
                 extra.join(", ")
             ),
         ));

@@ -89,6 +89,30 @@ fn records(path: &Path, heads_only: bool, mut f: impl FnMut(Record) -> Result<bo
     Ok(())
 }
 
+/// The `statistics.yaml` a split's MCAP carries as an attachment (the source's bytes, as they
+/// were), from the first of its files that has one.
+pub fn statistics_yaml(files: &[Vec<(u64, u64, PathBuf)>]) -> Result<Option<Vec<u8>>> {
+    for (_, _, path) in files.iter().flatten() {
+        let mut found = None;
+        records(path, true, |rec| {
+            Ok(match rec {
+                Record::Attachment { header, data, .. }
+                    if header.name == topics::ATT_STATISTICS =>
+                {
+                    found = Some(data.into_owned());
+                    false
+                }
+                Record::Chunk { .. } | Record::Message { .. } | Record::DataEnd(_) => false,
+                _ => true,
+            })
+        })?;
+        if found.is_some() {
+            return Ok(found);
+        }
+    }
+    Ok(None)
+}
+
 /// Field layouts of the MCAP records (spec: mcap.dev/spec) as far as lengths go.
 #[derive(Clone, Copy)]
 enum F {

@@ -324,18 +324,99 @@ def test_truncated_zip_with_skip_bad_gives_the_complete_frames(tool, tmp_path):
         assert tool("validate", got / "calvin", check=False).returncode == 0
 
 
-def test_sources_without_npz_members_are_refused(tool, tmp_path, converted):
-    pq = converted("mini_D")
-    out = tmp_path / "o"
-    p = tool("convert", pq, "--out", out, "--to", "calvin", check=False)
-    assert p.returncode != 0 and "our Parquet" in p.stderr and not out.exists(), p.stderr
+STATE_KEYS = "robot_obs,scene_obs,actions,rel_actions"
+
+
+def plain(v):
+    """A loaded side-file value with OmegaConf's ListConfig (CALVIN's embeddings.npy) as a list."""
+    if isinstance(v, dict):
+        return {k: plain(x) for k, x in v.items()}
+    if type(v).__name__ == "ListConfig":
+        return [plain(x) for x in v]
+    if isinstance(v, (list, tuple)):
+        return type(v)(plain(x) for x in v)
+    return v
+
+
+def scene_of(split: Path):
+    """Each episode's scene, by its (start, end)."""
+    return {(a, b): sc for a, b, sc in episodes(split)}
+
+
+def decoded_run(tool, kind, src: Path, tmp_path: Path, out: Path, *args):
+    """`convert --to calvin` from our MCAP or Parquet of `src`, or from its zip through a pipe."""
     import subprocess
     from conftest import tool_path
-    zp = make_zip(dataset_path("mini_D"), tmp_path / "mini_D.zip", zipfile.ZIP_DEFLATED)
-    with open(zp, "rb") as f:
-        p = subprocess.run([str(tool_path()), "convert", "-", "--out", str(out), "--to", "calvin", "--keys",
-                            "robot_obs"], stdin=f, capture_output=True, text=True, timeout=60)
-    assert p.returncode != 0 and "pipe" in p.stderr and not out.exists(), p.stderr
+    if kind == "pipe":
+        zp = make_zip(src, tmp_path / f"{src.name}.zip", zipfile.ZIP_DEFLATED)
+        with open(zp, "rb") as f:
+            return subprocess.run([str(tool_path()), "convert", "-", "--out", str(out), "--to", "calvin", *args],
+                                  stdin=f, capture_output=True, text=True, timeout=120)
+    conv = tmp_path / "converted"
+    if not (conv / kind).is_dir():
+        tool("convert", src, "--out", conv, "--to", kind, "--quiet")
+    return tool("convert", conv / kind, "--out", out, "--to", "calvin", *args, check=False)
+
+
+@pytest.mark.parametrize("name", ["mini_D", "mini_ABC"])
+@pytest.mark.parametrize("kind", ["mcap", "parquet", "pipe"])
+@pytest.mark.parametrize("frames", ["all", "annotated"])
+def test_decoded_sources_give_the_state_members(tool, tmp_path, name, kind, frames):
+    """Our MCAP, our Parquet and a pipe hold the state vectors: --to calvin writes those, with
+    the side files rebuilt from what the source keeps; every value equals the folder's run."""
+    src = dataset_path(name)
+    args = ["--keys", STATE_KEYS, "--frames", frames, "--quiet"]
+    want, got = tmp_path / "want", tmp_path / "got"
+    tool("convert", src, "--out", want, "--to", "calvin", *args)
+    p = decoded_run(tool, kind, src, tmp_path, got, *args)
+    assert p.returncode == 0, p.stderr
+    w, g = want / "calvin", got / "calvin"
+    assert sorted(x.name for x in g.iterdir()) == sorted(x.name for x in w.iterdir())
+    for split in sorted(x.name for x in w.iterdir()):
+        a, b = w / split, g / split
+        frames_a = sorted(x.name for x in a.glob("episode_*.npz"))
+        assert frames_a == sorted(x.name for x in b.glob("episode_*.npz")) and frames_a
+        for f in frames_a:
+            with np.load(a / f) as x, np.load(b / f) as y:
+                assert y.files == x.files == STATE, f"{split}/{f}: members {y.files}"
+                for k in x.files:
+                    assert x[k].dtype == y[k].dtype == np.float64 and np.array_equal(x[k], y[k]), f"{f}:{k}"
+        # Episodes: our MCAP and Parquet keep them sorted by first frame (CALVIN's file may not be).
+        ids_a, ids_b = np.load(a / "ep_start_end_ids.npy"), np.load(b / "ep_start_end_ids.npy")
+        assert ids_b.dtype == np.int64 and sorted(ids_b.tolist()) == sorted(ids_a.tolist())
+        lens_b = np.load(b / "ep_lens.npy")
+        assert lens_b.dtype == np.int64 and lens_b.tolist() == [e - s + 1 for s, e in ids_b.tolist()]
+        # scene_info: every kept episode in the same scene as in the folder's run.
+        assert (b / "scene_info.npy").is_file() == (a / "scene_info.npy").is_file()
+        if (a / "scene_info.npy").is_file():
+            assert scene_of(b) == scene_of(a)
+        folders = ["lang_annotations"] if kind != "pipe" else sorted(x.name for x in a.glob("lang_*"))
+        assert sorted(x.name for x in b.glob("lang_*")) == folders  # MCAP/Parquet keep --lang-folder's
+        for folder in folders:
+            for side in ["auto_lang_ann.npy", "embeddings.npy"]:
+                assert (b / folder / side).is_file() == (a / folder / side).is_file(), f"{folder}/{side}"
+                if (a / folder / side).is_file():
+                    same(plain(load_obj(b / folder / side)), plain(load_obj(a / folder / side)), f"{split}/{folder}/{side}")
+        if kind != "parquet" and (a / "statistics.yaml").is_file():  # Parquet does not keep it
+            assert (b / "statistics.yaml").read_bytes() == (a / "statistics.yaml").read_bytes()
+        if kind == "pipe":  # the side files arrive as they are: copied or rewritten as from the folder
+            assert files_of(b).keys() == files_of(a).keys()
+    v = tool("validate", g, check=False)
+    assert v.returncode == 0, v.stdout + v.stderr
+
+
+@pytest.mark.parametrize("kind", ["parquet", "pipe"])
+def test_decoded_sources_refuse_members_they_lack(tool, tmp_path, kind):
+    src = dataset_path("mini_D")
+    for args, named in [([], "every member"), (["--keys", "robot_obs,rgb_static"], "rgb_static")]:
+        out = tmp_path / "o"
+        p = decoded_run(tool, kind, src, tmp_path, out, *args)
+        what = "our Parquet" if kind == "parquet" else "an archive read from a pipe"
+        if kind == "pipe" and not args:  # refused before the stream is read: what it lacks, named
+            named = "also needs rgb_static"
+        assert p.returncode != 0 and what in p.stderr and named in p.stderr, p.stderr
+        assert f"--keys {','.join(['actions', 'rel_actions', 'robot_obs', 'scene_obs'])}" in p.stderr, p.stderr
+        assert not out.exists(), "a refused run leaves no OUT"
 
 
 @pytest.mark.parametrize("n", [2, 3])

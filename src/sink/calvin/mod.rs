@@ -11,6 +11,7 @@
 //! selection leaves as it is is copied byte for byte; a changed one is written as numpy writes
 //! it (`pickle::object_npy`).
 
+mod decoded;
 pub mod npz;
 pub mod pickle;
 
@@ -73,6 +74,9 @@ pub struct CalvinSink {
     pub opts: Options,
     plans: BTreeMap<String, Plan>,
     done: BTreeMap<String, serde_json::Value>,
+    /// The source holds decoded values, not npz members (our MCAP or Parquet, a pipe): frames
+    /// are written anew from the state vectors (`decoded`).
+    decoded: bool,
 }
 
 pub const TARGET: &str = "calvin";
@@ -83,6 +87,7 @@ impl CalvinSink {
             opts,
             plans: BTreeMap::new(),
             done: BTreeMap::new(),
+            decoded: false,
         }
     }
 
@@ -191,21 +196,41 @@ impl Sink for CalvinSink {
     }
 
     fn check(&mut self, splits: &[&Split]) -> Result<()> {
-        for s in splits {
-            let not_npz = match (&s.store, &s.tree) {
-                (FrameStore::Mcap(_), _) => Some("our MCAP"),
-                (FrameStore::Parquet(_), _) => Some("our Parquet"),
-                (_, Tree::Stream(_)) => Some("an archive read from a pipe"),
-                _ => None,
-            };
-            if let Some(what) = not_npz {
+        // Our MCAP and Parquet, and an archive from a pipe, hold the state vectors decoded
+        // (exactly), not the npz members: those four are what they can give.
+        let decoded = splits.iter().find_map(|s| match (&s.store, &s.tree) {
+            (FrameStore::Mcap(_), _) => Some((s, "our MCAP")),
+            (FrameStore::Parquet(_), _) => Some((s, "our Parquet")),
+            (_, Tree::Stream(_)) => Some((s, "an archive read from a pipe")),
+            _ => None,
+        });
+        if let Some((s, what)) = decoded {
+            let state = decoded::state_keys();
+            let other: Vec<&String> = self
+                .opts
+                .keys
+                .iter()
+                .filter(|k| !state.contains(&k.as_str()))
+                .collect();
+            if self.opts.keys.is_empty() || !other.is_empty() {
+                let asked = if other.is_empty() {
+                    "every member".to_string()
+                } else {
+                    other
+                        .iter()
+                        .map(|k| k.as_str())
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                };
                 return Err(Error::new(
                     &s.dir,
                     format!(
-                        "is {what}: --to calvin copies CALVIN's npz members and needs CALVIN's npz frames (a folder, or a seekable .zip)"
+                        "is {what}, which holds the state vectors only: --to calvin can write from it --keys {} (asked for {asked}; images and depth need CALVIN's npz frames: a folder or a seekable .zip)",
+                        state.join(",")
                     ),
                 ));
             }
+            self.decoded = true;
         }
         let in_data: BTreeSet<Scene> = splits
             .iter()
@@ -236,7 +261,7 @@ impl Sink for CalvinSink {
             )));
         }
         // --keys against the members a frame holds.
-        if !self.opts.keys.is_empty() {
+        if !self.opts.keys.is_empty() && !self.decoded {
             if let Some((s, f)) = splits
                 .iter()
                 .find_map(|s| s.present_frames().first().map(|&f| (s, f)))
@@ -306,21 +331,29 @@ impl Sink for CalvinSink {
             .filter(|&f| mine(f))
             .collect();
         let bar = feed.bar(frames.len() as u64, "calvin frames");
-        let batches: Vec<&[u64]> = frames.chunks(64).collect();
-        let written: Vec<Vec<Written>> = batches
-            .par_iter()
-            .map(|batch| {
-                let mut w = Vec::with_capacity(batch.len());
-                for &f in batch.iter() {
-                    w.push(self.frame(s, f, &dir)?);
-                    bar.inc(1);
-                }
-                Ok(w)
-            })
-            .collect::<Result<_>>()?;
+        let mut all: Vec<Written> = if self.decoded {
+            self.decoded_frames(feed, &frames, &dir, &bar)?
+        } else {
+            let batches: Vec<&[u64]> = frames.chunks(64).collect();
+            let written: Vec<Vec<Written>> = batches
+                .par_iter()
+                .map(|batch| {
+                    let mut w = Vec::with_capacity(batch.len());
+                    for &f in batch.iter() {
+                        w.push(self.frame(s, f, &dir)?);
+                        bar.inc(1);
+                    }
+                    Ok(w)
+                })
+                .collect::<Result<_>>()?;
+            written.into_iter().flatten().collect()
+        };
         bar.finish_and_clear();
-        let mut all: Vec<Written> = written.into_iter().flatten().collect();
-        all.extend(side_files(s, &plan, &dir)?);
+        match (&s.store, &s.tree) {
+            // A pipe's side files are kept as they arrived: copied or rewritten as from a zip.
+            (FrameStore::Npz(_), _) => all.extend(side_files(s, &plan, &dir)?),
+            _ => all.extend(decoded::side_files(s, &plan, &dir)?),
+        }
         self.done.insert(
             s.name.clone(),
             json!({
@@ -348,6 +381,38 @@ impl Sink for CalvinSink {
 }
 
 impl CalvinSink {
+    /// The `frames` (sorted) of this run from the pipeline's decoded frames, each written anew
+    /// from its state vectors.
+    fn decoded_frames(
+        &self,
+        feed: &dyn Feed,
+        frames: &[u64],
+        dir: &Path,
+        bar: &indicatif::ProgressBar,
+    ) -> Result<Vec<Written>> {
+        let keys = self.keys();
+        let mut out = Vec::with_capacity(frames.len());
+        feed.rows(
+            crate::model::BlockOrder::Raw,
+            crate::schema::DiffDirection::Backward,
+            &mut |_, chunk, _| {
+                let w: Vec<Written> = chunk
+                    .par_iter()
+                    .filter(|fr| frames.binary_search(&fr.frame).is_ok())
+                    .map(|fr| {
+                        let dst = frame_file(dir, fr.frame);
+                        crate::fsx::write_new(&dst, &decoded::frame_npz(fr, &keys))?;
+                        bar.inc(1);
+                        Written::of(&dst, 1)
+                    })
+                    .collect::<Result<_>>()?;
+                out.extend(w);
+                Ok(())
+            },
+        )?;
+        Ok(out)
+    }
+
     /// One frame file into `dir`: copied whole, or its kept members' stored bytes.
     fn frame(&self, s: &Split, f: u64, dir: &Path) -> Result<Written> {
         let dst = frame_file(dir, f);
