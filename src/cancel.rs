@@ -128,7 +128,7 @@ pub fn install() {
         } else {
             "the run did not stop within 5 s"
         };
-        eprintln!("error: {} (stopped by force: {why})", outcome(sig));
+        crate::note!("error: {} (stopped by force: {why})", outcome(sig));
         std::process::exit(128 + sig);
     });
 }

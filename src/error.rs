@@ -8,6 +8,8 @@ use std::path::{Path, PathBuf};
 pub struct Error {
     pub path: Option<PathBuf>,
     pub detail: String,
+    /// The detail already says what to do next (`main` adds no way forward of its own).
+    pub advised: bool,
 }
 
 pub type Result<T> = std::result::Result<T, Error>;
@@ -17,12 +19,14 @@ impl Error {
         Error {
             path: Some(path.as_ref().to_path_buf()),
             detail: detail.into(),
+            advised: false,
         }
     }
     pub fn msg(detail: impl Into<String>) -> Self {
         Error {
             path: None,
             detail: detail.into(),
+            advised: false,
         }
     }
     /// Attach a path to an error that has none yet (inner readers work on bytes).

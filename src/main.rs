@@ -1,7 +1,6 @@
 //! The `calvin-tool` binary: parses the command line and runs one subcommand (see `cli/`).
 
 use std::process::ExitCode;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 use calvin_tool::cli;
 use clap::{Parser, Subcommand};
@@ -34,9 +33,6 @@ enum Cmd {
     Verify(cli::verify::Args),
 }
 
-/// Set when printing failed because the reader of stdout (or stderr) went away.
-static CLOSED_PIPE: AtomicBool = AtomicBool::new(false);
-
 /// How a shell reports a process that SIGPIPE ended (128 + 13), as `cat` and `grep` end.
 const CLOSED_PIPE_EXIT: u8 = 141;
 
@@ -55,29 +51,26 @@ fn main() -> ExitCode {
     let way_forward = way_forward(&cli.cmd);
     calvin_tool::cancel::install();
     // A panic anywhere is a bug: say so in one line, let the run unwind (its staging folder is
-    // removed on the way) and exit 2 like any other error. Printing to a closed pipe is not.
+    // removed on the way) and exit 2 like any other error. (Nothing prints with `println!` or
+    // `eprintln!`, which panic on a closed pipe: `say!` and `note!` instead.)
     std::panic::set_hook(Box::new(|info| {
         let text = calvin_tool::error::panic_text(info.payload());
-        if text.starts_with("failed printing to std") && text.contains("Broken pipe") {
-            CLOSED_PIPE.store(true, Ordering::SeqCst);
-            return;
-        }
         let at = info
             .location()
             .map(|l| format!(" at {}:{}", l.file(), l.line()))
             .unwrap_or_default();
-        eprintln!("error: internal error: {text}{at} (a bug; please report it)");
+        calvin_tool::note!("error: internal error: {text}{at} (a bug; please report it)");
     }));
     let reading = cli.reading;
     let r = std::panic::catch_unwind(|| reading.apply().and_then(|()| run(cli.cmd)))
         .unwrap_or_else(|_| Ok(ExitCode::from(2)));
     // Everything the run made is cleaned up by now; a forced stop under way finishes first.
     calvin_tool::cancel::exiting();
-    if CLOSED_PIPE.load(Ordering::SeqCst) {
+    if cli::stdout_closed() {
         return ExitCode::from(CLOSED_PIPE_EXIT);
     }
     if let Some(sig) = calvin_tool::cancel::signal() {
-        eprintln!("error: {}", calvin_tool::cancel::outcome(sig));
+        calvin_tool::note!("error: {}", calvin_tool::cancel::outcome(sig));
         return ExitCode::from(128 + sig as u8);
     }
     match r {
@@ -91,10 +84,10 @@ fn main() -> ExitCode {
                     let n = n.to_string_lossy();
                     n.starts_with("episode_") && n.ends_with(".npz")
                 });
-            if let Some(hint) = way_forward.filter(|_| frame && !e.detail.contains("validate")) {
+            if let Some(hint) = way_forward.filter(|_| frame && !e.advised) {
                 e.detail.push_str(hint);
             }
-            eprintln!("error: {e}");
+            calvin_tool::note!("error: {e}");
             ExitCode::from(2)
         }
     }

@@ -31,9 +31,9 @@ pub fn run(a: Args) -> Result<ExitCode> {
     let ds = Dataset::open_lenient(&a.dataset)?;
     let doc = document(&ds)?;
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&doc).expect("json"));
+        say!("{}", serde_json::to_string_pretty(&doc).expect("json"))?;
     } else {
-        print!("{}", human(&doc));
+        super::say_text(&human(&doc))?;
     }
     Ok(ExitCode::SUCCESS)
 }

@@ -34,7 +34,7 @@ pub struct Args {
 pub fn run(a: Args) -> Result<ExitCode> {
     let kinds = merge::merge(&a.shards, &a.out, a.force)?;
     if !a.quiet {
-        eprintln!(
+        crate::note!(
             "merged the {} output of the shards into {}",
             kinds.join(", "),
             a.out.display()

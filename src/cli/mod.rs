@@ -1,4 +1,11 @@
 //! One module per subcommand; each opens with what it does and owns its flags.
+/// Print a line of a command's result to stdout: `say!(...)?`. A reader that went away
+/// (`calvin-tool info ... | head`) ends the command quietly, as Unix tools end: the error makes
+/// the command stop, and `main` exits 141 (SIGPIPE's status) without a message.
+macro_rules! say {
+    ($($t:tt)*) => { $crate::cli::say_text(&format!("{}\n", format_args!($($t)*))) };
+}
+
 pub mod convert;
 pub mod dump;
 pub mod info;
@@ -10,6 +17,8 @@ pub mod stats;
 pub mod validate;
 pub mod verify;
 pub mod windows;
+
+use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::error::{Error, Result};
 use crate::model::Scene;
@@ -72,5 +81,27 @@ pub fn positive(s: &str) -> std::result::Result<usize, String> {
         Ok(n) if n >= 1 => Ok(n as usize),
         Ok(n) => Err(format!("must be 1 or more, got {n}")),
         Err(_) => Err(format!("must be a whole number of 1 or more, got {s:?}")),
+    }
+}
+
+/// Set when stdout's reader went away while a command printed its result.
+static STDOUT_CLOSED: AtomicBool = AtomicBool::new(false);
+
+/// Whether a command stopped because stdout's reader went away (a normal end, exit 141).
+pub fn stdout_closed() -> bool {
+    STDOUT_CLOSED.load(Ordering::SeqCst)
+}
+
+/// Write `text` to stdout (what `say!` calls).
+pub fn say_text(text: &str) -> Result<()> {
+    use std::io::Write;
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|()| out.flush()) {
+        Ok(()) => Ok(()),
+        Err(e) if e.kind() == std::io::ErrorKind::BrokenPipe => {
+            STDOUT_CLOSED.store(true, Ordering::SeqCst);
+            Err(Error::msg("stdout was closed"))
+        }
+        Err(e) => Err(Error::msg(format!("stdout: {e}"))),
     }
 }

@@ -105,7 +105,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
     .map_err(|e| Error::new(&a.out, e))?;
     write_atomic(&a.out, &html, a.force)?;
     if !a.quiet {
-        eprintln!(
+        crate::note!(
             "wrote {} ({} KB; {total} frames of {} splits)",
             a.out.display(),
             html.len().div_ceil(1024),

@@ -148,15 +148,15 @@ pub fn run(a: Args) -> Result<ExitCode> {
                 .map(|(rel, _)| rel)
                 .collect();
             if stale.is_empty() {
-                eprintln!("schemas up to date");
+                crate::note!("schemas up to date");
                 Ok(ExitCode::SUCCESS)
             } else {
                 for s in &stale {
-                    println!(
+                    say!(
                         "{}: differs from the code (regenerate: calvin-tool schema --out {})",
                         dir.join(s).display(),
                         dir.display()
-                    );
+                    )?;
                 }
                 Ok(ExitCode::from(1))
             }

@@ -138,7 +138,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             })
             .collect();
         if !lacked_by_all.is_empty() && !a.quiet {
-            eprintln!(
+            crate::note!(
                 "note: {}: every frame lacks {} (a subset of CALVIN's members, as convert --to calvin --keys writes)",
                 s.name,
                 lacked_by_all.join(", ")
@@ -177,17 +177,17 @@ pub fn run(a: Args) -> Result<ExitCode> {
     }
     problems.extend(keys.duplicates().iter().map(|d| d.to_string()));
     for p in &problems {
-        println!("{p}");
+        say!("{p}")?;
     }
     let splits: Vec<&str> = ds.splits.iter().map(|s| s.name.as_str()).collect();
     if problems.is_empty() {
-        eprintln!(
+        crate::note!(
             "ok: {frames} frames in {} checked, no problems",
             splits.join(" + ")
         );
         Ok(ExitCode::SUCCESS)
     } else {
-        eprintln!(
+        crate::note!(
             "{} problems in {frames} frames ({})",
             problems.len(),
             splits.join(" + ")

@@ -45,10 +45,10 @@ pub fn run(a: Args) -> Result<ExitCode> {
             .len();
         if len > 0 && !crate::source::zip::is_zip(path) {
             ok = false;
-            println!(
+            say!(
                 "{}: NOT A ZIP ARCHIVE: it does not start with a zip header (nothing to verify)",
                 path.display()
-            );
+            )?;
             continue;
         }
         let bar = crate::progress::bytes_bar_of(2 * len, &name, a.quiet);
@@ -57,51 +57,49 @@ pub fn run(a: Args) -> Result<ExitCode> {
         let shown = path.display();
         match (&sums, &list) {
             (Some(sums), Some(list)) => match sums.iter().find(|(f, _)| *f == name) {
-                Some((_, want)) if *want == v.sha256 => {
-                    println!(
-                        "{shown}: SHA-256 OK ({}, as {} lists)",
-                        v.sha256,
-                        list.display()
-                    )
-                }
+                Some((_, want)) if *want == v.sha256 => say!(
+                    "{shown}: SHA-256 OK ({}, as {} lists)",
+                    v.sha256,
+                    list.display()
+                )?,
                 Some((_, want)) => {
                     ok = false;
-                    println!(
+                    say!(
                         "{shown}: SHA-256 MISMATCH: the file has {}, {} lists {want}",
                         v.sha256,
                         list.display()
-                    );
+                    )?;
                 }
                 None => {
                     ok = false;
-                    println!(
+                    say!(
                         "{shown}: SHA-256 {} (not checked: {} does not list {name})",
                         v.sha256,
                         list.display()
-                    );
+                    )?;
                 }
             },
             _ => {
                 ok = false;
-                println!(
+                say!(
                     "{shown}: SHA-256 {} (not checked: no sha256sum.txt beside it; pass --sha256sum FILE)",
                     v.sha256
-                );
+                )?;
             }
         }
         if let Some(t) = &v.truncated {
             ok = false;
-            println!("{shown}: TRUNCATED: {t}");
+            say!("{shown}: TRUNCATED: {t}")?;
         }
         for (member, why) in &v.bad {
             ok = false;
-            println!("{shown}: member {member}: {why}");
+            say!("{shown}: member {member}: {why}")?;
         }
         if v.truncated.is_none() && v.bad.is_empty() {
-            println!(
+            say!(
                 "{shown}: structure OK: central directory and the CRC-32 of all {} members ({} bytes)",
                 v.members, v.bytes
-            );
+            )?;
         }
     }
     Ok(if ok {

@@ -234,7 +234,7 @@ pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
         None => splits.iter().map(|s| s.frame_count()).sum(),
     };
     if !req.quiet {
-        eprintln!(
+        crate::note!(
             "wrote {} files for {frames} frames from {} to {}",
             written.len() + 1,
             ds.root.display(),

@@ -352,7 +352,7 @@ fn check_source(kind: Kind, shards: &[Loaded]) -> Result<()> {
     let ds = match crate::source::Dataset::open_lenient(Path::new(src)) {
         Ok(ds) => ds,
         Err(_) => {
-            eprintln!(
+            crate::note!(
                 "warning: the {} shards' source {src} cannot be opened here: not checked against what the shards read",
                 kind.name()
             );

@@ -175,7 +175,7 @@ pub fn report_skipped(problems: &[Problem], path: &Path) {
         return;
     }
     let first = &problems[0];
-    eprintln!(
+    crate::note!(
         "warning: --skip-bad left out {} bad frame ranges, episodes or annotations (first: {}: {}); see {}",
         problems.len(),
         first.file,
@@ -189,7 +189,7 @@ pub fn report_skipped(problems: &[Problem], path: &Path) {
 pub fn warn_notes(splits: &[&Split]) {
     for s in splits {
         for w in &s.warnings {
-            eprintln!("warning: {w}");
+            crate::note!("warning: {w}");
         }
     }
 }

@@ -307,7 +307,7 @@ fn already_done(dir: &Path, manifest: &str, shard: &Value, force: bool) -> bool 
     let same = doc.get("shard") == Some(shard);
     // Said even with --quiet: a job log should tell a skipped shard from a converted one.
     if same {
-        eprintln!(
+        crate::note!(
             "{} is complete (its {manifest} records this shard of the same run): skipped; --force redoes it",
             dir.display()
         );

@@ -219,7 +219,7 @@ pub fn run(a: &Request) -> Result<()> {
                 RecordBatch::try_new(schema, cols).map_err(|e| Error::msg(e.to_string()))?,
             )?;
             if !a.quiet {
-                eprintln!(
+                crate::note!(
                     "{stem}: {} windows over {} tasks{}",
                     ids.len(),
                     perms.iter().filter(|p| !p.is_empty()).count(),
@@ -261,7 +261,7 @@ pub fn run(a: &Request) -> Result<()> {
     )?;
     out.commit()?;
     if !a.quiet {
-        eprintln!("{windows_note}");
+        crate::note!("{windows_note}");
     }
     Ok(())
 }

@@ -155,7 +155,7 @@ pub fn run(a: &Request) -> Result<()> {
     out.commit()?;
     super::report_skipped(&problems, &out_dir.join("stats_problems.json"));
     if !a.quiet {
-        eprintln!(
+        crate::note!(
             "wrote {} ({} columns over {n_frames} {} frames)",
             out_dir.join("stats.json").display(),
             fields.len(),

@@ -422,7 +422,7 @@ pub fn run(a: &Request) -> Result<()> {
     let root = out_dir.join("windows");
     super::report_skipped(&problems, &root.join("problems.json"));
     if !a.quiet {
-        eprintln!(
+        crate::note!(
             "wrote {} windows files and features.json ({} features) to {}",
             written.len(),
             sel.cols.len(),

@@ -896,7 +896,7 @@ impl super::Sink for McapSink {
         } else {
             String::new()
         };
-        eprintln!(
+        crate::note!(
             "warning: {} of {n} shards get less than half their share of {:.0} frames ({empty} \
              none{sizes}): MCAP files start only at recordings{limit}; --mcap-max-frames {fix} \
              (or fewer shards) balances them",

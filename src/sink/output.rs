@@ -379,7 +379,7 @@ fn recover(out: &Path) -> Result<()> {
     let Ok(v) = read_doc(&intent) else {
         // Only an older calvin-tool, dying while writing it, leaves an unreadable one; it had
         // moved nothing yet. It is ours by name: remove it, and say so.
-        eprintln!(
+        crate::note!(
             "warning: {}: an unreadable commit record (a run died writing it, before it moved anything): removed",
             intent.display()
         );
@@ -436,7 +436,7 @@ fn recover(out: &Path) -> Result<()> {
     }
     std::fs::remove_file(&intent).at(&intent)?;
     let _ = std::fs::remove_dir_all(&staging);
-    eprintln!(
+    crate::note!(
         "note: {}: finished the commit of a run that was killed while committing ({})",
         out.display(),
         manifests.join(", ")
@@ -771,13 +771,18 @@ impl Output {
                         "{}; the commit stopped half way: the next calvin-tool run on OUT finishes it from {INTENT}",
                         e.detail
                     ),
+                    advised: true,
                 });
             }
             return Err(e);
         }
         self.committed = true;
-        cancel::unregister(&self.staging);
+        // What is left in staging (the replaced files) is removed while it is still registered:
+        // a forced stop that lands now (a second signal that waited for the commit) exits the
+        // process, and it must find and remove the folder itself rather than cut this removal
+        // short and leave it (test_signals_at_any_moment, a double SIGINT just after a commit).
         let _ = std::fs::remove_dir_all(&self.staging);
+        cancel::unregister(&self.staging);
         Ok(())
     }
 

@@ -257,6 +257,7 @@ impl Dataset {
                     "{}{tail}; run `calvin-tool validate` for the full report",
                     first.detail
                 ),
+                advised: true,
             });
         }
         Ok(())

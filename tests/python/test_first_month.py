@@ -344,8 +344,7 @@ def test_run_sh_runs_every_stage_and_ends_with_a_summary(tmp_path):
 case "$*" in
   "-c "*) exit 0;;
   "-m pytest"*) echo "pytest CALVIN_TOOL=$CALVIN_TOOL" >> {log}; exit 3;;
-  *bench/run.py*) echo bench >> {log}; exit 0;;
-  *bench/archive.py*) echo archive >> {log}; exit 0;;
+  bench/*) echo "bench $1" >> {log}; exit 0;;
 esac
 exit 9
 """)
@@ -365,10 +364,11 @@ exit 9
     assert ran[0] == "cargo test --release --locked"
     # pytest got the tests' own copy of the binary, not target/release's
     assert ran[1] == f"pytest CALVIN_TOOL={tmp_path}/target/tests-bin/calvin-tool", ran
-    assert ran[2:] == ["training", "bench", "archive"], ran
+    assert ran[2:] == ["training", "bench bench/run.py", "bench bench/archive.py", "bench bench/calvin_out.py"], ran
     summary = p.stderr.split("tests/run.sh: summary", 1)[1].splitlines()
     names = ["cargo test", "pytest tests/python", "Slurm test", "training (tests/training/run.sh)",
-             "benchmark smoke (bench/run.py)", "benchmark smoke (bench/archive.py)"]
+             "benchmark smoke (bench/run.py)", "benchmark smoke (bench/archive.py)",
+             "benchmark smoke (bench/calvin_out.py)"]
     lines = {n: next(l for l in summary if l.strip().startswith(n + " ")) for n in names}
     assert "ok" in lines["cargo test"] and lines["cargo test"].rstrip().endswith(" s")
     assert "FAILED (exit 3)" in lines["pytest tests/python"]

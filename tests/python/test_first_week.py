@@ -50,8 +50,9 @@ def test_a_reader_that_goes_away_ends_a_printing_command_quietly(args, which):
 def test_a_closed_stderr_after_a_commit_is_quiet_and_the_output_complete(tmp_path):
     out = tmp_path / "o"
     rc, stdout = closed_pipe_run(["convert", MINI, "--out", out, "--to", "parquet"], "stderr")
-    # the summary line meets the closed pipe after the commit: 128 + SIGPIPE, OUT complete
-    assert rc == 141, rc
+    # the summary line meets the closed pipe after the commit: a line no one can read is dropped
+    # (progress::note), so a completed run still exits 0 and OUT is complete
+    assert rc == 0, rc
     assert "internal error" not in stdout
     m = json.loads((out / "manifest.json").read_text())
     assert all((out / f["path"]).is_file() for f in m["files"])

@@ -399,6 +399,41 @@ def test_signals_at_any_moment_report_what_happened_to_out(tmp_path):
     assert seen["left"] >= 5, seen
 
 
+def test_a_second_signal_during_the_commit_leaves_no_staging(tmp_path):
+    """A double SIGINT sent when the commit begins (its intent record appears in OUT): the
+    handler waits for the commit, then stops by force; the replaced files left in staging must
+    be removed all the same. (Before the fix, main removed them after unregistering the folder,
+    and the forced exit cut that short: 24 of 40 such runs left a staging folder.)"""
+    args = ["convert", MINI, "--to", "parquet,mcap", "--quiet"]
+    good = tmp_path / "good"
+    assert run(*args, "--mcap-max-frames", "40", "--out", good).rc == 0
+    caught = 0
+    for k in range(12):
+        out = tmp_path / f"o{k}"
+        shutil.copytree(good, out)
+        p = subprocess.Popen([EXE, *map(str, args), "--out", str(out), "--force"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
+        while not (out / ".calvin-tool-commit.json").exists() and p.poll() is None:
+            assert time.monotonic() < deadline, "the run never reached its commit"
+        if p.poll() is not None:  # finished before we saw the record: nothing to test this time
+            p.communicate()
+            continue
+        p.send_signal(signal.SIGINT)
+        time.sleep(0.001 * (k % 4))
+        with contextlib.suppress(ProcessLookupError):
+            p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=30)
+        assert not staging_left(out), f"run {k}: staging left ({err})"
+        assert not [n for n in os.listdir(tmp_path) if "staging" in n], f"run {k}: staging left beside OUT"
+        if p.returncode == 128 + signal.SIGINT:
+            caught += 1
+            assert "OUT holds the new, complete output" in err, err
+        else:
+            assert p.returncode == 0, err
+    assert caught >= 4, f"only {caught} of 12 runs were signalled inside their commit"
+
+
 # --- 10. a duplicated npz member -----------------------------------------------------------------
 
 def test_a_duplicated_npz_member_is_read_as_numpy_reads_it_and_reported(tmp_path):

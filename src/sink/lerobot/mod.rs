@@ -1486,7 +1486,7 @@ impl crate::sink::Sink for LerobotSink {
             ..self.opts.clone()
         };
         let w = write_split(s, &opts, &root, feed.shard(), &|n| pb.inc(n), &|m| {
-            pb.suspend(|| eprintln!("warning: {m}"));
+            pb.suspend(|| crate::note!("warning: {m}"));
         });
         pb.finish_and_clear();
         // Name files where they will be (OUT/...), not in the staging folder that is about to go.
