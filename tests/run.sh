@@ -65,6 +65,9 @@ fi
 # the readers against numpy and Parquet, the DataLoader, the reference backend's CPU smoke
 # training, a fresh install without torch, the README's training lines.
 stage "training (tests/training/run.sh)" bash tests/training/run.sh
+# LeRobot's own loader (0.4.4 on the v3.0 layout, 0.3.3 on v2.1) over our export of mini_D's
+# smallest case, each in a venv of its own with torch (tests/lerobot/run.sh has every case).
+stage "LeRobot loaders (tests/lerobot/run.sh)" env CALVIN_TOOL="$TOOL" bash tests/lerobot/run.sh --smallest
 # The benchmark in smoke mode: every command and baseline runs on 120 frames and their outputs
 # agree; nothing is timed (docs/BENCHMARKS.md has the real run).
 stage "benchmark smoke (bench/run.py)" "$PY" bench/run.py --smoke

@@ -5,7 +5,9 @@ neighbours and their padding, decoded video frames against the npz pixels (exact
 codec, within the stated bound with LeRobot's default AV1).
 
 Needs lerobot (and torch): run it through tests/lerobot/run.sh, which makes its own venv. Usage:
-    python tests/lerobot/check_lerobot.py CALVIN_TOOL [SIM_SAMPLE]
+    python tests/lerobot/check_lerobot.py CALVIN_TOOL [SIM_SAMPLE] [--smallest]
+--smallest (what CI runs, tests/run.sh): mini_D's training recordings, state only and with lossless
+videos, every item and delta_timestamps: LeRobot's own loader on our export in ~10 s.
 """
 
 import os
@@ -106,8 +108,10 @@ def check(root, folder, layout, videos, action="relative", depth=False):
 
 
 def main():
-    tool = sys.argv[1]
-    sim = Path(sys.argv[2]) if len(sys.argv) > 2 else None
+    smallest = "--smallest" in sys.argv
+    argv = [a for a in sys.argv if a != "--smallest"]
+    tool = argv[1]
+    sim = Path(argv[2]) if len(argv) > 2 else None
     try:
         from lerobot.datasets.video_utils import get_safe_default_codec as backend
     except ImportError:  # lerobot 0.6 moved it
@@ -116,6 +120,17 @@ def main():
     cases = [(REPO / "fixtures" / "mini_D", s) for s in ("training", "validation")]
     if sim and sim.is_dir():
         cases.append((sim, "training"))
+    if smallest:
+        with tempfile.TemporaryDirectory() as tmp:
+            src = REPO / "fixtures" / "mini_D"
+            for videos, flags in ((None, ["--images", "none"]), ("lossless", LOSSLESS)):
+                out = Path(tmp) / f"smallest-{videos}"
+                subprocess.run([tool, "convert", src, "--out", out, "--to", "lerobot", "--splits", "training",
+                                "--lerobot-episodes", "recordings", "--lerobot-version", VERSION, "--quiet", *flags],
+                               check=True)
+                check(out / "lerobot" / "training", src / "training", "recordings", videos)
+        print("LeRobot's loader read the smallest exports")
+        return
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for n, (src, split) in enumerate(cases):

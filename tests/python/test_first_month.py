@@ -334,10 +334,12 @@ def test_run_sh_runs_every_stage_and_ends_with_a_summary(tmp_path):
     """A checkout whose pytest stage fails: the Slurm, training and benchmark stages run all the
     same, the summary names each stage's result and time, and the exit status is 1."""
     (tmp_path / "tests" / "training").mkdir(parents=True)
+    (tmp_path / "tests" / "lerobot").mkdir(parents=True)
     (tmp_path / "bench").mkdir()
     shutil.copy(REPO / "tests" / "run.sh", tmp_path / "tests" / "run.sh")
     log = tmp_path / "ran.log"
     (tmp_path / "tests" / "training" / "run.sh").write_text(f"echo training >> {log}\n")
+    (tmp_path / "tests" / "lerobot" / "run.sh").write_text(f"echo lerobot \"$@\" >> {log}\n")
     (tmp_path / ".venv" / "bin").mkdir(parents=True)
     py = tmp_path / ".venv" / "bin" / "python"
     py.write_text(f"""#!/bin/bash
@@ -364,9 +366,10 @@ exit 9
     assert ran[0] == "cargo test --release --locked"
     # pytest got the tests' own copy of the binary, not target/release's
     assert ran[1] == f"pytest CALVIN_TOOL={tmp_path}/target/tests-bin/calvin-tool", ran
-    assert ran[2:] == ["training", "bench bench/run.py", "bench bench/archive.py", "bench bench/calvin_out.py"], ran
+    assert ran[2:] == ["training", "lerobot --smallest", "bench bench/run.py", "bench bench/archive.py", "bench bench/calvin_out.py"], ran
     summary = p.stderr.split("tests/run.sh: summary", 1)[1].splitlines()
     names = ["cargo test", "pytest tests/python", "Slurm test", "training (tests/training/run.sh)",
+             "LeRobot loaders (tests/lerobot/run.sh)",
              "benchmark smoke (bench/run.py)", "benchmark smoke (bench/archive.py)",
              "benchmark smoke (bench/calvin_out.py)"]
     lines = {n: next(l for l in summary if l.strip().startswith(n + " ")) for n in names}
