@@ -9,7 +9,8 @@ into outputs are equal; the datasets are given by absolute path. Fields that emb
 machine-specific value are normalised before comparing: the list is NORMALISE below (today: none
 is needed; a field that must be added there is named in the report). Families: Parquet; MCAP with
 each compression, with --tactile and --images none; LeRobot in both episode layouts, with and
-without videos; sharded convert/windows/stats and their merge; --skip-bad on a copy of mini_D with a
+without videos; sharded convert/windows/stats and their merge; --to calvin whole and a
+--keys/--frames subset; --skip-bad on a copy of mini_D with a
 truncated frame; windows, stats (--calvin-yaml), split; all on fixtures/mini_D and the simulator
 sample. Build BEFORE from the old commit (e.g. `git worktree add /tmp/old OLD && cargo build
 --release --manifest-path /tmp/old/Cargo.toml`), AFTER from the new.
@@ -49,6 +50,9 @@ def cases(mini, sample, bad):
                                                    "recordings", "--images", "none", "--out", "out"]]),
             (f"{name}-lerobot-annotations-state", [["convert", data, "--to", "lerobot", "--images", "none",
                                                     "--out", "out"]]),
+            (f"{name}-calvin", [["convert", data, "--to", "calvin", "--out", "whole"],
+                                ["convert", data, "--to", "calvin", "--keys", "rgb_static,actions,robot_obs,scene_obs",
+                                 "--frames", "annotated", "--out", "subset"]]),
             (f"{name}-training", [["windows", data, "--out", "out", "--unlabeled-len", "32", "--stride", "16"],
                                   ["stats", data, "--out", "out", "--calvin-yaml"],
                                   ["split", data, "--out", "out", "--n", "1", "--n", "2", "--allow-short"]]),
