@@ -20,12 +20,14 @@
 //!   `source`). `schema`: the field lists (one source of truth).
 //! - `model`: the frame model (Frame, Episode, Annotation, Piece, Scene, Shard, tasks).
 //! - below them all, in this order: `progress`, `cancel` (signals), `fsx` (file-system rules and
-//!   the OUT lock's name), `error`; `testing` for tests.
+//!   the OUT lock's name), `error`, `console` (`note!`: a line to stderr, for every layer);
+//!   `testing` for tests.
 //!
 //! `tests/layers.rs` checks this order on every `crate::` reference outside tests.
 
 pub mod cancel;
 pub mod cli;
+pub mod console;
 pub mod derive;
 pub mod error;
 pub mod fsx;

@@ -1,18 +1,6 @@
 //! Progress bars on long work, silent when stderr is not a terminal (CI, pipes) or `--quiet`.
 
-use std::io::{IsTerminal, Write};
-
-/// A line for the user on stderr (what `eprintln!` would print). A closed or failing stderr is
-/// no reason to fail a run, nor to panic in the middle of a commit as `eprintln!` does: the line
-/// is dropped.
-#[macro_export]
-macro_rules! note {
-    ($($t:tt)*) => { $crate::progress::note_line(format_args!($($t)*)) };
-}
-
-pub fn note_line(args: std::fmt::Arguments) {
-    let _ = writeln!(std::io::stderr().lock(), "{args}");
-}
+use std::io::IsTerminal;
 
 use indicatif::{ProgressBar, ProgressState, ProgressStyle};
 

@@ -18,6 +18,8 @@ const LAYERS: &[&[&str]] = &[
     &["cancel"],
     &["fsx"],
     &["error"],
+    // `note!` is console's macro, exported at the crate root as macros are: `crate::note!`.
+    &["console", "note"],
     &["testing"],
 ];
 
