@@ -20,10 +20,21 @@
 //!   owns them; it finishes the commit from the record, then removes the folder.
 //!
 //! docs/reliability.md states the promises and how they are tested.
+//!
+//! `lock` (the flock and its holder), `owned` (what earlier runs own, the paths a commit may
+//! touch), `files` (listing and hashing), `durable` (fsync), `recover` (a killed run's
+//! leftovers), `faults` (test hooks).
+
+mod durable;
+mod faults;
+mod files;
+mod lock;
+mod owned;
+mod recover;
 
 use std::collections::BTreeSet;
 use std::fs::File;
-use std::io::{Read, Write};
+use std::io::Write;
 use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 
@@ -33,7 +44,16 @@ use serde_json::json;
 use crate::cancel;
 use crate::error::{Error, IoContext, Result};
 
+use durable::*;
+use faults::*;
+use files::*;
+use lock::*;
+use owned::*;
+use recover::*;
+
 pub use crate::fsx::LOCK;
+pub(crate) use durable::{fsync_on, sync_dir};
+pub use files::{content_hash, files_below};
 pub const INTENT: &str = ".calvin-tool-commit.json";
 
 /// What a command writes: its manifest (relative to OUT, moved last) and the top-level names it
@@ -42,41 +62,6 @@ pub const INTENT: &str = ".calvin-tool-commit.json";
 pub struct Spec {
     pub manifest: &'static str,
     pub owns: &'static [&'static str],
-}
-
-/// fsyncs finished files in the background while the run goes on, so that the commit has little
-/// left to wait for (an MCAP conversion is mostly data the disk has to write anyway).
-struct Syncer {
-    tx: Option<std::sync::mpsc::Sender<PathBuf>>,
-    done: Option<std::thread::JoinHandle<Result<BTreeSet<PathBuf>>>>,
-}
-
-impl Syncer {
-    fn start() -> Syncer {
-        let (tx, rx) = std::sync::mpsc::channel::<PathBuf>();
-        let done = std::thread::spawn(move || {
-            let mut synced = BTreeSet::new();
-            for p in rx {
-                File::open(&p).and_then(|h| h.sync_all()).at(&p)?;
-                synced.insert(p);
-            }
-            Ok(synced)
-        });
-        Syncer {
-            tx: Some(tx),
-            done: Some(done),
-        }
-    }
-
-    /// Stop and return the files already synced.
-    fn finish(&mut self) -> Result<BTreeSet<PathBuf>> {
-        self.tx.take();
-        match self.done.take().map(|h| h.join()) {
-            Some(Ok(r)) => r,
-            Some(Err(_)) => Err(Error::msg("internal error: the fsync thread panicked")),
-            None => Ok(BTreeSet::new()),
-        }
-    }
 }
 
 pub struct Output {
@@ -100,395 +85,6 @@ fn staging_prefix(out: &Path) -> String {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| "out".into());
     format!(".{name}.calvin-tool-staging-")
-}
-
-/// Take the lock file's flock; `Err` names the holder. The file may have been unlinked by a run
-/// that created OUT and failed: then the lock is on a dead inode and is taken again.
-fn lock(out: &Path) -> Result<File> {
-    let path = out.join(LOCK);
-    for _ in 0..10 {
-        let f = std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .create(true)
-            .truncate(false)
-            .open(&path)
-            .at(&path)?;
-        match f.try_lock() {
-            Ok(()) => {}
-            Err(std::fs::TryLockError::WouldBlock) => {
-                let who = f
-                    .metadata()
-                    .ok()
-                    .and_then(|m| lock_holder(m.dev(), m.ino()));
-                let who = who.map_or("?".to_string(), |p| p.to_string());
-                return Err(Error::new(
-                    out,
-                    format!(
-                        "another calvin-tool is writing OUT (pid {who}); wait for it or choose another --out"
-                    ),
-                ));
-            }
-            Err(std::fs::TryLockError::Error(e)) => {
-                return Err(Error::new(&path, format!("cannot lock: {e}")))
-            }
-        }
-        let same = match (f.metadata(), std::fs::metadata(&path)) {
-            (Ok(a), Ok(b)) => a.ino() == b.ino() && a.dev() == b.dev(),
-            _ => false,
-        };
-        if !same {
-            continue;
-        }
-        // Empty, so that two identical runs leave byte-identical trees (the holder's pid is
-        // found in /proc/locks instead); an older version's pid is cleared.
-        if f.metadata().is_ok_and(|m| m.len() > 0) {
-            f.set_len(0).at(&path)?;
-        }
-        return Ok(f);
-    }
-    Err(Error::new(&path, "the lock file keeps being replaced"))
-}
-
-/// The pid holding a flock on the file `dev:ino`, from Linux's /proc/locks
-/// (`1: FLOCK  ADVISORY  WRITE 4242 08:01:1234 0 EOF`; device numbers in hex).
-fn lock_holder(dev: u64, ino: u64) -> Option<u32> {
-    let text = std::fs::read_to_string("/proc/locks").ok()?;
-    let (major, minor) = (libc::major(dev), libc::minor(dev));
-    text.lines().find_map(|l| {
-        let f: Vec<&str> = l.split_whitespace().collect();
-        let (kind, pid, id) = (*f.get(1)?, f.get(4)?, f.get(5)?);
-        let mut parts = id.split(':');
-        let maj = u32::from_str_radix(parts.next()?, 16).ok()?;
-        let min = u32::from_str_radix(parts.next()?, 16).ok()?;
-        let i: u64 = parts.next()?.parse().ok()?;
-        (kind == "FLOCK" && maj == major && min == minor && i == ino)
-            .then(|| pid.parse().ok())
-            .flatten()
-    })
-}
-
-/// Files listed by an earlier run's manifest (and an unfinished commit's intent): the only
-/// files `--force` may replace or remove.
-fn owned_files(out: &Path, specs: &[Spec]) -> Result<BTreeSet<String>> {
-    let mut owned = BTreeSet::new();
-    for spec in specs {
-        owned.extend(owned_by(out, spec)?);
-    }
-    Ok(owned)
-}
-
-fn owned_by(out: &Path, spec: &Spec) -> Result<BTreeSet<String>> {
-    let mut owned = BTreeSet::new();
-    for doc in [spec.manifest, INTENT] {
-        let p = out.join(doc);
-        if !p.is_file() {
-            continue;
-        }
-        owned.insert(doc.to_string());
-        let v = match read_doc(&p) {
-            Ok(v) => v,
-            // An intent record is only ever renamed into place whole: an unreadable one is from
-            // an older calvin-tool that died writing it, before it moved anything.
-            Err(_) if doc == INTENT => continue,
-            Err(e) => return Err(e),
-        };
-        // An unfinished commit of another command (they share OUT) owns nothing of this one's.
-        let mine = |m: &serde_json::Value| m.as_str() == Some(spec.manifest);
-        let of_spec = v.get("manifest").is_some_and(mine)
-            || v.get("manifests")
-                .and_then(|m| m.as_array())
-                .is_some_and(|a| a.iter().any(mine));
-        if doc == INTENT && !of_spec {
-            continue;
-        }
-        // An intent record owns what it was moving in and what it was replacing: a kill in
-        // between leaves both kinds in OUT.
-        let keys: &[&str] = if doc == INTENT {
-            &["files", "replacing"]
-        } else {
-            &["files"]
-        };
-        if v.get("files").and_then(|f| f.as_array()).is_none() {
-            // A manifest from before manifests listed their files: everything under the
-            // command's own names is its output.
-            for name in spec.owns {
-                owned.extend(walk(out, &out.join(name))?);
-            }
-            continue;
-        }
-        for key in keys {
-            for rel in listed(&v, key) {
-                inside(&p, &rel)?;
-                owned.insert(rel);
-            }
-        }
-    }
-    Ok(owned)
-}
-
-fn read_doc(p: &Path) -> Result<serde_json::Value> {
-    let text = crate::fsx::read_input_text(p).at(p)?;
-    serde_json::from_str(&text)
-        .map_err(|e| Error::new(p, format!("not a calvin-tool manifest: {e}")))
-}
-
-/// The paths a manifest or intent record lists under `key` (`{"path": ..}` objects or strings).
-fn listed(v: &serde_json::Value, key: &str) -> Vec<String> {
-    v.get(key)
-        .and_then(|f| f.as_array())
-        .map(|a| {
-            a.iter()
-                .filter_map(|f| f.get("path").and_then(|x| x.as_str()).or(f.as_str()))
-                .map(str::to_string)
-                .collect()
-        })
-        .unwrap_or_default()
-}
-
-/// Never a path outside OUT, whatever a hand-edited manifest says.
-fn inside(doc: &Path, rel: &str) -> Result<()> {
-    let ok = !rel.is_empty()
-        && Path::new(rel)
-            .components()
-            .all(|c| matches!(c, std::path::Component::Normal(_)));
-    if ok {
-        Ok(())
-    } else {
-        Err(Error::new(
-            doc,
-            format!("lists {rel:?}, which is not a path inside OUT"),
-        ))
-    }
-}
-
-/// `OUT/rel` may be written or removed: every folder between OUT and it is a real folder (or
-/// not there yet), never a symlink, which would take the write or the removal outside OUT.
-/// Checked for every path before a commit touches anything.
-fn check_path(out: &Path, rel: &str) -> Result<()> {
-    let mut p = out.to_path_buf();
-    let comps: Vec<_> = Path::new(rel).components().collect();
-    for (i, c) in comps.iter().enumerate() {
-        p.push(c);
-        let last = i + 1 == comps.len();
-        match std::fs::symlink_metadata(&p) {
-            Err(_) => return Ok(()),
-            Ok(m) if m.file_type().is_symlink() && !last => {
-                return Err(Error::new(
-                    &p,
-                    format!("is a symbolic link inside OUT, and calvin-tool would write or remove {rel} through it: calvin-tool never follows links inside OUT; remove the link"),
-                ))
-            }
-            Ok(m) if !last && !m.is_dir() => {
-                return Err(Error::new(
-                    &p,
-                    format!("is a file where calvin-tool needs a folder (for {rel}): move it away"),
-                ))
-            }
-            Ok(m) if last && m.is_dir() => {
-                return Err(Error::new(
-                    &p,
-                    "is a folder where calvin-tool writes a file: move it away",
-                ))
-            }
-            Ok(_) => {}
-        }
-    }
-    Ok(())
-}
-
-/// Regular files below `dir` (or `dir` itself), relative to `base`, sorted.
-fn walk(base: &Path, dir: &Path) -> Result<Vec<String>> {
-    let mut out = Vec::new();
-    fn go(base: &Path, p: &Path, out: &mut Vec<String>) -> Result<()> {
-        let md = match std::fs::symlink_metadata(p) {
-            Ok(m) => m,
-            Err(_) => return Ok(()),
-        };
-        if md.is_dir() {
-            for e in std::fs::read_dir(p).at(p)? {
-                go(base, &e.at(p)?.path(), out)?;
-            }
-        } else {
-            let rel = p.strip_prefix(base).unwrap_or(p);
-            out.push(rel.to_string_lossy().into_owned());
-        }
-        Ok(())
-    }
-    go(base, dir, &mut out)?;
-    out.sort();
-    Ok(out)
-}
-
-/// xxh3-64 of a file's bytes, as 16 hex digits (shard manifests; `merge` checks them).
-pub fn content_hash(p: &Path) -> Result<String> {
-    use std::hash::Hasher;
-    let mut f = crate::fsx::open_input(p).at(p)?;
-    let mut h = twox_hash::XxHash3_64::new();
-    let mut buf = vec![0u8; 1 << 20];
-    loop {
-        let n = f.read(&mut buf).at(p)?;
-        if n == 0 {
-            break;
-        }
-        h.write(&buf[..n]);
-    }
-    Ok(format!("{:016x}", h.finish()))
-}
-
-/// Files below `dir`, relative to `base` (a manifest's list).
-pub fn files_below(base: &Path, dir: &Path) -> Result<Vec<String>> {
-    walk(base, dir)
-}
-
-pub(crate) fn fsync_on() -> bool {
-    std::env::var("CALVIN_TOOL_FSYNC").map_or(true, |v| v != "0")
-}
-
-pub(crate) fn sync_dir(d: &Path) -> Result<()> {
-    File::open(d).and_then(|f| f.sync_all()).at(d)
-}
-
-/// The staging folder's name prefix inside OUT (when OUT is a mount point of its own).
-const INNER_STAGING: &str = ".calvin-tool-staging-";
-
-/// Remove the staging folders of dead runs in `dir`: real folders with our prefix only (a
-/// symlink of that name is left alone, and nothing is followed).
-fn remove_dead_staging(dir: &Path, prefix: &str) {
-    let Ok(rd) = std::fs::read_dir(dir) else {
-        return;
-    };
-    for e in rd.flatten() {
-        let ours = e.file_name().to_string_lossy().starts_with(prefix);
-        if ours && e.file_type().is_ok_and(|t| t.is_dir()) {
-            let _ = std::fs::remove_dir_all(e.path());
-        }
-    }
-}
-
-/// A commit that a killed run left half done (its intent record is in OUT): finish it from the
-/// record while its staging folder still holds the files (they were fsynced before the record
-/// was written), so OUT becomes exactly what the killed run would have committed. Without its
-/// staging folder the record stays, and the next `--force` replaces every file it lists
-/// (moved in or being replaced).
-fn recover(out: &Path) -> Result<()> {
-    let intent = out.join(INTENT);
-    if std::fs::symlink_metadata(&intent).is_err() {
-        return Ok(());
-    }
-    let Ok(v) = read_doc(&intent) else {
-        // Only an older calvin-tool, dying while writing it, leaves an unreadable one; it had
-        // moved nothing yet. It is ours by name: remove it, and say so.
-        crate::note!(
-            "warning: {}: an unreadable commit record (a run died writing it, before it moved anything): removed",
-            intent.display()
-        );
-        return std::fs::remove_file(&intent).at(&intent);
-    };
-    let Some(staging) = v.get("staging").and_then(|s| s.as_str()).map(PathBuf::from) else {
-        return Ok(());
-    };
-    // Only a staging folder of ours: beside OUT or inside it (the record is an input too: it
-    // must not make us move or remove anything elsewhere), a real folder named as we name them.
-    let abs = out.canonicalize().at(out)?;
-    let beside = staging
-        .parent()
-        .is_some_and(|p| Some(p) == abs.parent() || p == abs);
-    let ours = beside
-        && staging.file_name().is_some_and(|n| {
-            let n = n.to_string_lossy();
-            n.starts_with('.') && n.contains(".calvin-tool-staging-")
-        })
-        && std::fs::symlink_metadata(&staging).is_ok_and(|m| m.is_dir());
-    if !ours {
-        return Ok(());
-    }
-    let manifests: Vec<String> = listed(&v, "manifests");
-    let files = listed(&v, "files");
-    let replacing = listed(&v, "replacing");
-    for f in files.iter().chain(&replacing) {
-        inside(&intent, f)?;
-        check_path(out, f)?;
-    }
-    let keep: BTreeSet<&String> = files.iter().collect();
-    for f in files.iter().filter(|f| !manifests.contains(f)) {
-        let src = staging.join(f);
-        if std::fs::symlink_metadata(&src).is_ok() {
-            let dst = out.join(f);
-            std::fs::create_dir_all(dst.parent().unwrap_or(out)).at(out)?;
-            std::fs::rename(&src, &dst).at(&dst)?;
-        }
-    }
-    for f in replacing
-        .iter()
-        .filter(|f| !keep.contains(f) && *f != INTENT)
-    {
-        remove_owned(out, f, &mut BTreeSet::new())?;
-    }
-    for m in &manifests {
-        let src = staging.join(m);
-        if std::fs::symlink_metadata(&src).is_ok() {
-            std::fs::rename(&src, out.join(m)).at(&out.join(m))?;
-        }
-    }
-    if fsync_on() {
-        sync_dir(out)?;
-    }
-    std::fs::remove_file(&intent).at(&intent)?;
-    let _ = std::fs::remove_dir_all(&staging);
-    crate::note!(
-        "note: {}: finished the commit of a run that was killed while committing ({})",
-        out.display(),
-        manifests.join(", ")
-    );
-    Ok(())
-}
-
-/// Remove an earlier run's file and the folders it leaves empty (up to OUT).
-fn remove_owned(out: &Path, f: &str, dirs: &mut BTreeSet<PathBuf>) -> Result<()> {
-    let p = out.join(f);
-    if std::fs::symlink_metadata(&p).is_ok() {
-        std::fs::remove_file(&p).at(&p)?;
-    }
-    let mut d = p.parent();
-    while let Some(dir) = d {
-        if dir == out || std::fs::remove_dir(dir).is_err() {
-            break;
-        }
-        dirs.insert(dir.parent().unwrap_or(out).to_path_buf());
-        d = dir.parent();
-    }
-    Ok(())
-}
-
-/// Test hook (docs/reliability.md): `CALVIN_TOOL_FAULT=commit:N` SIGKILLs the process at the
-/// N-th step of a commit (1: intent record written, then after each file moved or removed), so
-/// that tests can kill inside every point of the commit window, not only by timing.
-fn fault_point(step: &mut u32) {
-    *step += 1;
-    if let Ok(v) = std::env::var("CALVIN_TOOL_FAULT") {
-        if v.strip_prefix("commit:").and_then(|n| n.parse().ok()) == Some(*step) {
-            // SAFETY: kill(2) on our own pid.
-            unsafe {
-                libc::kill(libc::getpid(), libc::SIGKILL);
-            }
-        }
-    }
-}
-
-/// Test hook: `CALVIN_TOOL_FAULT=wait:FILE` holds a run, its output staged and OUT locked, until
-/// FILE exists (or a signal arrives), so that tests act on a run known to be live and holding
-/// the lock instead of guessing with sleeps. Inert unless the variable is set.
-fn wait_point() {
-    let Ok(v) = std::env::var("CALVIN_TOOL_FAULT") else {
-        return;
-    };
-    let Some(flag) = v.strip_prefix("wait:") else {
-        return;
-    };
-    while !Path::new(flag).exists() && cancel::check().is_ok() {
-        std::thread::sleep(std::time::Duration::from_millis(5));
-    }
 }
 
 impl Output {
@@ -597,9 +193,7 @@ impl Output {
     /// fsyncs whatever was not handed over here).
     pub fn sync_soon(&self, path: &Path) {
         if fsync_on() {
-            if let Some(tx) = &self.syncer.tx {
-                let _ = tx.send(path.to_path_buf());
-            }
+            self.syncer.send(path);
         }
     }
 
