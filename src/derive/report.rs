@@ -128,10 +128,6 @@ impl Tracks {
             series,
         }
     }
-
-    pub fn points(&self) -> usize {
-        self.series[0].1.iter().map(|l| l.len()).sum()
-    }
 }
 
 /// What a report needs from the frames.

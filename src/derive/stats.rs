@@ -80,10 +80,6 @@ impl ExactSum {
         (hi, rest.value())
     }
 
-    pub fn partials(&self) -> &[f64] {
-        &self.partials
-    }
-
     /// The one expansion of this exact value that repeated rounding gives (largest last):
     /// equal sums print equal, whatever order their terms were added in (a sharded run's
     /// stats.json is byte-identical to the single run's).

@@ -446,6 +446,7 @@ impl Dataset {
 
 impl Split {
     /// All frames of one episode, in order; `progress` hears how many arrived.
+    #[cfg(test)]
     pub fn episode_frames(
         &self,
         ep: &Episode,
@@ -477,21 +478,6 @@ impl Split {
         f: impl FnMut(&[Frame]) -> Result<()>,
     ) -> Result<()> {
         self.for_each_chunk_in(ep, ep.start, ep.end, chunk, f)
-    }
-
-    /// Frames `first..=last` of `ep` and one more either side where the episode has it (the
-    /// scene diffs of the edge frames need their neighbours); returns the first frame read.
-    pub fn frames_around(&self, ep: &Episode, first: u64, last: u64) -> Result<(u64, Vec<Frame>)> {
-        let (lo, hi) = (
-            first.saturating_sub(1).max(ep.start),
-            (last + 1).min(ep.end),
-        );
-        let mut frames = Vec::with_capacity((hi - lo + 1) as usize);
-        self.for_each_chunk_in(ep, lo, hi, CHUNK, |c| {
-            frames.extend_from_slice(c);
-            Ok(())
-        })?;
-        Ok((lo, frames))
     }
 
     /// Frames `first..=last` of `ep` (clamped to it), a chunk at a time: what a shard reads.

@@ -195,6 +195,7 @@ impl P {
 }
 
 /// The pickle of `v` alone (protocol 3).
+#[cfg(test)]
 pub fn pickle(v: &Val) -> Vec<u8> {
     let mut p = P(vec![0x80, 3]);
     p.val(v);

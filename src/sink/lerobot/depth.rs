@@ -44,6 +44,7 @@ pub fn dequantize(code: u16) -> f64 {
 }
 
 /// The largest error of a decoded depth inside [min, max]: half a code, at the far end.
+#[cfg(test)]
 pub fn bound_m() -> f64 {
     dequantize(QMAX) - dequantize(QMAX - 1)
 }

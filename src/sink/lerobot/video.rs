@@ -139,11 +139,6 @@ impl Encoder {
         &self.path
     }
 
-    /// Bytes of mp4 written so far (ffmpeg writes as it encodes; the index comes at the end).
-    pub fn bytes_so_far(&self) -> u64 {
-        std::fs::metadata(&self.tmp).map_or(0, |m| m.len())
-    }
-
     pub fn push(&mut self, rgb: &[u8]) -> Result<()> {
         assert_eq!(rgb.len(), self.frame_bytes, "frame size");
         let r = self.stdin.as_mut().expect("open").write_all(rgb);

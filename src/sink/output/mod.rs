@@ -292,11 +292,6 @@ impl Output {
         crate::sink::write_json(&self.staging.join(name), &doc)
     }
 
-    /// The final OUT.
-    pub fn out(&self) -> &Path {
-        &self.out
-    }
-
     /// A path under [`Output::dir`], relative (as manifests list files).
     pub fn rel(&self, p: &Path) -> String {
         p.strip_prefix(&self.staging)

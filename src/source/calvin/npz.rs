@@ -276,23 +276,11 @@ impl Npz {
         Ok(n)
     }
 
-    fn to_f64(&self, key: Key, buf: &[u8]) -> Result<Vec<f64>> {
-        self.parse(key, buf)?
-            .to_f64()
-            .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
-    }
-
     /// A member checked against its key, into `out` (its length is the key's shape).
     fn fill_f64(&self, key: Key, buf: &[u8], out: &mut [f64]) -> Result<()> {
         self.parse(key, buf)?
             .fill_f64(out)
             .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
-    }
-
-    /// A member checked against its key, as f64.
-    pub fn vector(&mut self, key: Key) -> Result<Vec<f64>> {
-        let buf = self.member_bytes(key.name, key.byte_limit())?;
-        self.to_f64(key, &buf)
     }
 
     /// The member bytes with the npy header checked against its key, and where its data starts.

@@ -236,16 +236,6 @@ impl Tree {
             _ => self.npz(dir, frame)?.frame(frame),
         }
     }
-
-    /// The path a split folder's frames would be extracted to, for `describe`.
-    pub fn describe(&self) -> String {
-        match self {
-            Tree::Disk => "folder".into(),
-            Tree::Zip(z) if z.truncated.is_some() => "zip archive (truncated)".into(),
-            Tree::Zip(_) => "zip archive".into(),
-            Tree::Stream(_) => "zip archive from a pipe".into(),
-        }
-    }
 }
 
 /// The dataset root inside an archive: the folder holding `training/` and/or `validation/` (or

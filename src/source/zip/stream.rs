@@ -374,11 +374,6 @@ impl Streamed {
         }
     }
 
-    /// Members kept (frames and side files): what the index holds.
-    pub fn kept(&self) -> usize {
-        self.entries.len()
-    }
-
     /// Frames held, and how many of them were spilled to disk.
     pub fn held(&self) -> (u64, u64) {
         (
