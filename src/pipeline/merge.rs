@@ -532,6 +532,17 @@ fn merge_convert(shards: &[Loaded], out: &Output) -> Result<()> {
             }
         }
     }
+    // RLDS (--to rlds): every shard's TFRecords renumbered over each split, and the single run's
+    // dataset_info.json and statistics (src/sink/rlds/merge.rs).
+    if shards
+        .iter()
+        .any(|l| crate::sink::rlds::merge::in_manifest(&l.doc))
+    {
+        let dirs: Vec<PathBuf> = shards.iter().map(|l| l.shard.dir.clone()).collect();
+        for w in crate::sink::rlds::merge::merge(&dirs, &dir)? {
+            listed.push(file_entry(out, Path::new(&w.path), w.rows)?);
+        }
+    }
     // The dataset-wide tables: every shard wrote the same ones; one copy.
     for name in [
         "episodes.parquet",

@@ -21,7 +21,14 @@ use crate::source::Split;
 /// convert's outputs in OUT; the manifest is moved into place last.
 pub const CONVERT: Spec = Spec {
     manifest: "manifest.json",
-    owns: &["parquet", "mcap", "lerobot", "calvin", "problems.json"],
+    owns: &[
+        "parquet",
+        "mcap",
+        "lerobot",
+        "calvin",
+        "rlds",
+        "problems.json",
+    ],
 };
 
 /// windows' outputs in OUT; features.json is its manifest.

@@ -1,6 +1,6 @@
 //! Where frames go. Every sink writes under a temporary name and renames when complete.
 //!
-//! A convert output (MCAP, Parquet, LeRobot, CALVIN's npz layout) is a [`Sink`]: the convert pipeline
+//! A convert output (MCAP, Parquet, LeRobot, CALVIN's npz layout, RLDS) is a [`Sink`]: the convert pipeline
 //! (`crate::pipeline::convert`) opens the source, plans the run, begins the output transaction
 //! and hands each sink one split at a time through a [`Feed`], which owns the reading threads, their
 //! order and the parallel writers; the sink says what to write. A new output is a module here with
@@ -12,6 +12,7 @@ pub mod npy;
 pub mod output;
 pub mod parquet;
 pub mod report;
+pub mod rlds;
 
 use std::path::{Path, PathBuf};
 

@@ -17,6 +17,8 @@ pub enum Target {
     Lerobot,
     /// CALVIN's own npz layout, OUT/calvin/<split>, whole or a selection (docs/calvin-out.md)
     Calvin,
+    /// An RLDS dataset (TFDS builder directory), OUT/rlds/calvin/1.0.0 (docs/rlds.md)
+    Rlds,
 }
 
 /// Convert a CALVIN dataset (folder or zip archive, or our Parquet or MCAP) to MCAP, Parquet and LeRobot datasets.
@@ -88,6 +90,12 @@ pub struct Args {
     /// LeRobot: the `action` feature, CALVIN's rel_actions (relative) or actions (absolute)
     #[arg(long, value_enum, default_value = "relative")]
     pub lerobot_action: lerobot::Action,
+    /// RLDS: one episode per language annotation, or per CALVIN recording (every frame)
+    #[arg(long, value_enum, default_value = "annotations")]
+    pub rlds_episodes: lerobot::episodes::Layout,
+    /// RLDS: a split's TFRecord files roll at about this many MB (TFDS writes shards of 64 MB to 1 GB)
+    #[arg(long, default_value_t = 256.0, value_parser = cli::positive_f64)]
+    pub rlds_shard_mb: f64,
     /// LeRobot: files per chunk folder (LeRobot's default)
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     pub lerobot_chunk_size: u64,

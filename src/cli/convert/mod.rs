@@ -2,6 +2,7 @@
 //!  [--schema ro|so|rso] [--block-order colour|raw] [--lang-folder lang_annotations]
 //!  [--images raw|none] [--tactile] [--mcap-max-frames N] [--mcap-compression zstd|lz4|none]
 //!  [--lerobot-episodes annotations|recordings] [--lerobot-task instruction|name]
+//!  [--rlds-episodes annotations|recordings] [--rlds-shard-mb MB]
 //!  [--lerobot-action relative|absolute] [--lerobot-version 3.0|2.1] [--lerobot-segment-frames N]
 //!  [--jobs N] [--video-codec C --video-crf N --video-pix-fmt F ...] [--num-shards N --shard-index I]`
 //!
@@ -11,6 +12,7 @@
 //! - `parquet/frames/split=<split>/part-NNNNN.parquet`: one row per frame, (episode, frame) order
 //! - `parquet/episodes.parquet`, `parquet/annotations.parquet`, `parquet/task_embeddings.parquet`
 //! - `lerobot/<split>/`: a LeRobot v3.0 (or v2.1) dataset per split (`--to lerobot`, docs/lerobot.md)
+//! - `rlds/calvin/1.0.0/`: an RLDS dataset, a TFDS builder directory (`--to rlds`, docs/rlds.md)
 //! - `manifest.json`: source, splits, counts, conventions, every file written (written last)
 //!
 //! This module parses the flags into sinks and calls the convert pipeline
@@ -25,7 +27,7 @@ use crate::error::{Error, Result};
 
 mod args;
 use crate::pipeline::convert::{self as pipeline, Request};
-use crate::sink::{calvin, lerobot, mcap as mcap_sink, parquet as pq, Sink};
+use crate::sink::{calvin, lerobot, mcap as mcap_sink, parquet as pq, rlds, Sink};
 pub use args::{Args, Target};
 
 pub fn run(a: Args) -> Result<ExitCode> {
@@ -133,6 +135,13 @@ pub fn run(a: Args) -> Result<ExitCode> {
             allow_empty: a.allow_empty,
         })));
     }
+    if has(Target::Rlds) {
+        sinks.push(Box::new(rlds::RldsSink::new(rlds::Options {
+            layout: a.rlds_episodes,
+            lang_folder: a.lang_folder.clone(),
+            shard_bytes: (a.rlds_shard_mb * (1u64 << 20) as f64) as u64,
+        })));
+    }
     if has(Target::Parquet) {
         sinks.push(Box::new(pq::ParquetSink {
             layout: pq::FrameLayout {
@@ -213,6 +222,7 @@ fn fingerprint(a: &Args) -> Value {
         "calvin": [&a.keys, a.frames, a.scenes.iter().map(|s| s.letter()).collect::<Vec<_>>(), a.allow_empty],
         "mcap_compression": format!("{:?}", a.mcap_compression).to_lowercase(),
         "mcap_zstd_level": a.mcap_zstd_level,
+        "rlds": [a.rlds_episodes, a.rlds_shard_mb],
         "lerobot": {
             "episodes": a.lerobot_episodes,
             "task": a.lerobot_task,

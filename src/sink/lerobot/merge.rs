@@ -39,7 +39,7 @@ fn read_json(p: &Path) -> Result<Value> {
 
 /// The (value, count) runs of a shard's `calvin_shard_values.npy` (float64 `[n, 2]`), through the
 /// fuzzed `.npy` reader of the source side.
-fn read_runs(p: &Path) -> Result<Vec<(f64, u64)>> {
+pub(crate) fn read_runs(p: &Path) -> Result<Vec<(f64, u64)>> {
     let b = std::fs::read(p).at(p)?;
     let npy = crate::source::calvin::npy::Npy::parse(&b).map_err(|e| Error::new(p, e.detail))?;
     if npy.header.shape.len() != 2 || npy.header.shape[1] != 2 {

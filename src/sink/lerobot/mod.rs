@@ -639,8 +639,9 @@ impl FrameCache {
     }
 }
 
-/// Frames `first..=last` with both cameras, one open and one read of each npz.
-fn read_images(
+/// Frames `first..=last` with the cameras `cams`, one open and one read of each npz, a parallel
+/// batch at a time (also `--to rlds`'s reader).
+pub fn read_images(
     tree: &crate::source::calvin::Tree,
     dir: &Path,
     first: u64,
