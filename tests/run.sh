@@ -65,6 +65,14 @@ fi
 # the readers against numpy and Parquet, the DataLoader, the reference backend's CPU smoke
 # training, a fresh install without torch, the README's training lines.
 stage "training (tests/training/run.sh)" bash tests/training/run.sh
+# The RLDS export (docs/rlds.md) read by TensorFlow Datasets, in a venv of its own with
+# tensorflow-cpu and tensorflow-datasets (tests/rlds/run.sh makes it; 1.8 GB): skipped with the
+# reason where it cannot be made (no network, no python3 venv).
+if RLDS_WHY=$(bash tests/rlds/run.sh --venv-only 2>&1); then
+  stage "rlds (tests/rlds/run.sh)" env CALVIN_TOOL="$TOOL" bash tests/rlds/run.sh
+else
+  skipped "rlds (tests/rlds/run.sh)" "${RLDS_WHY##*$'\n'}"
+fi
 # The benchmark in smoke mode: every command and baseline runs on 120 frames and their outputs
 # agree; nothing is timed (docs/BENCHMARKS.md has the real run).
 stage "benchmark smoke (bench/run.py)" "$PY" bench/run.py --smoke
