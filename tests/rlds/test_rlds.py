@@ -290,3 +290,29 @@ def test_shards_merged_equal_the_single_run(converted, tmp_path, shards, layout)
     b, eps = load(tmp_path / "merged", "train")
     assert len(eps) == sum(map(int, gi["splits"][0]["shardLengths"]))
     assert not [p for p in (tmp_path / "merged" / BUILDER).iterdir() if p.name.startswith("calvin_shard")]
+
+
+def test_bad_input_is_an_error_naming_the_file_and_leaves_no_out(tmp_path):
+    import shutil
+    src = tmp_path / "mini_D"
+    shutil.copytree(dataset_path("mini_D"), src)
+    bad = src / "training" / "episode_0000080.npz"
+    bad.write_bytes(bad.read_bytes()[: bad.stat().st_size // 2])
+    r = tool("convert", src, "--out", tmp_path / "out", "--to", "rlds", "--quiet", check=False)
+    assert r.returncode != 0 and "episode_0000080.npz" in r.stderr, r.stderr
+    assert "panicked" not in r.stderr
+    assert not (tmp_path / "out").exists()
+    # a source without camera frames (our Parquet) is refused before OUT is made
+    tool("convert", dataset_path("mini_D"), "--out", tmp_path / "pq", "--to", "parquet", "--quiet")
+    r = tool("convert", tmp_path / "pq" / "parquet", "--out", tmp_path / "out2", "--to", "rlds", check=False)
+    assert r.returncode != 0 and "holds no camera frames" in r.stderr, r.stderr
+    assert not (tmp_path / "out2").exists()
+
+
+def test_a_merge_missing_a_shard_is_an_error_and_writes_nothing(tmp_path):
+    for i in (0, 2):
+        tool("convert", dataset_path("mini_D"), "--out", tmp_path / "shards", "--to", "rlds",
+             "--num-shards", 3, "--shard-index", i, "--quiet")
+    r = tool("merge", tmp_path / "shards", "--out", tmp_path / "merged", check=False)
+    assert r.returncode != 0 and "1" in r.stderr, r.stderr
+    assert not (tmp_path / "merged").exists() or not any((tmp_path / "merged").iterdir())

@@ -102,7 +102,12 @@ impl Episode {
 /// each step's annotation; recordings take the language of the latest-starting annotation that
 /// covers a step (LeRobot's rule), none where no annotation does.
 fn plan(s: &Split, o: &Options) -> Result<(Vec<Episode>, Vec<Annotation>, Vec<usize>)> {
-    let p = episodes::plan(s, &o.lang_folder, o.layout, TaskText::Instruction)?;
+    // (LeRobot's planner names its own flag in its errors)
+    let p =
+        episodes::plan(s, &o.lang_folder, o.layout, TaskText::Instruction).map_err(|mut e| {
+            e.detail = e.detail.replace("--lerobot-episodes", "--rlds-episodes");
+            e
+        })?;
     let pos: BTreeMap<usize, usize> = p
         .annotations
         .iter()

@@ -72,16 +72,11 @@ impl Writer {
 mod tests {
     use super::*;
 
-    /// CRC-32C's check value (RFC 3720, B.4: 32 bytes of zeros) and TensorFlow's mask of it
-    /// (`crc32c::Mask`, tensorflow/tsl/lib/hash/crc32c.h).
+    /// CRC-32C's check value (RFC 3720, B.4: 32 bytes of zeros): Castagnoli's polynomial, not
+    /// zip's CRC-32.
     #[test]
-    fn crc_is_castagnolis_masked_as_tensorflow_masks_it() {
+    fn crc_is_castagnolis() {
         assert_eq!(crc32c::crc32c(&[0u8; 32]), 0x8a91_36aa);
-        let c: u32 = 0x8a91_36aa;
-        assert_eq!(
-            masked_crc(&[0u8; 32]),
-            ((c >> 15) | (c << 17)).wrapping_add(0xa282_ead8)
-        );
     }
 
     /// The bytes TensorFlow's `tf.io.TFRecordWriter` writes for one record `b"hello"`.
