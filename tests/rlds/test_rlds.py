@@ -316,3 +316,15 @@ def test_a_merge_missing_a_shard_is_an_error_and_writes_nothing(tmp_path):
     r = tool("merge", tmp_path / "shards", "--out", tmp_path / "merged", check=False)
     assert r.returncode != 0 and "1" in r.stderr, r.stderr
     assert not (tmp_path / "merged").exists() or not any((tmp_path / "merged").iterdir())
+
+
+def test_benchmark_smoke():
+    """bench/rlds.py --smoke: calvin-tool and the TFDS GeneratorBasedBuilder baseline both write
+    mini_D, and TFDS reads the same steps from both (nothing timed)."""
+    import subprocess
+    import sys
+    env = dict(os.environ)
+    p = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[2] / "bench" / "rlds.py"), "--smoke"],
+                       capture_output=True, text=True, env=env)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "the same 775 steps" in p.stderr, p.stderr[-3000:]
