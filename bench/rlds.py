@@ -31,7 +31,7 @@ sys.path.insert(0, HERE)
 from run import run_once  # noqa: E402  (GNU time: seconds and peak RSS of one process)
 
 BEGIN, END = "<!-- rlds:begin (written by bench/rlds.py) -->", "<!-- rlds:end -->"
-TOOL = os.path.join(ROOT, "target", "release", "calvin-tool")
+TOOL = os.environ.get("CALVIN_TOOL", os.path.join(ROOT, "target", "release", "calvin-tool"))
 BASELINE = ("import sys; sys.path.insert(0, {base!r}); "
             "from calvin_baseline.calvin_baseline_dataset_builder import CalvinBaseline; "
             "CalvinBaseline(data_dir={out!r}).download_and_prepare()")
