@@ -331,13 +331,16 @@ def test_the_mean_in_stats_is_the_exact_mean(tmp_path):
 # --- 6. tests/run.sh runs every stage and sums them up -------------------------------------------
 
 def test_run_sh_runs_every_stage_and_ends_with_a_summary(tmp_path):
-    """A checkout whose pytest stage fails: the Slurm, training and benchmark stages run all the
+    """A checkout whose pytest stage fails: the Slurm, training, RLDS and benchmark stages run all the
     same, the summary names each stage's result and time, and the exit status is 1."""
     (tmp_path / "tests" / "training").mkdir(parents=True)
     (tmp_path / "bench").mkdir()
     shutil.copy(REPO / "tests" / "run.sh", tmp_path / "tests" / "run.sh")
     log = tmp_path / "ran.log"
     (tmp_path / "tests" / "training" / "run.sh").write_text(f"echo training >> {log}\n")
+    (tmp_path / "tests" / "rlds").mkdir()
+    (tmp_path / "tests" / "rlds" / "run.sh").write_text(
+        f"if [ \"$1\" = --venv-only ]; then exit 0; fi\necho rlds CALVIN_TOOL=$CALVIN_TOOL >> {log}\n")
     (tmp_path / ".venv" / "bin").mkdir(parents=True)
     py = tmp_path / ".venv" / "bin" / "python"
     py.write_text(f"""#!/bin/bash
@@ -365,15 +368,16 @@ exit 9
     assert ran[0] == "cargo test --release --locked"
     # pytest got the tests' own copy of the binary, not target/release's
     assert ran[1] == f"pytest CALVIN_TOOL={tmp_path}/target/tests-bin/calvin-tool", ran
-    assert ran[2:] == ["training", "bench", "archive"], ran
+    assert ran[2:] == ["training", f"rlds CALVIN_TOOL={tmp_path}/target/tests-bin/calvin-tool", "bench", "archive"], ran
     summary = p.stderr.split("tests/run.sh: summary", 1)[1].splitlines()
     names = ["cargo test", "pytest tests/python", "Slurm test", "training (tests/training/run.sh)",
-             "benchmark smoke (bench/run.py)", "benchmark smoke (bench/archive.py)"]
+             "rlds (tests/rlds/run.sh)", "benchmark smoke (bench/run.py)", "benchmark smoke (bench/archive.py)"]
     lines = {n: next(l for l in summary if l.strip().startswith(n + " ")) for n in names}
     assert "ok" in lines["cargo test"] and lines["cargo test"].rstrip().endswith(" s")
     assert "FAILED (exit 3)" in lines["pytest tests/python"]
     assert "skipped: needs root" in lines["Slurm test"]
     assert " ok " in lines["training (tests/training/run.sh)"]
+    assert " ok " in lines["rlds (tests/rlds/run.sh)"]
     assert " ok " in lines["benchmark smoke (bench/run.py)"]
     assert p.stderr.rstrip().endswith("tests/run.sh: FAILED (a stage above failed)")
     # all passing: exit 0
