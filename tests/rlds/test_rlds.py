@@ -328,3 +328,18 @@ def test_benchmark_smoke():
                        capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "the same 775 steps" in p.stderr, p.stderr[-3000:]
+
+
+@pytest.mark.parametrize("level", ["balanced", "high"])
+def test_every_png_level_decodes_to_the_same_pixels(converted, level):
+    fast = converted("mini_D")
+    other = converted("mini_D", "annotations", "--rlds-png", level)
+    a, b = load(fast, "val")[1], load(other, "val")[1]
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+        for u, v in zip(x["steps"], y["steps"]):
+            for k in ("rgb_static", "rgb_gripper"):
+                np.testing.assert_array_equal(u["observation"][k], v["observation"][k])
+    # a different encoding (smaller files), not the same bytes
+    size = lambda out: sum(p.stat().st_size for p in (out / BUILDER).glob("calvin-val.*"))  # noqa: E731
+    assert size(other) < size(fast)

@@ -96,6 +96,9 @@ pub struct Args {
     /// RLDS: a split's TFRecord files roll at about this many MB (TFDS writes shards of 64 MB to 1 GB)
     #[arg(long, default_value_t = 256.0, value_parser = cli::positive_f64)]
     pub rlds_shard_mb: f64,
+    /// RLDS: PNG compression of the camera images (lossless at every level)
+    #[arg(long, value_enum, default_value = "fast")]
+    pub rlds_png: crate::sink::rlds::Png,
     /// LeRobot: files per chunk folder (LeRobot's default)
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(1..))]
     pub lerobot_chunk_size: u64,

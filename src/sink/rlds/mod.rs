@@ -72,6 +72,29 @@ pub struct Options {
     pub lang_folder: String,
     /// A split's files roll before the episode that would take one past this many bytes.
     pub shard_bytes: u64,
+    pub png: Png,
+}
+
+/// `--rlds-png`: the PNG compression (lossless at every level; only size and speed differ).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Png {
+    /// fdeflate, tuned for PNG: ~5x faster to write than balanced, ~15 % larger (docs/BENCHMARKS.md)
+    Fast,
+    /// zlib-style deflate: about the size TFDS's own encoder (libpng) writes
+    Balanced,
+    /// slower still, a little smaller
+    High,
+}
+
+impl From<Png> for png::Compression {
+    fn from(p: Png) -> png::Compression {
+        match p {
+            Png::Fast => png::Compression::Fast,
+            Png::Balanced => png::Compression::Balanced,
+            Png::High => png::Compression::High,
+        }
+    }
 }
 
 /// One RLDS episode: frames `first..=last` of recording `recording`, and per step the
@@ -255,6 +278,7 @@ impl Sink for RldsSink {
             anns: &anns,
             emb_dim: self.emb_dim,
             layout: self.opts.layout,
+            png: self.opts.png,
         };
         let mut files: Vec<tfrecord::Writer> = Vec::new();
         let mut done = Done::default();
@@ -338,6 +362,7 @@ impl Sink for RldsSink {
             json!({
                 "builder_dir": format!("{TARGET}/{NAME}/{VERSION}"),
                 "episodes": self.opts.layout,
+                "png": self.opts.png,
                 "lang_folder": self.opts.lang_folder,
                 "language_embedding": self.emb_dim,
                 "splits": self.done.iter().map(|(n, d)| (n.clone(), json!({"episodes": d.shard_lengths.iter().sum::<u64>(), "steps": d.steps, "files": d.shard_lengths.len()}))).collect::<serde_json::Map<_, _>>(),
@@ -525,6 +550,7 @@ struct Ctx<'a> {
     anns: &'a [Annotation],
     emb_dim: Option<usize>,
     layout: Layout,
+    png: Png,
 }
 
 /// An episode's example and the values its statistics take.
@@ -535,8 +561,8 @@ struct Encoded {
     state: Vec<f32>,
 }
 
-/// A camera frame as PNG (RGB8, the png crate's default filter and compression).
-fn png(key: Key, rgb: &[u8], frame: &Path) -> Result<Vec<u8>> {
+/// A camera frame as PNG (RGB8, the png crate's adaptive filter, `--rlds-png`'s compression).
+fn png(key: Key, rgb: &[u8], level: Png, frame: &Path) -> Result<Vec<u8>> {
     let (h, w) = (key.shape[0] as u32, key.shape[1] as u32);
     if rgb.len() != (h * w * 3) as usize {
         return Err(Error::new(
@@ -548,6 +574,7 @@ fn png(key: Key, rgb: &[u8], frame: &Path) -> Result<Vec<u8>> {
     let mut enc = png::Encoder::new(&mut out, w, h);
     enc.set_color(png::ColorType::Rgb);
     enc.set_depth(png::BitDepth::Eight);
+    enc.set_compression(level.into());
     let err = |e: png::EncodingError| Error::new(frame, format!("PNG encoding: {e}"));
     let mut wr = enc.write_header().map_err(err)?;
     wr.write_image_data(rgb).map_err(err)?;
@@ -573,8 +600,8 @@ impl Ctx<'_> {
                     .map(|(f, im)| {
                         let p = npz::frame_file(self.dir, f.frame);
                         Ok([
-                            png(CAMERAS[0].1, &im[0], &p)?,
-                            png(CAMERAS[1].1, &im[1], &p)?,
+                            png(CAMERAS[0].1, &im[0], self.png, &p)?,
+                            png(CAMERAS[1].1, &im[1], self.png, &p)?,
                         ])
                     })
                     .collect::<Result<_>>()?;
