@@ -99,20 +99,26 @@ def main():
     try:
         ours, theirs = os.path.join(work, "ours"), os.path.join(work, "tfds")
         ours_cmd = [TOOL, "convert", data, "--to", "rlds", "--out", ours, "-q", "--force"]
+        bal = os.path.join(work, "ours-balanced")
+        bal_cmd = [TOOL, "convert", data, "--to", "rlds", "--rlds-png", "balanced", "--out", bal, "-q", "--force"]
         base_cmd = [sys.executable, "-c", BASELINE.format(base=os.path.join(HERE, "rlds_baseline"), out=theirs)]
         env = dict(os.environ, CALVIN_RLDS_BENCH_DATA=data, TF_CPP_MIN_LOG_LEVEL="2")
         clear = lambda: shutil.rmtree(theirs, ignore_errors=True)  # noqa: E731  (TFDS skips a built dataset)
         if runs == 0:
             subprocess.run(ours_cmd, check=True)
+            subprocess.run(bal_cmd, check=True)
             clear()
             subprocess.run(base_cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            rows = [("ours", 0.0, 0.0), ("tfds", 0.0, 0.0)]
+            rows = [("ours", 0.0, 0.0), ("balanced", 0.0, 0.0), ("tfds", 0.0, 0.0)]
         else:
-            rows = [("ours",) + timed(ours_cmd, runs), ("tfds",) + timed(base_cmd, runs, env=env, before=clear)]
+            rows = [("ours",) + timed(ours_cmd, runs), ("balanced",) + timed(bal_cmd, runs),
+                    ("tfds",) + timed(base_cmd, runs, env=env, before=clear)]
         ours_dir = os.path.join(ours, "rlds", "calvin", "1.0.0")
+        bal_dir = os.path.join(bal, "rlds", "calvin", "1.0.0")
         theirs_dir = os.path.join(theirs, "calvin_baseline", "1.0.0")
         steps = same_steps(ours_dir, theirs_dir)
-        sizes = {"ours": size(ours_dir), "tfds": size(theirs_dir)}
+        assert same_steps(bal_dir, theirs_dir) == steps
+        sizes = {"ours": size(ours_dir), "balanced": size(bal_dir), "tfds": size(theirs_dir)}
         for label, t, rss in rows:
             print(f"{label:6} {t:8.2f} s {rss:7.0f} MiB {sizes[label] / 1e6:8.1f} MB", file=sys.stderr)
         if a.smoke:
@@ -141,9 +147,10 @@ def render(rows, a, sizes, steps, data, info):
     lines = [f"Measured {datetime.date.today()} on {platform.machine()}, {os.cpu_count()} cores, "
              f"{a.frames:,} frames (~245 KB each, {src / 1e9:.2f} GB of npz), {eps} annotation episodes, "
              f"{steps:,} steps, median of {a.runs} warm runs, by `bench/rlds.py`.", "",
-             "| | s | steps/s | peak RSS | output | ratio |", "|---|---:|---:|---:|---:|---:|"]
+             "| | s | steps/s | peak RSS | output | speed-up |", "|---|---:|---:|---:|---:|---:|"]
     t_base = dict((r[0], r[1]) for r in rows)["tfds"]
-    names = {"ours": "`calvin-tool convert --to rlds`",
+    names = {"ours": "`calvin-tool convert --to rlds` (`--rlds-png fast`, the default)",
+             "balanced": "`calvin-tool convert --to rlds --rlds-png balanced`",
              "tfds": "TFDS `GeneratorBasedBuilder` (bench/rlds_baseline, as CALVIN's public builder)"}
     for label, t, rss in rows:
         lines.append(f"| {names[label]} | {t:.2f} | {steps / t:,.0f} | {rss:.0f} MiB | "

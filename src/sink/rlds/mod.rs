@@ -25,7 +25,7 @@ use serde_json::{json, Value};
 
 use super::output::Output;
 use super::{Feed, Sink, Written};
-use crate::error::{Error, Result};
+use crate::error::{Error, IoContext, Result};
 use crate::model::{Annotation, Frame, Shard};
 use crate::sink::lerobot::episodes::{self, Layout, TaskText};
 use crate::source::calvin::npz::{self, Key};
@@ -248,83 +248,13 @@ impl Sink for RldsSink {
     }
 
     fn split(&mut self, feed: &dyn Feed, out: &Output) -> Result<Vec<Written>> {
-        let s = feed.split();
-        let FrameStore::Npz(dir) = &s.store else {
-            unreachable!("checked")
-        };
-        let (eps, anns, unannotated) = plan(s, &self.opts)?;
-        if !unannotated.is_empty() {
-            let frames: u64 = unannotated.iter().map(|&i| s.episodes[i].len()).sum();
-            eprintln!(
-                "warning: {}: {} of {} recordings ({frames} frames) have no language annotation and are left out of the annotations layout (--rlds-episodes recordings keeps every frame)",
-                s.name,
-                unannotated.len(),
-                s.episodes.len()
-            );
-        }
-        self.shard = feed.shard();
-        let lengths: Vec<u64> = eps.iter().map(Episode::len).collect();
-        let (e0, e1) = match self.shard {
-            Some(sh) => crate::sink::lerobot::segments::share(&lengths, sh),
-            None => (0, eps.len()),
-        };
-        let root = builder_dir(out.dir());
-        crate::fsx::create_dir_all(&root)?;
-        let split = tfds_split(&s.name).to_string();
-        let bar = feed.bar(lengths[e0..e1].iter().sum(), "rlds steps");
-        let ctx = Ctx {
-            s,
-            dir,
-            anns: &anns,
-            emb_dim: self.emb_dim,
-            layout: self.opts.layout,
-            png: self.opts.png,
-        };
-        let mut files: Vec<tfrecord::Writer> = Vec::new();
-        let mut done = Done::default();
-        let mut k = e0;
-        while k < e1 {
-            // the next group: episodes up to GROUP_STEPS steps (at least one)
-            let mut end = k + 1;
-            let mut steps = lengths[k];
-            while end < e1 && steps + lengths[end] <= GROUP_STEPS {
-                steps += lengths[end];
-                end += 1;
+        // Name files where they will be (OUT/...), not in the staging folder that is about to go.
+        self.write_split(feed, out).map_err(|mut e| {
+            if let Some(rel) = e.path.as_ref().and_then(|p| p.strip_prefix(out.dir()).ok()) {
+                e.path = Some(out.final_dir().join(rel));
             }
-            let encoded: Vec<Encoded> = eps[k..end]
-                .par_iter()
-                .map(|e| ctx.encode(e))
-                .collect::<Result<_>>()?;
-            for e in encoded {
-                let framed = e.example.len() as u64 + 16;
-                let roll = files
-                    .last()
-                    .is_none_or(|w| w.records > 0 && w.bytes + framed > self.opts.shard_bytes);
-                if roll {
-                    let n = files.len();
-                    files.push(tfrecord::Writer::create(
-                        &root.join(file_name(&split, n, 0)),
-                    )?);
-                }
-                files.last_mut().expect("file").push(&e.example)?;
-                self.totals.episode(&e.action, &e.state);
-                done.steps += e.steps;
-                bar.inc(e.steps);
-            }
-            k = end;
-        }
-        bar.finish_and_clear();
-        // The files' names are known once they are counted.
-        let count = files.len();
-        let mut written = Vec::with_capacity(count);
-        for (i, w) in files.into_iter().enumerate() {
-            let (path, records, bytes) = w.finish(&root.join(file_name(&split, i, count)))?;
-            done.shard_lengths.push(records);
-            done.num_bytes += bytes;
-            written.push(Written::of(&path, records)?);
-        }
-        self.done.push((split, done));
-        Ok(written)
+            e
+        })
     }
 
     fn finish(&mut self, _splits: &[&Split], out: &Output) -> Result<Vec<Written>> {
@@ -368,6 +298,98 @@ impl Sink for RldsSink {
                 "splits": self.done.iter().map(|(n, d)| (n.clone(), json!({"episodes": d.shard_lengths.iter().sum::<u64>(), "steps": d.steps, "files": d.shard_lengths.len()}))).collect::<serde_json::Map<_, _>>(),
             }),
         ))
+    }
+}
+
+impl RldsSink {
+    /// One split's share of episodes into its TFRecord files (`Sink::split`).
+    fn write_split(&mut self, feed: &dyn Feed, out: &Output) -> Result<Vec<Written>> {
+        let s = feed.split();
+        let FrameStore::Npz(dir) = &s.store else {
+            unreachable!("checked")
+        };
+        let (eps, anns, unannotated) = plan(s, &self.opts)?;
+        if !unannotated.is_empty() {
+            let frames: u64 = unannotated.iter().map(|&i| s.episodes[i].len()).sum();
+            eprintln!(
+                "warning: {}: {} of {} recordings ({frames} frames) have no language annotation and are left out of the annotations layout (--rlds-episodes recordings keeps every frame)",
+                s.name,
+                unannotated.len(),
+                s.episodes.len()
+            );
+        }
+        self.shard = feed.shard();
+        let lengths: Vec<u64> = eps.iter().map(Episode::len).collect();
+        let (e0, e1) = match self.shard {
+            Some(sh) => crate::sink::lerobot::segments::share(&lengths, sh),
+            None => (0, eps.len()),
+        };
+        let root = builder_dir(out.dir());
+        crate::fsx::create_dir_all(&root)?;
+        let split = tfds_split(&s.name).to_string();
+        let bar = feed.bar(lengths[e0..e1].iter().sum(), "rlds steps");
+        let ctx = Ctx {
+            s,
+            dir,
+            anns: &anns,
+            emb_dim: self.emb_dim,
+            layout: self.opts.layout,
+            png: self.opts.png,
+        };
+        // The open file, and the closed ones under their temporary names.
+        let mut open: Option<tfrecord::Writer> = None;
+        let mut closed: Vec<(PathBuf, u64, u64)> = Vec::new();
+        let mut done = Done::default();
+        let mut k = e0;
+        while k < e1 {
+            // the next group: episodes up to GROUP_STEPS steps (at least one)
+            let mut end = k + 1;
+            let mut steps = lengths[k];
+            while end < e1 && steps + lengths[end] <= GROUP_STEPS {
+                steps += lengths[end];
+                end += 1;
+            }
+            let encoded: Vec<Encoded> = eps[k..end]
+                .par_iter()
+                .map(|e| ctx.encode(e))
+                .collect::<Result<_>>()?;
+            for e in encoded {
+                let framed = e.example.len() as u64 + 16;
+                if open
+                    .as_ref()
+                    .is_some_and(|w| w.bytes + framed > self.opts.shard_bytes)
+                {
+                    closed.push(open.take().expect("open").close()?);
+                }
+                if open.is_none() {
+                    let n = closed.len();
+                    open = Some(tfrecord::Writer::create(
+                        &root.join(file_name(&split, n, 0)),
+                    )?);
+                }
+                open.as_mut().expect("open").push(&e.example)?;
+                self.totals.episode(&e.action, &e.state);
+                done.steps += e.steps;
+                bar.inc(e.steps);
+            }
+            k = end;
+        }
+        if let Some(w) = open {
+            closed.push(w.close()?);
+        }
+        bar.finish_and_clear();
+        // The files' names are known once they are counted.
+        let count = closed.len();
+        let mut written = Vec::with_capacity(count);
+        for (i, (tmp, records, bytes)) in closed.into_iter().enumerate() {
+            let path = root.join(file_name(&split, i, count));
+            std::fs::rename(&tmp, &path).at(&path)?;
+            done.shard_lengths.push(records);
+            done.num_bytes += bytes;
+            written.push(Written::of(&path, records)?);
+        }
+        self.done.push((split, done));
+        Ok(written)
     }
 }
 

@@ -53,9 +53,9 @@ impl Writer {
         Ok(())
     }
 
-    /// Flush and rename to `final_path` (its name is known only when the split's files are
-    /// counted: `-of-MMMMM`).
-    pub fn finish(self, final_path: &Path) -> Result<(PathBuf, u64, u64)> {
+    /// Flush and close; the file stays under its temporary name (returned, with its records and
+    /// bytes) until the split's files are counted and named `-of-MMMMM`.
+    pub fn close(self) -> Result<(PathBuf, u64, u64)> {
         let Writer {
             tmp,
             file,
@@ -63,8 +63,7 @@ impl Writer {
             bytes,
         } = self;
         file.into_inner().map_err(|e| e.into_error()).at(&tmp)?;
-        std::fs::rename(&tmp, final_path).at(final_path)?;
-        Ok((final_path.to_path_buf(), records, bytes))
+        Ok((tmp, records, bytes))
     }
 }
 
