@@ -26,9 +26,10 @@ def dataset_path(name):
     return FIXTURES / name
 
 
-def tool(*args, check=True):
+def tool(*args, check=True, env=None):
     exe = os.environ.get("CALVIN_TOOL", str(REPO / "target" / "release" / "calvin-tool"))
-    p = subprocess.run([exe, *map(str, args)], capture_output=True, text=True)
+    p = subprocess.run([exe, *map(str, args)], capture_output=True, text=True,
+                       env=None if env is None else dict(os.environ, **env))
     if check and p.returncode != 0:
         raise AssertionError(f"calvin-tool {' '.join(map(str, args))} exited {p.returncode}:\n{p.stderr}")
     return p

@@ -343,3 +343,19 @@ def test_every_png_level_decodes_to_the_same_pixels(converted, level):
     # a different encoding (smaller files), not the same bytes
     size = lambda out: sum(p.stat().st_size for p in (out / BUILDER).glob("calvin-val.*"))  # noqa: E731
     assert size(other) < size(fast)
+
+
+def test_a_slurm_array_task_takes_its_shard_from_the_environment(converted, tmp_path):
+    """Inside a Slurm array (tasks 1-3), no flags: SLURM_ARRAY_TASK_ID - MIN of COUNT."""
+    for task in (1, 2, 3):
+        tool("convert", dataset_path("mini_D"), "--out", tmp_path / "shards", "--to", "rlds", "--quiet",
+             env={"SLURM_ARRAY_TASK_ID": str(task), "SLURM_ARRAY_TASK_MIN": "1", "SLURM_ARRAY_TASK_COUNT": "3"})
+    assert sorted(p.name for p in (tmp_path / "shards").iterdir() if p.is_dir()) == [
+        f"shard-{i:04d}-of-0003" for i in range(3)]
+    tool("merge", tmp_path / "shards", "--out", tmp_path / "merged", "--quiet")
+    single = converted("mini_D")
+    for split in ("train", "val"):
+        records = lambda root: [r.numpy() for f in sorted((root / BUILDER).glob(f"calvin-{split}.*"))  # noqa: E731
+                                for r in tf.data.TFRecordDataset(str(f))]
+        assert records(tmp_path / "merged") == records(single)
+    assert builder_bytes(tmp_path / "merged")["dataset_statistics.json"] == builder_bytes(single)["dataset_statistics.json"]
