@@ -161,15 +161,15 @@ def test_shard_lengths_add_up_and_files_are_tfds_named(converted, name, tmp_path
         assert got == [(w["first"], w["annotation"]) for w in want]
 
 
-def expected_features(emb_dim=384):
+def expected_features(emb_dim=384, image_format="png"):
     """The features as TFDS itself describes them (docs/rlds.md's table, as a FeaturesDict)."""
     F = tfds.features
     vec = lambda n, doc=None: F.Tensor(shape=(n,), dtype=np.float32, doc=doc)
     return F.FeaturesDict({
         "steps": F.Dataset({
             "observation": F.FeaturesDict({
-                "rgb_static": F.Image(shape=(200, 200, 3), dtype=np.uint8, encoding_format="png"),
-                "rgb_gripper": F.Image(shape=(84, 84, 3), dtype=np.uint8, encoding_format="png"),
+                "rgb_static": F.Image(shape=(200, 200, 3), dtype=np.uint8, encoding_format=image_format),
+                "rgb_gripper": F.Image(shape=(84, 84, 3), dtype=np.uint8, encoding_format=image_format),
                 "state": vec(15),
                 "scene_obs": vec(24),
             }),
@@ -359,3 +359,34 @@ def test_a_slurm_array_task_takes_its_shard_from_the_environment(converted, tmp_
                                 for r in tf.data.TFRecordDataset(str(f))]
         assert records(tmp_path / "merged") == records(single)
     assert builder_bytes(tmp_path / "merged")["dataset_statistics.json"] == builder_bytes(single)["dataset_statistics.json"]
+
+
+@pytest.mark.parametrize("name", ["mini_D", "sim_sample"])
+def test_jpeg_images_are_as_close_as_tensorflows_own_jpeg(converted, name):
+    """--rlds-image-format jpeg: TFDS's Image feature with encoding_format="jpeg"; each decoded
+    image is within TensorFlow's own encode_jpeg (quality 95, TFDS's) error of the npz's pixels, and
+    everything else is the PNG output's."""
+    out = converted(name, "annotations", "--rlds-image-format", "jpeg")
+    got = json.loads((out / BUILDER / "features.json").read_text())
+    assert strip_docs(got) == strip_docs(json_format.MessageToDict(expected_features(image_format="jpeg").to_proto()))
+    png = converted(name)
+    folder = splits(dataset_path(name))["validation"]
+    a, b = load(out, "val")[1], load(png, "val")[1]
+    assert len(a) == len(b) > 0
+    worst = 0.0
+    for x, y in zip(a, b):
+        assert int(x["episode_metadata"]["first_frame"]) == int(y["episode_metadata"]["first_frame"])
+        for i, (u, v) in enumerate(zip(x["steps"], y["steps"])):
+            for k in ("action", "abs_action", "language_instruction", "is_last", "reward"):
+                assert np.array_equal(u[k], v[k]), k
+            assert np.array_equal(u["observation"]["state"], v["observation"]["state"])
+            z = npz(folder, int(x["episode_metadata"]["first_frame"]) + i)
+            for k in ("rgb_static", "rgb_gripper"):
+                img = u["observation"][k]
+                assert img.shape == z[k].shape and img.dtype == np.uint8
+                ours = np.abs(img.astype(int) - z[k]).mean()
+                tf_img = tf.io.decode_jpeg(tf.io.encode_jpeg(z[k], quality=95)).numpy()
+                theirs = np.abs(tf_img.astype(int) - z[k]).mean()
+                assert ours <= 1.15 * theirs + 0.1, (k, ours, theirs)
+                worst = max(worst, ours)
+    assert worst > 0  # lossy: not the PNG's pixels

@@ -96,6 +96,9 @@ pub struct Args {
     /// RLDS: a split's TFRecord files roll at about this many MB (TFDS writes shards of 64 MB to 1 GB)
     #[arg(long, default_value_t = 256.0, value_parser = cli::positive_f64)]
     pub rlds_shard_mb: f64,
+    /// RLDS: camera images as PNG (lossless) or JPEG (quality 95, as TFDS writes JPEG; lossy)
+    #[arg(long, value_enum, default_value = "png")]
+    pub rlds_image_format: crate::sink::rlds::ImageFormat,
     /// RLDS: PNG compression of the camera images (lossless at every level)
     #[arg(long, value_enum, default_value = "fast")]
     pub rlds_png: crate::sink::rlds::Png,

@@ -73,7 +73,31 @@ pub struct Options {
     /// A split's files roll before the episode that would take one past this many bytes.
     pub shard_bytes: u64,
     pub png: Png,
+    pub image_format: ImageFormat,
 }
+
+/// `--rlds-image-format`: how the camera images are stored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImageFormat {
+    /// lossless (the default): every pixel the npz's
+    Png,
+    /// JPEG at quality 95 with 4:2:0 chroma, what TFDS's own `Image(encoding_format="jpeg")`
+    /// writes (`tf.image.encode_jpeg`'s defaults): smaller, lossy
+    Jpeg,
+}
+
+impl ImageFormat {
+    fn name(self) -> &'static str {
+        match self {
+            ImageFormat::Png => "png",
+            ImageFormat::Jpeg => "jpeg",
+        }
+    }
+}
+
+/// TFDS's default JPEG quality (`tf.image.encode_jpeg`).
+pub const JPEG_QUALITY: u8 = 95;
 
 /// `--rlds-png`: the PNG compression (lossless at every level; only size and speed differ).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -262,7 +286,10 @@ impl Sink for RldsSink {
         crate::fsx::create_dir_all(&root)?;
         let mut written = Vec::new();
         let features = root.join("features.json");
-        crate::sink::write_text(&features, &tfds_json(&features_json(self.emb_dim)))?;
+        crate::sink::write_text(
+            &features,
+            &tfds_json(&features_json(self.emb_dim, self.opts.image_format)),
+        )?;
         written.push(Written::of(&features, 0)?);
         if self.shard.is_some() {
             let (rec, values) = self.totals.shard_record(&root.join(stats::SHARD_VALUES))?;
@@ -292,6 +319,7 @@ impl Sink for RldsSink {
             json!({
                 "builder_dir": format!("{TARGET}/{NAME}/{VERSION}"),
                 "episodes": self.opts.layout,
+                "image_format": self.opts.image_format,
                 "png": self.opts.png,
                 "lang_folder": self.opts.lang_folder,
                 "language_embedding": self.emb_dim,
@@ -335,6 +363,7 @@ impl RldsSink {
             emb_dim: self.emb_dim,
             layout: self.opts.layout,
             png: self.opts.png,
+            format: self.opts.image_format,
         };
         // The open file, and the closed ones under their temporary names.
         let mut open: Option<tfrecord::Writer> = None;
@@ -481,10 +510,10 @@ fn text(doc: &str) -> Value {
     json!({"pythonClassName": "tensorflow_datasets.core.features.text_feature.Text", "text": {}, "description": doc})
 }
 
-fn image(key: Key, doc: &str) -> Value {
+fn image(key: Key, format: ImageFormat, doc: &str) -> Value {
     json!({
         "pythonClassName": "tensorflow_datasets.core.features.image_feature.Image",
-        "image": {"shape": {"dimensions": key.shape.iter().map(|d| d.to_string()).collect::<Vec<_>>()}, "dtype": "uint8", "encodingFormat": "png"},
+        "image": {"shape": {"dimensions": key.shape.iter().map(|d| d.to_string()).collect::<Vec<_>>()}, "dtype": "uint8", "encodingFormat": format.name()},
         "description": doc,
     })
 }
@@ -501,13 +530,17 @@ fn dict(features: Vec<(&str, Value)>) -> Value {
 }
 
 /// `features.json`: the one list of the dataset's features (docs/rlds.md names each).
-fn features_json(emb_dim: Option<usize>) -> Value {
+fn features_json(emb_dim: Option<usize>, format: ImageFormat) -> Value {
+    let how = match format {
+        ImageFormat::Png => "lossless PNG",
+        ImageFormat::Jpeg => "JPEG quality 95 (lossy)",
+    };
     let mut steps = vec![
         (
             "observation",
             dict(vec![
-                ("rgb_static", image(CAMERAS[0].1, "Static camera RGB (CALVIN rgb_static), lossless PNG.")),
-                ("rgb_gripper", image(CAMERAS[1].1, "Gripper camera RGB (CALVIN rgb_gripper), lossless PNG.")),
+                ("rgb_static", image(CAMERAS[0].1, format, &format!("Static camera RGB (CALVIN rgb_static), {how}."))),
+                ("rgb_gripper", image(CAMERAS[1].1, format, &format!("Gripper camera RGB (CALVIN rgb_gripper), {how}."))),
                 ("state", vector(15, "CALVIN robot_obs: TCP position (3), TCP orientation euler (3), gripper opening width (1), joint angles (7), gripper action (1).")),
                 ("scene_obs", vector(24, "CALVIN scene_obs as stored: sliding door, drawer, button, switch, lightbulb, green light (6), then 3 blocks x (position 3, euler 3) in the scene's own slot order.")),
             ]),
@@ -573,6 +606,7 @@ struct Ctx<'a> {
     emb_dim: Option<usize>,
     layout: Layout,
     png: Png,
+    format: ImageFormat,
 }
 
 /// An episode's example and the values its statistics take.
@@ -604,7 +638,34 @@ fn png(key: Key, rgb: &[u8], level: Png, frame: &Path) -> Result<Vec<u8>> {
     Ok(out)
 }
 
+/// A camera frame as JPEG (RGB, quality 95, 4:2:0).
+fn jpeg(key: Key, rgb: &[u8], frame: &Path) -> Result<Vec<u8>> {
+    let (h, w) = (key.shape[0] as u16, key.shape[1] as u16);
+    let mut out = Vec::with_capacity(rgb.len() / 8);
+    let mut enc = jpeg_encoder::Encoder::new(&mut out, JPEG_QUALITY);
+    enc.set_sampling_factor(jpeg_encoder::SamplingFactor::F_2_2);
+    enc.encode(rgb, w, h, jpeg_encoder::ColorType::Rgb)
+        .map_err(|e| Error::new(frame, format!("JPEG encoding: {e}")))?;
+    Ok(out)
+}
+
 impl Ctx<'_> {
+    fn image(&self, key: Key, rgb: &[u8], frame: &Path) -> Result<Vec<u8>> {
+        match self.format {
+            ImageFormat::Png => png(key, rgb, self.png, frame),
+            ImageFormat::Jpeg => {
+                let (h, w) = (key.shape[0] as usize, key.shape[1] as usize);
+                if rgb.len() != h * w * 3 {
+                    return Err(Error::new(
+                        frame,
+                        format!("{}: {} bytes, not a {h}x{w}x3 image", key.name, rgb.len()),
+                    ));
+                }
+                jpeg(key, rgb, frame)
+            }
+        }
+    }
+
     fn encode(&self, e: &Episode) -> Result<Encoded> {
         let n = e.len() as usize;
         let mut frames: Vec<Frame> = Vec::with_capacity(n);
@@ -622,8 +683,8 @@ impl Ctx<'_> {
                     .map(|(f, im)| {
                         let p = npz::frame_file(self.dir, f.frame);
                         Ok([
-                            png(CAMERAS[0].1, &im[0], self.png, &p)?,
-                            png(CAMERAS[1].1, &im[1], self.png, &p)?,
+                            self.image(CAMERAS[0].1, &im[0], &p)?,
+                            self.image(CAMERAS[1].1, &im[1], &p)?,
                         ])
                     })
                     .collect::<Result<_>>()?;
