@@ -88,8 +88,10 @@ def main():
     a = p.parse_args()
     if not os.path.exists(TOOL):
         subprocess.run(["cargo", "build", "--release", "--quiet"], cwd=ROOT, check=True)
+    splits = ["training", "validation"]
     if a.smoke:
-        data, runs = os.path.join(ROOT, "fixtures", "mini_D"), 0
+        # mini_D's validation split: a few seconds for the baseline
+        data, runs, splits = os.path.join(ROOT, "fixtures", "mini_D"), 0, ["validation"]
     else:
         data, runs = f"/tmp/calvin-bench-{a.frames}", a.runs
         if not os.path.isdir(data):
@@ -98,18 +100,20 @@ def main():
     work = tempfile.mkdtemp(prefix="calvin-rlds-bench-")
     try:
         ours, theirs = os.path.join(work, "ours"), os.path.join(work, "tfds")
-        ours_cmd = [TOOL, "convert", data, "--to", "rlds", "--out", ours, "-q", "--force"]
+        sel = ["--splits", ",".join(splits)]
+        ours_cmd = [TOOL, "convert", data, "--to", "rlds", "--out", ours, "-q", "--force"] + sel
         bal = os.path.join(work, "ours-balanced")
-        bal_cmd = [TOOL, "convert", data, "--to", "rlds", "--rlds-png", "balanced", "--out", bal, "-q", "--force"]
+        bal_cmd = [TOOL, "convert", data, "--to", "rlds", "--rlds-png", "balanced", "--out", bal, "-q", "--force"] + sel
         base_cmd = [sys.executable, "-c", BASELINE.format(base=os.path.join(HERE, "rlds_baseline"), out=theirs)]
-        env = dict(os.environ, CALVIN_RLDS_BENCH_DATA=data, TF_CPP_MIN_LOG_LEVEL="2")
+        env = dict(os.environ, CALVIN_RLDS_BENCH_DATA=data, CALVIN_RLDS_BENCH_SPLITS=",".join(splits),
+                   TF_CPP_MIN_LOG_LEVEL="2")
         clear = lambda: shutil.rmtree(theirs, ignore_errors=True)  # noqa: E731  (TFDS skips a built dataset)
         if runs == 0:
+            # (the smoke run leaves `balanced` out: tests/rlds checks every PNG level's pixels)
             subprocess.run(ours_cmd, check=True)
-            subprocess.run(bal_cmd, check=True)
             clear()
             subprocess.run(base_cmd, check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            rows = [("ours", 0.0, 0.0), ("balanced", 0.0, 0.0), ("tfds", 0.0, 0.0)]
+            rows = [("ours", 0.0, 0.0), ("tfds", 0.0, 0.0)]
         else:
             rows = [("ours",) + timed(ours_cmd, runs), ("balanced",) + timed(bal_cmd, runs),
                     ("tfds",) + timed(base_cmd, runs, env=env, before=clear)]
@@ -117,8 +121,10 @@ def main():
         bal_dir = os.path.join(bal, "rlds", "calvin", "1.0.0")
         theirs_dir = os.path.join(theirs, "calvin_baseline", "1.0.0")
         steps = same_steps(ours_dir, theirs_dir)
-        assert same_steps(bal_dir, theirs_dir) == steps
-        sizes = {"ours": size(ours_dir), "balanced": size(bal_dir), "tfds": size(theirs_dir)}
+        sizes = {"ours": size(ours_dir), "tfds": size(theirs_dir)}
+        if runs:
+            assert same_steps(bal_dir, theirs_dir) == steps
+            sizes["balanced"] = size(bal_dir)
         for label, t, rss in rows:
             print(f"{label:6} {t:8.2f} s {rss:7.0f} MiB {sizes[label] / 1e6:8.1f} MB", file=sys.stderr)
         if a.smoke:

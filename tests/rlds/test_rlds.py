@@ -320,14 +320,16 @@ def test_a_merge_missing_a_shard_is_an_error_and_writes_nothing(tmp_path):
 
 def test_benchmark_smoke():
     """bench/rlds.py --smoke: calvin-tool and the TFDS GeneratorBasedBuilder baseline both write
-    mini_D, and TFDS reads the same steps from both (nothing timed)."""
+    mini_D's validation split, and TFDS reads the same steps from both (nothing timed)."""
     import subprocess
     import sys
     env = dict(os.environ)
     p = subprocess.run([sys.executable, str(Path(__file__).resolve().parents[2] / "bench" / "rlds.py"), "--smoke"],
                        capture_output=True, text=True, env=env)
     assert p.returncode == 0, p.stderr[-3000:]
-    assert "the same 775 steps" in p.stderr, p.stderr[-3000:]
+    want, _ = reference(dataset_path("mini_D") / "validation", "annotations")
+    steps = sum(w["last"] - w["first"] + 1 for w in want)
+    assert f"the same {steps} steps" in p.stderr, p.stderr[-3000:]
 
 
 @pytest.mark.parametrize("level", ["balanced", "high"])

@@ -2,7 +2,8 @@
 public RLDS builder is (hyy02/calvin_rlds_builder: one example per language annotation, each step's
 npz opened with np.load, TFDS encoding the images to PNG and writing the TFRecords on one core), with
 the features of `calvin-tool convert --to rlds` and their flags set right, so that both write the
-same dataset. The data folder is $CALVIN_RLDS_BENCH_DATA (a CALVIN split root)."""
+same dataset. The data folder is $CALVIN_RLDS_BENCH_DATA (a CALVIN root), the splits
+$CALVIN_RLDS_BENCH_SPLITS (default training,validation)."""
 import os
 
 import numpy as np
@@ -43,9 +44,10 @@ class CalvinBaseline(tfds.core.GeneratorBasedBuilder):
 
     def _split_generators(self, dl_manager):
         root = os.environ["CALVIN_RLDS_BENCH_DATA"]
+        wanted = os.environ.get("CALVIN_RLDS_BENCH_SPLITS", "training,validation").split(",")
         return {name: self._generate_examples(os.path.join(root, split))
                 for split, name in (("training", "train"), ("validation", "val"))
-                if os.path.exists(os.path.join(root, split, "lang_annotations", "auto_lang_ann.npy"))}
+                if split in wanted and os.path.exists(os.path.join(root, split, "lang_annotations", "auto_lang_ann.npy"))}
 
     def _generate_examples(self, path):
         ann = np.load(os.path.join(path, "lang_annotations", "auto_lang_ann.npy"), allow_pickle=True).item()
