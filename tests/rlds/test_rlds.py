@@ -56,9 +56,10 @@ def annotations(folder):
             for i, (s, e) in enumerate(a["info"]["indx"])]
 
 
-def reference(folder, layout):
+def reference(folder, layout, max_steps=1000):
     """The split's RLDS episodes as numpy sees them: metadata and, per step, its frame id and
-    language annotation (index into annotations(), or None)."""
+    language annotation (index into annotations(), or None). Recordings are cut into episodes of at
+    most max_steps (--rlds-max-steps)."""
     recs, scenes = recordings(folder)
     anns = annotations(folder)
     rec_of = lambda f: next(k for k, (s, e) in enumerate(recs) if s <= f <= e)
@@ -77,7 +78,10 @@ def reference(folder, layout):
                     continue
                 for f in range(max(a, s), min(b, e + 1)):
                     lang[f - s] = i
-            eps.append(dict(first=s, last=e, scene=scenes[k], task="", annotation=-1, language=lang))
+            for c in range(s, e + 1, max_steps):
+                last = min(c + max_steps - 1, e)
+                eps.append(dict(first=c, last=last, scene=scenes[k], task="", annotation=-1,
+                                language=lang[c - s:last - s + 1]))
     return eps, anns
 
 
@@ -96,9 +100,20 @@ def load(out, split):
 @pytest.mark.parametrize("layout", LAYOUTS)
 @pytest.mark.parametrize("name", DATASETS)
 def test_every_step_equals_the_npz(converted, name, layout):
-    out = converted(name, layout)
+    check_steps(converted(name, layout), name, layout)
+
+
+@pytest.mark.parametrize("name", ["mini_D", "sim_sample"])
+def test_recordings_are_cut_at_max_steps(converted, name):
+    out = converted(name, "recordings", "--rlds-max-steps", "30")
+    check_steps(out, name, "recordings", 30)
+    b = tfds.builder_from_directory(str(out / BUILDER))
+    assert max(len(e["steps"]) for e in tfds.as_numpy(b.as_dataset(split="train"))) == 30
+
+
+def check_steps(out, name, layout, max_steps=1000):
     for calvin_split, folder in splits(dataset_path(name)).items():
-        want, anns = reference(folder, layout)
+        want, anns = reference(folder, layout, max_steps)
         b, got = load(out, TFDS_SPLIT[calvin_split])
         assert b.info.splits[TFDS_SPLIT[calvin_split]].num_examples == len(want)
         assert len(got) == len(want)

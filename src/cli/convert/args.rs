@@ -93,6 +93,10 @@ pub struct Args {
     /// RLDS: one episode per language annotation, or per CALVIN recording (every frame)
     #[arg(long, value_enum, default_value = "annotations")]
     pub rlds_episodes: lerobot::episodes::Layout,
+    /// RLDS, recordings layout: a recording becomes episodes of at most this many steps (an
+    /// episode is one tf.train.Example, which protobuf caps at 2 GB: ~36,000 steps); 0: whole
+    #[arg(long, default_value_t = 1000)]
+    pub rlds_max_steps: u64,
     /// RLDS: a split's TFRecord files roll at about this many MB (TFDS writes shards of 64 MB to 1 GB)
     #[arg(long, default_value_t = 256.0, value_parser = cli::positive_f64)]
     pub rlds_shard_mb: f64,

@@ -3,7 +3,7 @@
 //!  [--images raw|none] [--tactile] [--mcap-max-frames N] [--mcap-compression zstd|lz4|none]
 //!  [--lerobot-episodes annotations|recordings] [--lerobot-task instruction|name]
 //!  [--rlds-episodes annotations|recordings] [--rlds-shard-mb MB] [--rlds-png fast|balanced|high]
-//!  [--rlds-image-format png|jpeg]
+//!  [--rlds-image-format png|jpeg] [--rlds-max-steps N]
 //!  [--lerobot-action relative|absolute] [--lerobot-version 3.0|2.1] [--lerobot-segment-frames N]
 //!  [--jobs N] [--video-codec C --video-crf N --video-pix-fmt F ...] [--num-shards N --shard-index I]`
 //!
@@ -143,6 +143,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
             shard_bytes: (a.rlds_shard_mb * (1u64 << 20) as f64) as u64,
             png: a.rlds_png,
             image_format: a.rlds_image_format,
+            max_steps: a.rlds_max_steps,
         })));
     }
     if has(Target::Parquet) {
@@ -225,7 +226,7 @@ fn fingerprint(a: &Args) -> Value {
         "calvin": [&a.keys, a.frames, a.scenes.iter().map(|s| s.letter()).collect::<Vec<_>>(), a.allow_empty],
         "mcap_compression": format!("{:?}", a.mcap_compression).to_lowercase(),
         "mcap_zstd_level": a.mcap_zstd_level,
-        "rlds": [a.rlds_episodes, a.rlds_shard_mb, a.rlds_png, a.rlds_image_format],
+        "rlds": [a.rlds_episodes, a.rlds_shard_mb, a.rlds_png, a.rlds_image_format, a.rlds_max_steps],
         "lerobot": {
             "episodes": a.lerobot_episodes,
             "task": a.lerobot_task,

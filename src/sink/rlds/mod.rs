@@ -74,6 +74,8 @@ pub struct Options {
     pub shard_bytes: u64,
     pub png: Png,
     pub image_format: ImageFormat,
+    /// Recordings layout: a recording is cut into episodes of at most this many steps (0: whole).
+    pub max_steps: u64,
 }
 
 /// `--rlds-image-format`: how the camera images are stored.
@@ -161,10 +163,31 @@ fn plan(s: &Split, o: &Options) -> Result<(Vec<Episode>, Vec<Annotation>, Vec<us
         .enumerate()
         .map(|(k, a)| (a.index, k))
         .collect();
-    let eps = p
-        .episodes
-        .iter()
-        .map(|e| {
+    // A recording longer than --rlds-max-steps is cut into consecutive episodes of at most that
+    // many steps: one episode is one tf.train.Example, which protobuf caps at 2 GB.
+    let max = match o.max_steps {
+        0 => u64::MAX,
+        n => n,
+    };
+    let pieces = p.episodes.iter().flat_map(|e| {
+        let cut = if e.annotation.is_some() {
+            u64::MAX
+        } else {
+            max
+        };
+        let n = (e.last - e.first) / cut.max(1) + 1;
+        (0..n).map(move |k| {
+            let first = e.first + k * cut;
+            (e, first, (first.saturating_add(cut - 1)).min(e.last))
+        })
+    });
+    let eps = pieces
+        .map(|(e, first, last)| {
+            let e = &episodes::Episode {
+                first,
+                last,
+                ..e.clone()
+            };
             let annotation = e.annotation.and_then(|i| pos.get(&i).copied());
             let language = match annotation {
                 Some(k) => vec![(0, Some(k))],
@@ -320,6 +343,7 @@ impl Sink for RldsSink {
                 "builder_dir": format!("{TARGET}/{NAME}/{VERSION}"),
                 "episodes": self.opts.layout,
                 "image_format": self.opts.image_format,
+                "max_steps": self.opts.max_steps,
                 "png": self.opts.png,
                 "lang_folder": self.opts.lang_folder,
                 "language_embedding": self.emb_dim,
