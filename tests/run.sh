@@ -68,7 +68,7 @@ stage "training (tests/training/run.sh)" bash tests/training/run.sh
 # The RLDS export (docs/rlds.md) read by TensorFlow Datasets, in a venv of its own with
 # tensorflow-cpu and tensorflow-datasets (tests/rlds/run.sh makes it; 1.8 GB): skipped with the
 # reason where it cannot be made (no network, no python3 venv).
-if RLDS_WHY=$(bash tests/rlds/run.sh --venv-only 2>&1); then
+if RLDS_WHY=$(bash tests/rlds/run.sh --venv-only 2>&1 | tee /dev/stderr); then
   stage "rlds (tests/rlds/run.sh)" env CALVIN_TOOL="$TOOL" bash tests/rlds/run.sh
 else
   skipped "rlds (tests/rlds/run.sh)" "${RLDS_WHY##*$'\n'}"
