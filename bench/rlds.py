@@ -100,7 +100,7 @@ def main():
     work = tempfile.mkdtemp(prefix="calvin-rlds-bench-")
     try:
         ours, theirs = os.path.join(work, "ours"), os.path.join(work, "tfds")
-        sel = ["--splits", ",".join(splits)]
+        sel = ["--splits", ",".join(splits)] if a.smoke else []
         ours_cmd = [TOOL, "convert", data, "--to", "rlds", "--out", ours, "-q", "--force"] + sel
         bal = os.path.join(work, "ours-balanced")
         bal_cmd = [TOOL, "convert", data, "--to", "rlds", "--rlds-png", "balanced", "--out", bal, "-q", "--force"] + sel
