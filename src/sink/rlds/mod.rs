@@ -641,7 +641,7 @@ struct Encoded {
     state: Vec<f32>,
 }
 
-/// A camera frame as PNG (RGB8, the png crate's adaptive filter, `--rlds-png`'s compression).
+/// A camera frame as PNG (RGB8; the filter and deflate the png crate pairs with `--rlds-png`'s level).
 fn png(key: Key, rgb: &[u8], level: Png, frame: &Path) -> Result<Vec<u8>> {
     let (h, w) = (key.shape[0] as u32, key.shape[1] as u32);
     if rgb.len() != (h * w * 3) as usize {
