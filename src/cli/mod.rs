@@ -29,6 +29,18 @@ pub struct Reading {
     /// an unnamed file beside OUT
     #[arg(long, global = true, default_value_t = 512, value_name = "MIB")]
     pub stream_memory_mb: u64,
+    /// DATASET http(s)://: range requests in flight at once (docs/http.md)
+    #[arg(long, global = true, default_value_t = 8, value_parser = positive, value_name = "N")]
+    pub connections: usize,
+    /// DATASET http(s)://: where the bytes fetched are kept, so that a rerun fetches only the
+    /// rest (default: $XDG_CACHE_HOME/calvin-tool/http, else ~/.cache/calvin-tool/http)
+    #[arg(long, global = true, value_name = "DIR")]
+    pub cache: Option<std::path::PathBuf>,
+    /// DATASET http(s)://: read each frame's state vectors from the first bytes of its member
+    /// (where CALVIN's writer puts them), checked by their CRC-32s; the whole member when they
+    /// are not there. A later duplicate of a state member is not seen (docs/http.md)
+    #[arg(long, global = true)]
+    pub state_prefix: bool,
 }
 
 impl Reading {
@@ -51,6 +63,12 @@ impl Reading {
         }
         crate::source::zip::expect_sha256(self.sha256.clone());
         crate::source::zip::stream::set_memory_limit(self.stream_memory_mb.saturating_mul(1 << 20));
+        crate::source::http::configure(crate::source::http::Settings {
+            connections: self.connections,
+            cache: self.cache.clone(),
+            state_prefix: self.state_prefix,
+            quiet: false,
+        });
         Ok(())
     }
 }

@@ -5,6 +5,7 @@
 
 pub mod calvin;
 pub mod describe;
+pub mod http;
 pub mod mcap;
 pub mod parquet;
 pub mod skip;
@@ -270,6 +271,11 @@ impl Dataset {
             ds.check_names()?;
             return Ok(ds);
         }
+        if http::is_url(path) {
+            let ds = zip::open_url(path)?;
+            ds.check_names()?;
+            return Ok(ds);
+        }
         if std::fs::symlink_metadata(path).is_err() {
             // A folder inside an archive (`task_D_D.zip/task_D_D/validation`), as our manifests
             // name an archive's dataset.
@@ -514,6 +520,9 @@ impl Split {
                 let mut start = first;
                 while start <= last {
                     let end = (start + chunk - 1).min(last);
+                    // A remote archive fetches this chunk and the next ahead (no-op on disk).
+                    self.tree
+                        .will_need(dir, start, (end + chunk).min(last), start == first);
                     let frames: Vec<Frame> = (start..=end)
                         .into_par_iter()
                         // A bug tripped by one frame is an error naming that frame's file.

@@ -33,6 +33,23 @@ const ZIP64_EOCD_LEN: u64 = 56;
 /// A zip problem, phrased for the user (the caller names the file).
 pub type ZResult<T> = std::result::Result<T, String>;
 
+/// Bytes at an offset, from several threads at once: a file (`pread`), or an archive behind a
+/// URL (`source::http`, HTTP range requests through a local cache). Both zip readers read
+/// through this, so an archive on a server is read exactly as one on disk.
+pub trait ReadAt: Send + Sync {
+    fn read_exact_at(&self, buf: &mut [u8], at: u64) -> std::io::Result<()>;
+    /// Byte ranges `[start, end)` about to be read, in the order they will be: a remote
+    /// source fetches them ahead, several at a time (`now`: before what was announced earlier,
+    /// a reader is about to wait for them). A file ignores it (the kernel reads ahead).
+    fn will_need(&self, _ranges: &[(u64, u64)], _now: bool) {}
+}
+
+impl ReadAt for std::fs::File {
+    fn read_exact_at(&self, buf: &mut [u8], at: u64) -> std::io::Result<()> {
+        std::os::unix::fs::FileExt::read_exact_at(self, buf, at)
+    }
+}
+
 pub fn u16_at(b: &[u8], i: usize) -> u16 {
     u16::from_le_bytes([b[i], b[i + 1]])
 }

@@ -9,8 +9,6 @@
 //! (`savez`) members, CRC-32 verified. Whole members are inflated by libdeflate; npy headers alone
 //! (`validate --headers-only`) by flate2's streaming zlib-rs, which can stop after a few bytes.
 
-use std::fs::File;
-use std::os::unix::fs::FileExt;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -19,7 +17,7 @@ use flate2::{Decompress, FlushDecompress};
 use crate::error::{Error, Result};
 
 use crate::source::zipfmt::{
-    self, u16_at, u32_at, EndRecord, Extent, CENTRAL_SIG, EOCD_SEARCH, LOCAL_SIG,
+    self, u16_at, u32_at, EndRecord, Extent, ReadAt, CENTRAL_SIG, EOCD_SEARCH, LOCAL_SIG,
 };
 const LOCAL_FIXED: usize = zipfmt::LOCAL_FIXED as usize;
 /// A CALVIN npz has 10 members; anything with this many is not an npz we read.
@@ -53,7 +51,7 @@ pub struct Archive {
 /// Where an npz's bytes are: a file of its own, a STORED member of an outer zip (a window of
 /// that file, shared between threads: `pread` needs no lock), or memory (an inflated member).
 pub enum Bytes {
-    File { file: Arc<File>, base: u64 },
+    File { file: Arc<dyn ReadAt>, base: u64 },
     Mem(Vec<u8>),
 }
 

@@ -149,6 +149,30 @@ pub fn frame_id(file_name: &str) -> Option<u64> {
     digits.parse().ok()
 }
 
+/// A frame from its four state members' bytes ([`STATE`] order), each checked against its key;
+/// errors name `path`.
+pub fn state_frame(path: &Path, frame: u64, bufs: &[Vec<u8>]) -> Result<Frame> {
+    let mut f = Frame {
+        frame,
+        robot_obs: [0.0; 15],
+        scene_obs: [0.0; 24],
+        actions: [0.0; 7],
+        rel_actions: [0.0; 7],
+    };
+    let fill = |key: Key, buf: &[u8], out: &mut [f64]| -> Result<()> {
+        let n = Npy::parse(buf)
+            .map_err(|e| Error::new(path, format!("{}.npy: {}", key.name, e.detail)))?;
+        key.check(&n.header).map_err(|e| Error::new(path, e))?;
+        n.fill_f64(out)
+            .map_err(|e| Error::new(path, format!("{}.npy: {}", key.name, e.detail)))
+    };
+    fill(ROBOT_OBS, &bufs[0], &mut f.robot_obs)?;
+    fill(SCENE_OBS, &bufs[1], &mut f.scene_obs)?;
+    fill(ACTIONS, &bufs[2], &mut f.actions)?;
+    fill(REL_ACTIONS, &bufs[3], &mut f.rel_actions)?;
+    Ok(f)
+}
+
 pub fn frame_file(dir: &Path, frame: u64) -> PathBuf {
     dir.join(format!("episode_{frame:07}.npz"))
 }
@@ -283,11 +307,6 @@ impl Npz {
     }
 
     /// A member checked against its key, into `out` (its length is the key's shape).
-    fn fill_f64(&self, key: Key, buf: &[u8], out: &mut [f64]) -> Result<()> {
-        self.parse(key, buf)?
-            .fill_f64(out)
-            .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
-    }
 
     /// A member checked against its key, as f64.
     pub fn vector(&mut self, key: Key) -> Result<Vec<f64>> {
@@ -336,18 +355,7 @@ impl Npz {
 
     /// A frame's state from the buffers of [`STATE`], as [`Npz::members`] returns them.
     pub fn frame_from(&self, frame: u64, bufs: &[Vec<u8>]) -> Result<Frame> {
-        let mut f = Frame {
-            frame,
-            robot_obs: [0.0; 15],
-            scene_obs: [0.0; 24],
-            actions: [0.0; 7],
-            rel_actions: [0.0; 7],
-        };
-        self.fill_f64(ROBOT_OBS, &bufs[0], &mut f.robot_obs)?;
-        self.fill_f64(SCENE_OBS, &bufs[1], &mut f.scene_obs)?;
-        self.fill_f64(ACTIONS, &bufs[2], &mut f.actions)?;
-        self.fill_f64(REL_ACTIONS, &bufs[3], &mut f.rel_actions)?;
-        Ok(f)
+        state_frame(&self.path, frame, bufs)
     }
 
     /// The four state vectors: all a state-only command needs (no image is inflated).

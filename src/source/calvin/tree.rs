@@ -225,9 +225,37 @@ impl Tree {
         }
     }
 
+    /// Frames `first..=last` of `dir` are about to be read for their state vectors: a remote
+    /// archive fetches them ahead (their first bytes with `--state-prefix`). `now`: before
+    /// anything announced earlier.
+    pub fn will_need(&self, dir: &Path, first: u64, last: u64, now: bool) {
+        let Tree::Zip(z) = self else { return };
+        if !z.remote {
+            return;
+        }
+        let Some(n) = self.name(dir) else { return };
+        let frames = z.index.frames(&n);
+        let lo = frames.partition_point(|&(f, _)| (f as u64) < first);
+        let hi = frames.partition_point(|&(f, _)| (f as u64) <= last);
+        let ms: Vec<u32> = frames[lo..hi].iter().map(|&(_, m)| m).collect();
+        let prefix = crate::source::http::state_prefix().then_some(crate::source::http::STATE_PREFIX);
+        z.will_need(&ms, prefix, now);
+    }
+
     /// The state vectors of one frame.
     pub fn read_frame(&self, dir: &Path, frame: u64) -> Result<Frame> {
         match self {
+            Tree::Zip(z) if z.remote && crate::source::http::state_prefix() => {
+                let m = self.member(dir, frame)?;
+                let path = npz::frame_file(dir, frame);
+                match z
+                    .state_prefix(m, crate::source::http::STATE_PREFIX)
+                    .map_err(|e| Error::new(&path, e))?
+                {
+                    Some(bufs) => npz::state_frame(&path, frame, &bufs),
+                    None => self.npz(dir, frame)?.frame(frame),
+                }
+            }
             Tree::Stream(s) => {
                 let m = self.member(dir, frame)?;
                 s.frame(m, frame)
@@ -242,6 +270,7 @@ impl Tree {
         match self {
             Tree::Disk => "folder".into(),
             Tree::Zip(z) if z.truncated.is_some() => "zip archive (truncated)".into(),
+            Tree::Zip(z) if z.remote => "zip archive over HTTP".into(),
             Tree::Zip(_) => "zip archive".into(),
             Tree::Stream(_) => "zip archive from a pipe".into(),
         }

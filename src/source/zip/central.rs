@@ -1,14 +1,28 @@
 //! The central directory of a large archive: the end record (and its zip64 record and locator),
 //! then the directory itself read through a 1 MiB buffer, never whole (ABC's is ~230 MB).
 
-use std::fs::File;
-use std::io::{BufReader, Read, Seek, SeekFrom};
-use std::os::unix::fs::FileExt;
+use std::io::{BufReader, Read};
 
 use super::{u16_at, u32_at, Index, Member, ZResult, CENTRAL_SIG, ENCRYPTED, LOCAL_FIXED};
-use crate::source::zipfmt::{self, EndRecord, Extent, CENTRAL_FIXED, EOCD_SEARCH};
+use crate::source::zipfmt::{self, EndRecord, Extent, ReadAt, CENTRAL_FIXED, EOCD_SEARCH};
 
-fn read_at(file: &File, len: u64, at: u64, n: u64) -> ZResult<Vec<u8>> {
+/// `n` bytes from `at` of a [`ReadAt`], as a reader.
+struct Window<'a> {
+    src: &'a dyn ReadAt,
+    at: u64,
+    end: u64,
+}
+
+impl Read for Window<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> std::io::Result<usize> {
+        let n = (buf.len() as u64).min(self.end - self.at) as usize;
+        self.src.read_exact_at(&mut buf[..n], self.at)?;
+        self.at += n as u64;
+        Ok(n)
+    }
+}
+
+fn read_at(file: &dyn ReadAt, len: u64, at: u64, n: u64) -> ZResult<Vec<u8>> {
     if at.checked_add(n).is_none_or(|e| e > len) {
         return Err(format!(
             "record at byte {at} (+{n}) beyond the end ({len} bytes)"
@@ -21,17 +35,26 @@ fn read_at(file: &File, len: u64, at: u64, n: u64) -> ZResult<Vec<u8>> {
 }
 
 /// Where the central directory is; `None` without an end record.
-pub fn locate(file: &File, len: u64) -> ZResult<Option<EndRecord>> {
-    let start = len - EOCD_SEARCH.min(len);
-    let tail = read_at(file, len, start, len - start)?;
-    let Some(e) = zipfmt::find_end(&tail, start) else {
+pub fn locate(file: &dyn ReadAt, len: u64) -> ZResult<Option<EndRecord>> {
+    // The last 16 KiB first (an archive without a long comment has its end record there):
+    // over HTTP, the whole 64 KiB search would cost `info` several percent of a small archive.
+    let near = len - (16u64 << 10).min(len);
+    let mut start = near;
+    let mut tail = read_at(file, len, start, len - start)?;
+    let mut found = zipfmt::find_end(&tail, start);
+    if found.is_none() && len - near < EOCD_SEARCH.min(len) {
+        start = len - EOCD_SEARCH.min(len);
+        tail = read_at(file, len, start, len - start)?;
+        found = zipfmt::find_end(&tail, start);
+    }
+    let Some(e) = found else {
         return Ok(None);
     };
     EndRecord::parse(&tail, start, e, len, |at, n| read_at(file, len, at, n)).map(Some)
 }
 
 /// Members in central-directory order, their names into `index`; `None`: no end record.
-pub fn read(file: &File, len: u64, index: &mut Index) -> ZResult<Option<Vec<Member>>> {
+pub fn read(file: &dyn ReadAt, len: u64, index: &mut Index) -> ZResult<Option<Vec<Member>>> {
     let Some(EndRecord {
         entries: count,
         cd_offset: offset,
@@ -41,10 +64,21 @@ pub fn read(file: &File, len: u64, index: &mut Index) -> ZResult<Option<Vec<Memb
     else {
         return Ok(None);
     };
-    let mut f = file.try_clone().map_err(|e| format!("cannot read: {e}"))?;
-    f.seek(SeekFrom::Start(offset))
-        .map_err(|e| format!("seek failed: {e}"))?;
-    let mut r = BufReader::with_capacity(1 << 20, f.take(size));
+    if offset.checked_add(size).is_none_or(|e| e > len) {
+        return Err(format!(
+            "central directory at byte {offset} (+{size}) beyond the end ({len} bytes)"
+        ));
+    }
+    // A remote archive fetches the directory ahead, several ranges at once (ABC's is ~230 MB).
+    file.will_need(&[(offset, offset + size)], true);
+    let mut r = BufReader::with_capacity(
+        1 << 20,
+        Window {
+            src: file,
+            at: offset,
+            end: offset + size,
+        },
+    );
     let mut members = Vec::with_capacity(count as usize);
     let mut fixed = [0u8; CENTRAL_FIXED as usize];
     let mut var = Vec::new();

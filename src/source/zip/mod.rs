@@ -18,8 +18,6 @@ pub mod stream;
 pub mod verify;
 
 use std::collections::{BTreeMap, HashMap};
-use std::fs::File;
-use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -28,7 +26,7 @@ use crate::source::calvin::archive::{self, Archive, Bytes};
 use crate::source::calvin::npz;
 
 pub(crate) use crate::source::zipfmt::{
-    u16_at, u32_at, u64_at, ZResult, CENTRAL_SIG, DESCRIPTOR_SIG, EOCD_SIG, LOCAL_FIXED, LOCAL_SIG,
+    u16_at, u32_at, u64_at, ReadAt, ZResult, CENTRAL_SIG, DESCRIPTOR_SIG, EOCD_SIG, LOCAL_FIXED, LOCAL_SIG,
     ZIP64_EOCD_SIG,
 };
 
@@ -55,6 +53,38 @@ pub struct Member {
 }
 
 pub const ENCRYPTED: u16 = u16::MAX;
+/// Bytes of a local header's extra field fetched with it before it is read (numpy's zip64 field
+/// is 20, Info-ZIP's timestamps and ids 28).
+pub const LOCAL_EXTRA_GUESS: u64 = 64;
+/// `--state-prefix`: at most this much of a frame's npz is inflated from its prefix.
+const PREFIX_OUT: u64 = 256 << 10;
+
+/// The four state members (in [`npz::STATE`] order), inflated and CRC-checked, from the first
+/// bytes of an npz: its local headers walked from byte 0 until all four were read. `None` when
+/// the bytes end first (or are not an npz's members): the caller reads the whole npz. Of two
+/// copies of a member within the bytes the later is kept, as numpy reads it.
+pub fn state_members(npz_prefix: &[u8]) -> Option<Vec<Vec<u8>>> {
+    let mut s = scan::Scanner::new(scan::Pipe(std::io::BufReader::new(npz_prefix)));
+    let mut got: Vec<Option<Vec<u8>>> = vec![None; npz::STATE.len()];
+    while got.iter().any(Option::is_none) {
+        let Ok(Ok(mut h)) = s.next_header() else {
+            return None;
+        };
+        let key = npz::STATE
+            .iter()
+            .position(|k| h.name.strip_suffix(".npy") == Some(k.name));
+        let want = match key {
+            Some(k) => scan::Want::Data(npz::STATE[k].byte_limit()),
+            None => scan::Want::Skip,
+        };
+        match (s.data(&mut h, want), key) {
+            (Ok(Some(Ok(bytes))), Some(k)) => got[k] = Some(bytes),
+            (Ok(Some(Ok(_))), None) => {}
+            _ => return None,
+        }
+    }
+    got.into_iter().collect()
+}
 
 /// Where a truncated archive ends and what that means.
 #[derive(Debug, Clone)]
@@ -212,8 +242,10 @@ impl Index {
 /// An archive opened for random access.
 pub struct Zip {
     pub path: PathBuf,
-    file: Arc<File>,
+    file: Arc<dyn ReadAt>,
     pub len: u64,
+    /// Read over HTTP (`source::http`): a URL, not a file.
+    pub remote: bool,
     pub members: Vec<Member>,
     pub index: Index,
     /// Set when the archive has no (readable) central directory: what the scan found.
@@ -241,7 +273,7 @@ impl Zip {
             .len();
         let file = Arc::new(file);
         let mut index = Index::default();
-        let (members, truncated) = match central::read(&file, len, &mut index) {
+        let (members, truncated) = match central::read(&*file, len, &mut index) {
             Ok(Some(members)) => (members, None),
             Ok(None) => {
                 index = Index::default();
@@ -256,10 +288,88 @@ impl Zip {
             path: path.to_path_buf(),
             file,
             len,
+            remote: false,
             members,
             index,
             truncated,
         })
+    }
+
+    /// An archive of `len` bytes behind `src` (a URL's ranges), named `path` in messages: its
+    /// central directory only (a file still being uploaded has none: refused, not scanned).
+    pub fn open_at(path: &Path, src: Arc<dyn ReadAt>, len: u64) -> Result<Zip> {
+        let mut index = Index::default();
+        let members = match central::read(&*src, len, &mut index) {
+            Ok(Some(members)) => members,
+            Ok(None) => {
+                return Err(Error::new(
+                    path,
+                    "not a complete zip archive: no end-of-central-directory record in its last 64 KiB (a file still being uploaded, or not a zip)",
+                ))
+            }
+            Err(e) => return Err(Error::new(path, format!("not a readable zip archive: {e}"))),
+        };
+        index.finish();
+        Ok(Zip {
+            path: path.to_path_buf(),
+            file: src,
+            len,
+            remote: true,
+            members,
+            index,
+            truncated: None,
+        })
+    }
+
+    /// Members `ms` are about to be read (frames of a chunk, in order): a remote archive
+    /// fetches them ahead, whole, or (`prefix`) their first `prefix` bytes of data.
+    pub fn will_need(&self, ms: &[u32], prefix: Option<u64>, now: bool) {
+        if !self.remote {
+            return;
+        }
+        let ranges: Vec<(u64, u64)> = ms
+            .iter()
+            .filter_map(|&m| self.members.get(m as usize))
+            .map(|m| {
+                // The local header: its fixed part, the name, and an extra field as numpy and
+                // Info-ZIP write it (a longer one costs one more small request).
+                let head = LOCAL_FIXED + m.name_len as u64 + LOCAL_EXTRA_GUESS;
+                let data = prefix.map_or(m.compressed, |p| p.min(m.compressed));
+                (m.local, (m.local + head + data).min(self.len))
+            })
+            .collect();
+        self.file.will_need(&ranges, now);
+    }
+
+    /// The state vectors of frame member `m` from the first bytes of its data alone
+    /// (`--state-prefix`): the member inflated as a stream until the npz's four state members
+    /// (CALVIN's writer puts them first) are read whole and CRC-checked. `None`: they are not
+    /// all within `prefix` bytes (or the member is not laid out so): read the whole member.
+    pub fn state_prefix(&self, m: u32, prefix: u64) -> ZResult<Option<Vec<Vec<u8>>>> {
+        let mem = self.members[m as usize];
+        check_limits(&mem, FRAME_LIMIT)?;
+        self.will_need(&[m], Some(prefix), true);
+        let at = self.data_at(&mem)?;
+        let raw = self.raw(at, prefix.min(mem.compressed))?;
+        let inner = match mem.method {
+            0 => raw,
+            _ => {
+                // What the prefix inflates to (a DEFLATE stream cut short is fine here); the
+                // state members of a CALVIN frame take ~1 KiB of it.
+                let mut out = vec![0u8; mem.size.min(PREFIX_OUT) as usize];
+                let mut d = flate2::Decompress::new(false);
+                if d
+                    .decompress(&raw, &mut out, flate2::FlushDecompress::None)
+                    .is_err()
+                {
+                    // Corrupt: the whole member's read says how.
+                    return Ok(None);
+                }
+                out.truncate(d.total_out() as usize);
+                out
+            }
+        };
+        Ok(state_members(&inner))
     }
 
     /// The offset of member `m`'s data, from its local header (whose name and extra field
@@ -297,7 +407,7 @@ impl Zip {
         Ok(at)
     }
 
-    fn raw(&self, at: u64, n: u64) -> ZResult<Vec<u8>> {
+    pub(crate) fn raw(&self, at: u64, n: u64) -> ZResult<Vec<u8>> {
         let mut buf = vec![0u8; n as usize];
         self.file
             .read_exact_at(&mut buf, at)
@@ -307,8 +417,11 @@ impl Zip {
 
     /// A member's bytes, whole and CRC-checked, refused above `limit` before allocating.
     pub fn read(&self, m: u32, limit: u64) -> ZResult<Vec<u8>> {
+        let mi = m;
         let m = self.members[m as usize];
         check_limits(&m, limit)?;
+        // Remote: header and data in one request.
+        self.will_need(&[mi], None, true);
         let at = self.data_at(&m)?;
         let raw = self.raw(at, m.compressed)?;
         let bytes = match m.method {
@@ -327,6 +440,19 @@ impl Zip {
         let mem = self.members[m as usize];
         check_limits(&mem, FRAME_LIMIT)?;
         if mem.method == 0 {
+            // Remote: the npz's own central directory (its last bytes) and the state members
+            // (its first) are read; the rest as asked.
+            if self.remote {
+                let head = LOCAL_FIXED + mem.name_len as u64 + LOCAL_EXTRA_GUESS;
+                let tail = mem.local + head + mem.compressed;
+                self.file.will_need(
+                    &[
+                        (mem.local, mem.local + head + 4096),
+                        (tail.saturating_sub(4096 + LOCAL_EXTRA_GUESS), tail),
+                    ],
+                    true,
+                );
+            }
             let base = self.data_at(&mem)?;
             return Archive::over(
                 Bytes::File {
@@ -537,6 +663,36 @@ pub fn open_archive(path: &Path, root: Option<&Path>) -> Result<crate::source::D
         }
         None => crate::source::calvin::tree::archive_root(&tree)?,
     };
+    crate::source::calvin::open_in(&tree, &root)
+}
+
+/// The CALVIN dataset inside the zip archive at `url` (`http://` or `https://`), read by ranges.
+pub fn open_url(url: &Path) -> Result<crate::source::Dataset> {
+    let path = url.to_path_buf();
+    let zip = {
+        let found = OPENED
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .iter()
+            .find(|(p, _)| *p == path)
+            .map(|(_, z)| z.clone());
+        match found {
+            Some(z) => z,
+            None => {
+                let s = url.to_str().ok_or_else(|| Error::new(url, "not a URL"))?;
+                let remote = crate::source::http::open(s)?;
+                let len = remote.len;
+                let z = Arc::new(Zip::open_at(url, remote, len)?);
+                OPENED
+                    .lock()
+                    .unwrap_or_else(|e| e.into_inner())
+                    .push((path, z.clone()));
+                z
+            }
+        }
+    };
+    let tree = crate::source::calvin::Tree::Zip(zip);
+    let root = crate::source::calvin::tree::archive_root(&tree)?;
     crate::source::calvin::open_in(&tree, &root)
 }
 

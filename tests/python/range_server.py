@@ -1,0 +1,198 @@
+"""A local HTTP server for DATASET http(s):// tests and bench/http.py: Python's ThreadingHTTPServer
+on 127.0.0.1 answering GET with single Range requests (206 + Content-Range, If-Range against an
+ETag made from the file's size and mtime, as nginx makes it), and counting what it sends.
+
+Knobs (attributes of `Server.knobs`, changeable while it runs):
+- latency: seconds slept before each answer;
+- throttle: bytes per second per connection (0: unlimited);
+- fail_first: answer 503 to this many requests first;
+- cut_first / cut_after: cut the body of this many 206 answers after `cut_after` bytes
+  (the connection closed, as a reset would);
+- ignore_range: answer 200 and the whole file to every request;
+- change_after: once this many body bytes were sent, the file is rewritten (new size, new ETag);
+- missing: answer 404 to every request;
+- redirect: a path answered 302 to the file's path.
+"""
+
+import os
+import threading
+import time
+from email.utils import formatdate
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+
+class Knobs:
+    def __init__(self):
+        self.latency = 0.0
+        self.throttle = 0
+        self.fail_first = 0
+        self.cut_first = 0
+        self.cut_after = 0
+        self.ignore_range = False
+        self.change_after = None
+        self.missing = False
+        self.redirect = None
+
+
+class Stats:
+    def __init__(self):
+        self.lock = threading.Lock()
+        self.bytes = 0
+        self.requests = 0
+        self.in_flight = 0
+        self.max_in_flight = 0
+        self.ranges = []
+
+    def __repr__(self):
+        return f"Stats(bytes={self.bytes}, requests={self.requests}, max_in_flight={self.max_in_flight})"
+
+
+def parse_range(h, size):
+    """`bytes=a-b` / `bytes=a-` / `bytes=-n` -> (first, last) inclusive, or None."""
+    if not h or not h.startswith("bytes=") or "," in h:
+        return None
+    a, _, b = h[6:].strip().partition("-")
+    if a == "":
+        n = int(b)
+        return (max(0, size - n), size - 1) if n > 0 else None
+    a = int(a)
+    b = int(b) if b else size - 1
+    if a >= size or b < a:
+        return "unsatisfiable"
+    return (a, min(b, size - 1))
+
+
+class Server:
+    """Serves `path` at `/<name>`; start() in a thread, stop() to shut down."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        self.name = "/" + self.path.name
+        self.knobs = Knobs()
+        self.stats = Stats()
+        self.changed = False
+        server = self
+
+        class Handler(BaseHTTPRequestHandler):
+            protocol_version = "HTTP/1.1"
+
+            def log_message(self, *a):
+                pass
+
+            def do_GET(self):
+                server.handle(self)
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}{self.name}"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+    def etag(self):
+        st = self.path.stat()
+        return f'"{st.st_mtime_ns:x}-{st.st_size:x}"', formatdate(st.st_mtime, usegmt=True)
+
+    def handle(self, h):
+        k, s = self.knobs, self.stats
+        with s.lock:
+            s.requests += 1
+            n = s.requests
+            s.in_flight += 1
+            s.max_in_flight = max(s.max_in_flight, s.in_flight)
+        try:
+            if k.latency:
+                time.sleep(k.latency)
+            self.answer(h, k, s, n)
+        except (BrokenPipeError, ConnectionResetError):
+            pass
+        finally:
+            with s.lock:
+                s.in_flight -= 1
+
+    def answer(self, h, k, s, n):
+        if k.redirect and h.path == k.redirect:
+            h.send_response(302)
+            h.send_header("Location", self.name)
+            h.send_header("Content-Length", "0")
+            h.end_headers()
+            return
+        if k.missing or h.path != self.name:
+            return self.status(h, 404)
+        if n <= k.fail_first:
+            return self.status(h, 503)
+        data = self.path.read_bytes()
+        size = len(data)
+        etag, modified = self.etag()
+        rng = None if k.ignore_range else parse_range(h.headers.get("Range"), size)
+        if_range = h.headers.get("If-Range")
+        if rng is not None and if_range and if_range not in (etag, modified):
+            rng = None
+        if rng == "unsatisfiable":
+            h.send_response(416)
+            h.send_header("Content-Range", f"bytes */{size}")
+            h.send_header("Content-Length", "0")
+            h.end_headers()
+            return
+        cut = None
+        if rng is None:
+            h.send_response(200)
+            body = data
+        else:
+            a, b = rng
+            body = data[a:b + 1]
+            h.send_response(206)
+            h.send_header("Content-Range", f"bytes {a}-{b}/{size}")
+            with s.lock:
+                s.ranges.append((a, b + 1))
+                if k.cut_first > 0:
+                    k.cut_first -= 1
+                    cut = k.cut_after
+        h.send_header("Content-Length", str(len(body)))
+        h.send_header("Content-Type", "application/zip")
+        h.send_header("ETag", etag)
+        h.send_header("Last-Modified", modified)
+        h.send_header("Accept-Ranges", "bytes")
+        if cut is not None:
+            h.send_header("Connection", "close")
+        h.end_headers()
+        if cut is not None:
+            body = body[:cut]
+        self.send(h, body, k, s)
+        if cut is not None:
+            h.close_connection = True
+
+    def send(self, h, body, k, s):
+        step = 16 << 10
+        t0 = time.monotonic()
+        sent = 0
+        for i in range(0, len(body), step):
+            piece = body[i:i + step]
+            h.wfile.write(piece)
+            sent += len(piece)
+            with s.lock:
+                s.bytes += len(piece)
+                change = k.change_after is not None and s.bytes >= k.change_after and not self.changed
+                if change:
+                    self.changed = True
+            if change:
+                # Another version of the file: longer, and a new mtime (so a new ETag).
+                self.path.write_bytes(self.path.read_bytes() + b"\0" * 4096)
+                st = self.path.stat()
+                os.utime(self.path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+            if k.throttle:
+                ahead = sent / k.throttle - (time.monotonic() - t0)
+                if ahead > 0:
+                    time.sleep(ahead)
+
+    def status(self, h, code):
+        h.send_response(code)
+        h.send_header("Content-Length", "0")
+        h.end_headers()
