@@ -76,8 +76,8 @@ def test_every_command_from_a_url_equals_the_zip_on_disk(tool, tmp_path, zips, k
     info_url = normalized_json((tmp_path / "url" / "info.json").read_bytes(), subs)
     assert info_url == info_zip
     # The Parquet holds real rows, read from the URL.
-    t = pq.read_table(tmp_path / "url" / "convert" / "parquet" / "frames")
-    assert t.num_rows == 340
+    parts = sorted((tmp_path / "url" / "convert" / "parquet" / "frames").rglob("*.parquet"))
+    assert sum(pq.ParquetFile(p).metadata.num_rows for p in parts) == 340
 
 
 def test_info_fetches_a_small_share_and_requests_overlap(tmp_path, zips):
@@ -133,7 +133,8 @@ def test_a_killed_run_resumes_from_its_cache(tmp_path, zips):
         p.wait()
         first = srv.stats.bytes
         assert first < size, "the run ended before it was killed"
-        assert not (tmp_path / "out").exists()
+        # SIGKILL leaves the run's staging folder (docs/reliability.md), no output in OUT.
+        assert not (tmp_path / "out" / "manifest.json").exists()
         srv.knobs.throttle = 0
         p = subprocess.run(cmd, capture_output=True, text=True)
         assert p.returncode == 0, p.stderr
