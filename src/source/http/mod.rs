@@ -344,6 +344,25 @@ fn read_full(r: &mut impl std::io::Read, buf: &mut [u8]) -> std::result::Result<
     Ok(())
 }
 
+/// Put `r` at the front of the queue. When an announced range holds its start, the rest of
+/// that range comes forward with it: a reader waiting for one frame of a chunk has the
+/// frames after it fetched in the same pieces, not one small request per frame.
+fn bring_forward(queue: &mut VecDeque<(u64, u64)>, r: (u64, u64)) {
+    let (a, b) = r;
+    match queue.iter().position(|&(s, e)| s <= a && a < e) {
+        Some(i) => {
+            let (s, e) = queue[i];
+            if s < a {
+                queue[i] = (s, a);
+            } else {
+                queue.remove(i);
+            }
+            queue.push_front((a, e.max(b)));
+        }
+        None => queue.push_front(r),
+    }
+}
+
 /// `[a, b)` without the parts of `taken` (sorted or not).
 fn subtract(gaps: Vec<(u64, u64)>, taken: &[(u64, u64)]) -> Vec<(u64, u64)> {
     let mut out = gaps;
@@ -576,7 +595,7 @@ impl ReadAt for Remote {
             if !asked {
                 // What a reader waits for goes first.
                 for g in gaps.into_iter().rev() {
-                    sh.queue.push_front(g);
+                    bring_forward(&mut sh.queue, g);
                 }
                 asked = true;
                 self.cv.notify_all();
@@ -595,8 +614,14 @@ impl ReadAt for Remote {
     }
 
     fn will_need(&self, ranges: &[(u64, u64)], now: bool) {
+        // By offset: a chunk is read whole whatever the order, and an archive made by `zip -r`
+        // holds an episode's frames in directory order, scattered; sorted, those that lie close
+        // together are fetched by one request. (A reader waiting for one brings its piece
+        // forward.)
+        let mut sorted = ranges.to_vec();
+        sorted.sort_unstable();
         let mut merged: Vec<(u64, u64)> = Vec::new();
-        for &(a, b) in ranges {
+        for &(a, b) in &sorted {
             let b = b.min(self.len);
             if a >= b {
                 continue;
@@ -610,7 +635,7 @@ impl ReadAt for Remote {
         let mut sh = self.lock();
         if now {
             for r in merged.into_iter().rev() {
-                sh.queue.push_front(r);
+                bring_forward(&mut sh.queue, r);
             }
         } else {
             sh.queue.extend(merged);

@@ -683,6 +683,10 @@ pub fn open_url(url: &Path) -> Result<crate::source::Dataset> {
                 let remote = crate::source::http::open(s)?;
                 let len = remote.len;
                 let z = Arc::new(Zip::open_at(url, remote, len)?);
+                // Every command opens the dataset, which reads every side file (the splits'
+                // .npy and .yaml, each language folder's annotations): fetched together.
+                let side: Vec<u32> = z.index.files.values().copied().collect();
+                z.will_need(&side, None, true);
                 OPENED
                     .lock()
                     .unwrap_or_else(|e| e.into_inner())
