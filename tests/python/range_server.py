@@ -76,6 +76,9 @@ class Server:
 
         class Handler(BaseHTTPRequestHandler):
             protocol_version = "HTTP/1.1"
+            # As nginx and Apache do: without it, a small body after its headers waits ~40 ms
+            # for the client's delayed ACK (Nagle), and every small range costs that.
+            disable_nagle_algorithm = True
 
             def log_message(self, *a):
                 pass
@@ -128,8 +131,7 @@ class Server:
             return self.status(h, 404)
         if n <= k.fail_first:
             return self.status(h, 503)
-        data = self.path.read_bytes()
-        size = len(data)
+        size = self.path.stat().st_size
         etag, modified = self.etag()
         rng = None if k.ignore_range else parse_range(h.headers.get("Range"), size)
         if_range = h.headers.get("If-Range")
@@ -144,10 +146,12 @@ class Server:
         cut = None
         if rng is None:
             h.send_response(200)
-            body = data
+            body = self.path.read_bytes()
         else:
             a, b = rng
-            body = data[a:b + 1]
+            with open(self.path, "rb") as f:
+                f.seek(a)
+                body = f.read(b + 1 - a)
             h.send_response(206)
             h.send_header("Content-Range", f"bytes {a}-{b}/{size}")
             with s.lock:
