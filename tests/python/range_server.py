@@ -11,7 +11,9 @@ Knobs (attributes of `Server.knobs`, changeable while it runs):
 - ignore_range: answer 200 and the whole file to every request;
 - change_after: once this many body bytes were sent, the file is rewritten (new size, new ETag);
 - missing: answer 404 to every request;
-- redirect: a path answered 302 to the file's path.
+- redirect: a path answered 302 to the file's path;
+- multirange: answer `bytes=a-b,c-d,...` with multipart/byteranges, as nginx and Apache do
+  (off: the whole file, 200, as a server that does not do them).
 """
 
 import os
@@ -33,6 +35,7 @@ class Knobs:
         self.change_after = None
         self.missing = False
         self.redirect = None
+        self.multirange = True
 
 
 class Stats:
@@ -43,9 +46,21 @@ class Stats:
         self.in_flight = 0
         self.max_in_flight = 0
         self.ranges = []
+        self.multi_requests = 0
 
     def __repr__(self):
         return f"Stats(bytes={self.bytes}, requests={self.requests}, max_in_flight={self.max_in_flight})"
+
+
+def parse_ranges(h, size):
+    """`bytes=a-b,c-d` -> [(first, last), ...] inclusive, None (no Range) or "unsatisfiable"."""
+    if not h or not h.startswith("bytes="):
+        return None
+    out = [parse_range("bytes=" + r.strip(), size) for r in h[6:].split(",")]
+    if any(r is None for r in out):
+        return None
+    ok = [r for r in out if r != "unsatisfiable"]
+    return ok or "unsatisfiable"
 
 
 def parse_range(h, size):
@@ -133,10 +148,16 @@ class Server:
             return self.status(h, 503)
         size = self.path.stat().st_size
         etag, modified = self.etag()
-        rng = None if k.ignore_range else parse_range(h.headers.get("Range"), size)
+        rng = None if k.ignore_range else parse_ranges(h.headers.get("Range"), size)
         if_range = h.headers.get("If-Range")
         if rng is not None and if_range and if_range not in (etag, modified):
             rng = None
+        if isinstance(rng, list) and len(rng) > 1:
+            if k.multirange:
+                return self.multipart(h, rng, size, etag, modified, s)
+            rng = None
+        elif isinstance(rng, list):
+            rng = rng[0]
         if rng == "unsatisfiable":
             h.send_response(416)
             h.send_header("Content-Range", f"bytes */{size}")
@@ -172,6 +193,29 @@ class Server:
         self.send(h, body, k, s)
         if cut is not None:
             h.close_connection = True
+
+    def multipart(self, h, rng, size, etag, modified, s):
+        """Several ranges: multipart/byteranges, as nginx writes it."""
+        boundary = "00000000000000000036"
+        out = []
+        with open(self.path, "rb") as f:
+            for a, b in rng:
+                f.seek(a)
+                out.append(f"\r\n--{boundary}\r\nContent-Type: application/zip\r\n"
+                           f"Content-Range: bytes {a}-{b}/{size}\r\n\r\n".encode())
+                out.append(f.read(b + 1 - a))
+        out.append(f"\r\n--{boundary}--\r\n".encode())
+        body = b"".join(out)
+        with s.lock:
+            s.multi_requests += 1
+            s.ranges.extend((a, b + 1) for a, b in rng)
+        h.send_response(206)
+        h.send_header("Content-Type", f"multipart/byteranges; boundary={boundary}")
+        h.send_header("Content-Length", str(len(body)))
+        h.send_header("ETag", etag)
+        h.send_header("Last-Modified", modified)
+        h.end_headers()
+        self.send(h, body, self.knobs, s)
 
     def send(self, h, body, k, s):
         step = 16 << 10

@@ -103,16 +103,26 @@ def test_info_fetches_a_small_share_and_requests_overlap(tmp_path, zips):
     assert_same_output(ref, tmp_path / "out", source_names(zp) + url_names(srv.url))
 
 
-def test_state_prefix_reads_a_few_percent_and_the_same_tables(tmp_path, zips):
+@pytest.mark.parametrize("multirange", [True, False])
+def test_state_prefix_reads_a_few_percent_and_the_same_tables(tmp_path, zips, multirange):
+    """CALVIN-sized frames (the simulator sample, deflated as a release is): the state tables
+    from the first bytes of each frame; in multi-range requests where the server answers them
+    (one request per frame where it does not)."""
     zp = zips("sim_sample")
     size = zp.stat().st_size
+    frames = sum(1 for n in zipfile.ZipFile(zp).namelist() if n.endswith(".npz"))
     ref = tmp_path / "ref"
     assert run("convert", zp, "--to", "parquet", "--out", ref, "-q").returncode == 0
     with serve(zp, tmp_path) as srv:
+        srv.knobs.multirange = multirange
         p = run("convert", srv.url, "--to", "parquet", "--state-prefix", "--out", tmp_path / "out", "-q")
         assert p.returncode == 0, p.stderr
         share = srv.stats.bytes / size
     assert share < 0.03, (srv.stats, size)
+    if multirange:
+        assert srv.stats.multi_requests > 0 and srv.stats.requests < frames / 2, (srv.stats, frames)
+    else:
+        assert srv.stats.multi_requests == 0 and srv.stats.requests >= frames, (srv.stats, frames)
     assert_same_output(ref, tmp_path / "out", source_names(zp) + url_names(srv.url))
 
 

@@ -27,6 +27,7 @@ pub mod cache;
 pub mod range;
 
 use std::collections::VecDeque;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
@@ -47,6 +48,11 @@ pub const RETRIES: u32 = 6;
 /// validators (which name the cache), and costs a rerun almost nothing; the end records and the
 /// central directory are then read through the cache.
 const PROBE: u64 = 22;
+/// Ranges smaller than this are asked several to a request (at most [`MAX_PARTS`]).
+const SMALL_PART: u64 = 64 << 10;
+pub const MAX_PARTS: usize = 64;
+/// A server that does not answer multi-range requests (it is then asked one range at a time).
+const NO_MULTI: &str = "the server does not answer multi-range requests";
 /// `--state-prefix`: bytes of each frame member's data fetched and inflated.
 pub const STATE_PREFIX: u64 = 1536;
 
@@ -116,6 +122,8 @@ pub struct Remote {
     cv: Condvar,
     pub stats: Stats,
     connections: usize,
+    /// Multi-range requests answered (until a server shows it does not).
+    multi: std::sync::atomic::AtomicBool,
     bar: indicatif::ProgressBar,
 }
 
@@ -307,6 +315,7 @@ pub fn open(url: &str) -> Result<Arc<Remote>> {
         cv: Condvar::new(),
         stats: Stats::default(),
         connections,
+        multi: std::sync::atomic::AtomicBool::new(true),
         bar,
     });
     r.stats.bytes.fetch_add(tail.len() as u64, Ordering::Relaxed);
@@ -398,7 +407,7 @@ impl Remote {
         self.shared.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// A worker: take a range off the queue, fetch it into the cache, tell the readers.
+    /// A worker: take ranges off the queue, fetch them into the cache, tell the readers.
     fn work(&self) {
         loop {
             let job = {
@@ -406,17 +415,19 @@ impl Remote {
                 loop {
                     if sh.failed.is_none() {
                         if let Some(j) = self.take(&mut sh) {
-                            sh.pending.push(j);
+                            sh.pending.extend_from_slice(&j);
                             break j;
                         }
                     }
                     sh = self.cv.wait(sh).unwrap_or_else(|e| e.into_inner());
                 }
             };
-            let r = self.fetch(job.0, job.1);
+            let r = self.fetch_all(&job);
             let mut sh = self.lock();
-            if let Some(i) = sh.pending.iter().position(|&p| p == job) {
-                sh.pending.swap_remove(i);
+            for r in &job {
+                if let Some(i) = sh.pending.iter().position(|p| p == r) {
+                    sh.pending.swap_remove(i);
+                }
             }
             if let Err(e) = r {
                 sh.failed.get_or_insert(e);
@@ -426,17 +437,28 @@ impl Remote {
         }
     }
 
-    /// The next piece to fetch: the first part of the queue's front not held nor being fetched,
-    /// at most a fair share of what is queued (so every connection gets some) within
-    /// [`MIN_PIECE`]..[`MAX_PIECE`].
-    fn take(&self, sh: &mut Shared) -> Option<(u64, u64)> {
+    /// The next ranges to fetch: the first part of the queue's front not held nor being
+    /// fetched, at most a fair share of what is queued (so every connection gets some) within
+    /// [`MIN_PIECE`]..[`MAX_PIECE`]. A small one (a frame's state prefix) comes with the small
+    /// ones queued after it, asked in one multi-range request where the server answers those.
+    fn take(&self, sh: &mut Shared) -> Option<Vec<(u64, u64)>> {
         let queued: u64 = sh.queue.iter().map(|(a, b)| b - a).sum();
         let piece = (queued / self.connections as u64).clamp(MIN_PIECE, MAX_PIECE);
+        let multi = self.multi.load(Ordering::Relaxed);
+        let most = (sh.queue.len() / self.connections).clamp(1, MAX_PARTS);
+        let mut job: Vec<(u64, u64)> = Vec::new();
+        let mut total = 0u64;
         while let Some((a, b)) = sh.queue.pop_front() {
-            let gaps = subtract(self.cache.missing(a, b), &sh.pending);
+            let pending: Vec<(u64, u64)> = sh.pending.iter().chain(&job).copied().collect();
+            let gaps = subtract(self.cache.missing(a, b), &pending);
             let Some(&(s, e)) = gaps.first() else {
                 continue;
             };
+            let small = e - s < SMALL_PART;
+            if !job.is_empty() && !(small && multi) {
+                sh.queue.push_front((a, b));
+                break;
+            }
             let end = e.min(s + piece);
             let mut rest: Vec<(u64, u64)> = Vec::new();
             if end < e {
@@ -446,9 +468,32 @@ impl Remote {
             for r in rest.into_iter().rev() {
                 sh.queue.push_front(r);
             }
-            return Some((s, end));
+            job.push((s, end));
+            total += end - s;
+            if !(small && multi) || job.len() >= most || total >= MAX_PIECE {
+                break;
+            }
         }
-        None
+        (!job.is_empty()).then_some(job)
+    }
+
+    /// Fetch every range of `job`: several in one request when there are several (what the
+    /// server did not send then, one by one).
+    fn fetch_all(&self, job: &[(u64, u64)]) -> std::result::Result<(), String> {
+        if job.len() > 1 && self.multi.load(Ordering::Relaxed) {
+            let r = with_retries(|| self.counted(|| self.request_many(job)));
+            match r {
+                Ok(()) => {}
+                Err(m) if m == NO_MULTI => self.multi.store(false, Ordering::Relaxed),
+                Err(m) => return Err(m),
+            }
+        }
+        for &(a, b) in job {
+            if !self.cache.missing(a, b).is_empty() {
+                self.fetch(a, b)?;
+            }
+        }
+        Ok(())
     }
 
     /// Fetch `[a, b)` into the cache: retried from where a failed attempt stopped.
@@ -457,7 +502,7 @@ impl Remote {
         let mut attempt = 0u32;
         while at < b {
             crate::cancel::check().map_err(|e| e.detail)?;
-            match self.request(at, b) {
+            match self.counted(|| self.request_inner(at, b)) {
                 Ok(()) => return Ok(()),
                 Err(Fail::Fatal(m)) => return Err(m),
                 Err(Fail::Retry(m)) => {
@@ -486,48 +531,35 @@ impl Remote {
         Ok(())
     }
 
-    /// One GET of `[a, b)`, its body written to the cache as it arrives.
-    fn request(&self, a: u64, b: u64) -> std::result::Result<(), Fail> {
+    /// One request, counted (requests, in flight).
+    fn counted<T>(&self, f: impl FnOnce() -> T) -> T {
         let s = &self.stats;
         s.requests.fetch_add(1, Ordering::Relaxed);
         let now = s.in_flight.fetch_add(1, Ordering::Relaxed) + 1;
         s.max_in_flight.fetch_max(now, Ordering::Relaxed);
-        let r = self.request_inner(a, b);
+        let r = f();
         s.in_flight.fetch_sub(1, Ordering::Relaxed);
         r
     }
 
-    fn request_inner(&self, a: u64, b: u64) -> std::result::Result<(), Fail> {
-        let mut req = self
-            .agent
-            .get(&self.url)
-            .header("Range", format!("bytes={a}-{}", b - 1));
-        if let Some(v) = &self.validator {
-            req = req.header("If-Range", v);
-        }
-        let r = req.call().map_err(transport)?;
-        let code = r.status().as_u16();
+    /// The answer's status, as a failure unless 206.
+    fn check_status(&self, code: u16, what: &str) -> std::result::Result<(), Fail> {
         match code {
-            206 => {}
-            200 => {
-                return Err(Fail::Fatal(
-                    "the file changed on the server during the run (it answered the whole file to a range request bound to the version first read, If-Range): nothing was written; run again to read the new version".into(),
-                ))
-            }
-            416 => {
-                return Err(Fail::Fatal(format!(
-                    "the file changed on the server during the run (HTTP 416: bytes {a}-{} are no longer there): nothing was written",
-                    b - 1
-                )))
-            }
-            500..=599 | 429 | 408 => {
-                return Err(Fail::Retry(format!("HTTP {code} {}", status_text(code))))
-            }
-            _ => return Err(Fail::Fatal(format!("HTTP {code} {}", status_text(code)))),
+            206 => Ok(()),
+            200 => Err(Fail::Fatal(
+                "the file changed on the server during the run (it answered the whole file to a range request bound to the version first read, If-Range): nothing was written; run again to read the new version".into(),
+            )),
+            416 => Err(Fail::Fatal(format!(
+                "the file changed on the server during the run (HTTP 416: {what} are no longer there): nothing was written"
+            ))),
+            500..=599 | 429 | 408 => Err(Fail::Retry(format!("HTTP {code} {}", status_text(code)))),
+            _ => Err(Fail::Fatal(format!("HTTP {code} {}", status_text(code)))),
         }
-        let cr = header(&r, "content-range")
-            .ok_or_else(|| Fail::Fatal("a 206 answer without Content-Range".into()))?;
-        let cr = range::parse_content_range(&cr).map_err(Fail::Fatal)?;
+    }
+
+    /// A Content-Range of this file (its size as probed) holding `[first, last]`.
+    fn check_range(&self, cr: &str) -> std::result::Result<(u64, u64), Fail> {
+        let cr = range::parse_content_range(cr).map_err(Fail::Fatal)?;
         if cr.total.is_some_and(|t| t != self.len) {
             return Err(Fail::Fatal(format!(
                 "the file changed on the server during the run (it is now {} bytes, was {}): nothing was written",
@@ -535,15 +567,81 @@ impl Remote {
                 self.len
             )));
         }
-        if cr.range != Some((a, b - 1)) {
-            return Err(Fail::Fatal(format!(
-                "asked for bytes {a}-{}, the server answered {:?}",
-                b - 1,
-                cr.range
-            )));
+        cr.range
+            .ok_or_else(|| Fail::Fatal("a 206 answer without a range".into()))
+    }
+
+    /// Several ranges in one request (`Range: bytes=a-b,c-d,...`). The answer is read whole
+    /// into memory, refused past the bytes asked plus a part header each, and parsed by
+    /// [`range::parse_byteranges`]. A server answering the whole file (200) does not do
+    /// multi-range requests (or the file changed: the single requests that follow tell): its
+    /// body is not read. [`NO_MULTI`] says so.
+    fn request_many(&self, job: &[(u64, u64)]) -> std::result::Result<(), Fail> {
+        let spec: Vec<String> = job.iter().map(|(a, b)| format!("{a}-{}", b - 1)).collect();
+        let mut req = self
+            .agent
+            .get(&self.url)
+            .header("Range", format!("bytes={}", spec.join(",")));
+        if let Some(v) = &self.validator {
+            req = req.header("If-Range", v);
         }
-        // At most the bytes asked for are read, whatever the headers say; written as they come.
-        let mut reader = r.into_body().into_reader();
+        let r = req.call().map_err(transport)?;
+        let code = r.status().as_u16();
+        if code == 200 {
+            return Err(Fail::Fatal(NO_MULTI.into()));
+        }
+        self.check_status(code, "the ranges asked")?;
+        let asked: u64 = job.iter().map(|(a, b)| b - a).sum();
+        let ctype = header(&r, "content-type").unwrap_or_default();
+        let Some(boundary) = range::byteranges_boundary(&ctype).map(str::to_string) else {
+            // One range for all (a server may merge them): stored as a single answer is.
+            let cr = header(&r, "content-range")
+                .ok_or_else(|| Fail::Fatal("a 206 answer without Content-Range".into()))?;
+            let (first, last) = self.check_range(&cr)?;
+            if last - first + 1 > asked + MAX_PARTS as u64 * COALESCE_GAP {
+                return Err(Fail::Fatal(NO_MULTI.into()));
+            }
+            return self.store_body(r.into_body().into_reader(), first, last + 1);
+        };
+        let limit = asked + job.len() as u64 * (256 + boundary.len() as u64) + 1024;
+        let mut body = Vec::new();
+        r.into_body()
+            .into_reader()
+            .take(limit + 1)
+            .read_to_end(&mut body)
+            .map_err(|e| Fail::Retry(format!("reading the body: {e}")))?;
+        if body.len() as u64 > limit {
+            return Err(Fail::Fatal(NO_MULTI.into()));
+        }
+        // A body that does not parse (cut short, or a server's own idea of the format): the
+        // ranges are asked one by one instead.
+        let parts =
+            range::parse_byteranges(&body, &boundary).map_err(|_| Fail::Fatal(NO_MULTI.into()))?;
+        for p in parts {
+            if p.last >= self.len {
+                return Err(Fail::Fatal(format!(
+                    "a part of bytes {}-{} of a {}-byte file",
+                    p.first, p.last, self.len
+                )));
+            }
+            let data = &body[p.data];
+            self.cache.write(p.first, data).map_err(|e| {
+                Fail::Fatal(format!(
+                    "cannot write the cache ({}): {e}",
+                    self.cache.dir.display()
+                ))
+            })?;
+            self.stats.bytes.fetch_add(data.len() as u64, Ordering::Relaxed);
+            self.bar.inc(data.len() as u64);
+        }
+        drop(self.lock());
+        self.cv.notify_all();
+        Ok(())
+    }
+
+    /// A single range's body, `[a, b)` of the file, written to the cache as it arrives: at
+    /// most those bytes are read, whatever the headers say.
+    fn store_body(&self, mut reader: impl std::io::Read, a: u64, b: u64) -> std::result::Result<(), Fail> {
         let mut buf = vec![0u8; (b - a).min(64 << 10) as usize];
         let mut at = a;
         while at < b {
@@ -560,9 +658,12 @@ impl Remote {
                 Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
                 Err(e) => return Err(Fail::Retry(format!("reading the body: {e}"))),
             };
-            self.cache
-                .write(at, &buf[..got])
-                .map_err(|e| Fail::Fatal(format!("cannot write the cache ({}): {e}", self.cache.dir.display())))?;
+            self.cache.write(at, &buf[..got]).map_err(|e| {
+                Fail::Fatal(format!(
+                    "cannot write the cache ({}): {e}",
+                    self.cache.dir.display()
+                ))
+            })?;
             at += got as u64;
             self.stats.bytes.fetch_add(got as u64, Ordering::Relaxed);
             self.bar.inc(got as u64);
@@ -572,9 +673,33 @@ impl Remote {
         }
         Ok(())
     }
+
+    /// One GET of `[a, b)`.
+    fn request_inner(&self, a: u64, b: u64) -> std::result::Result<(), Fail> {
+        let mut req = self
+            .agent
+            .get(&self.url)
+            .header("Range", format!("bytes={a}-{}", b - 1));
+        if let Some(v) = &self.validator {
+            req = req.header("If-Range", v);
+        }
+        let r = req.call().map_err(transport)?;
+        self.check_status(r.status().as_u16(), &format!("bytes {a}-{}", b - 1))?;
+        let cr = header(&r, "content-range")
+            .ok_or_else(|| Fail::Fatal("a 206 answer without Content-Range".into()))?;
+        let got = self.check_range(&cr)?;
+        if got != (a, b - 1) {
+            return Err(Fail::Fatal(format!(
+                "asked for bytes {a}-{}, the server answered bytes {}-{}",
+                b - 1,
+                got.0,
+                got.1
+            )));
+        }
+        self.store_body(r.into_body().into_reader(), a, b)
+    }
 }
 
-use std::io::Read as _;
 
 impl ReadAt for Remote {
     fn read_exact_at(&self, buf: &mut [u8], at: u64) -> std::io::Result<()> {
