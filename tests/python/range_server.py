@@ -13,7 +13,8 @@ Knobs (attributes of `Server.knobs`, changeable while it runs):
 - missing: answer 404 to every request;
 - redirect: a path answered 302 to the file's path;
 - multirange: answer `bytes=a-b,c-d,...` with multipart/byteranges, as nginx and Apache do
-  (off: the whole file, 200, as a server that does not do them).
+  (False: only the first range, a plain 206, as some object stores do; "whole": 200 and
+  the whole file).
 """
 
 import os
@@ -153,9 +154,9 @@ class Server:
         if rng is not None and if_range and if_range not in (etag, modified):
             rng = None
         if isinstance(rng, list) and len(rng) > 1:
-            if k.multirange:
+            if k.multirange is True:
                 return self.multipart(h, rng, size, etag, modified, s)
-            rng = None
+            rng = None if k.multirange == "whole" else rng[0]
         elif isinstance(rng, list):
             rng = rng[0]
         if rng == "unsatisfiable":

@@ -601,7 +601,12 @@ impl Remote {
             if last - first + 1 > asked + MAX_PARTS as u64 * COALESCE_GAP {
                 return Err(Fail::Fatal(NO_MULTI.into()));
             }
-            return self.store_body(r.into_body().into_reader(), first, last + 1);
+            self.store_body(r.into_body().into_reader(), first, last + 1)?;
+            if job.iter().any(|&(a, b)| a < first || b > last + 1) {
+                // Only some of the ranges (the first, as some object stores answer).
+                self.multi.store(false, Ordering::Relaxed);
+            }
+            return Ok(());
         };
         let limit = asked + job.len() as u64 * (256 + boundary.len() as u64) + 1024;
         let mut body = Vec::new();
