@@ -94,3 +94,11 @@ for reg in sorted((HERE / "regressions").glob("*/*")):
     put(reg.parent.name, "regression-" + reg.name, reg.read_bytes())
 for d in sorted(corpus.iterdir()):
     print(f"{d.name}: {len(list(d.iterdir()))} seeds", file=sys.stderr)
+
+# A server's answers to range requests (source::http): Content-Range, Content-Type, then a
+# multipart/byteranges body as nginx writes it (and as tests/python/range_server.py does).
+b = "00000000000000000036"
+body = (f"\r\n--{b}\r\nContent-Type: application/zip\r\nContent-Range: bytes 0-3/100\r\n\r\n").encode() + b"PK\x03\x04" + \
+    (f"\r\n--{b}\r\nContent-Range: bytes 96-99/100\r\n\r\n").encode() + b"\0\0\0\0" + f"\r\n--{b}--\r\n".encode()
+put("http_range", "multipart", f"bytes 0-99/100\nmultipart/byteranges; boundary={b}\n".encode() + body)
+put("http_range", "single", b"bytes 1000-1999/*\napplication/zip\n")

@@ -104,7 +104,7 @@ pub fn parquet_source(data: &[u8]) {
 pub type Target = fn(&[u8]);
 
 /// The targets by name (fuzz/Cargo.toml's bins, fuzz/regressions/<name>/).
-pub const TARGETS: [(&str, Target); 10] = [
+pub const TARGETS: [(&str, Target); 11] = [
     ("npz", npz),
     ("npy", npy),
     ("pickle", pickle),
@@ -115,7 +115,31 @@ pub const TARGETS: [(&str, Target); 10] = [
     ("zip_archive", zip_archive),
     ("zip_stream", zip_stream),
     ("merge_npy", merge_npy),
+    ("http_range", http_range),
 ];
+
+/// A server's answer to range requests, as `source::http` parses it: the first line a
+/// `Content-Range` value, the second a `Content-Type`, the rest a `multipart/byteranges` body.
+/// Every part found must lie inside the body and be as long as its range says.
+pub fn http_range(data: &[u8]) {
+    use crate::source::http::range;
+    let mut it = data.splitn(3, |&b| b == b'\n');
+    let cr = String::from_utf8_lossy(it.next().unwrap_or_default()).into_owned();
+    let ct = String::from_utf8_lossy(it.next().unwrap_or_default()).into_owned();
+    let body = it.next().unwrap_or_default();
+    if let Ok(r) = range::parse_content_range(&cr) {
+        if let Some((a, b)) = r.range {
+            assert!(a <= b && r.total.is_none_or(|t| b < t));
+        }
+    }
+    let boundary = range::byteranges_boundary(&ct).unwrap_or("00000000000000000036");
+    if let Ok(parts) = range::parse_byteranges(body, boundary) {
+        for p in parts {
+            assert!(p.data.end <= body.len());
+            assert_eq!(p.data.len() as u64, p.last - p.first + 1);
+        }
+    }
+}
 
 /// A shard's `.npy` as `merge` reads it: the one checked header parser, the table layout
 /// against the file's length (no products of its own), the shard-to-shard table comparison,
