@@ -306,8 +306,6 @@ impl Npz {
             .map_err(|e| self.err(format!("{}.npy: {}", key.name, e.detail)))
     }
 
-    /// A member checked against its key, into `out` (its length is the key's shape).
-
     /// A member checked against its key, as f64.
     pub fn vector(&mut self, key: Key) -> Result<Vec<f64>> {
         let buf = self.member_bytes(key.name, key.byte_limit())?;

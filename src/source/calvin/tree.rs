@@ -238,7 +238,8 @@ impl Tree {
         let lo = frames.partition_point(|&(f, _)| (f as u64) < first);
         let hi = frames.partition_point(|&(f, _)| (f as u64) <= last);
         let ms: Vec<u32> = frames[lo..hi].iter().map(|&(_, m)| m).collect();
-        let prefix = crate::source::http::state_prefix().then_some(crate::source::http::STATE_PREFIX);
+        let prefix =
+            crate::source::http::state_prefix().then_some(crate::source::http::STATE_PREFIX);
         z.will_need(&ms, prefix, now);
     }
 

@@ -215,7 +215,10 @@ mod tests {
         {
             let c = Cache::open(dir.path(), "k", 1000, "about").unwrap();
             c.write(100, &[7u8; 50]).unwrap();
-            assert!(Cache::open(dir.path(), "k", 1000, "about").is_err(), "locked");
+            assert!(
+                Cache::open(dir.path(), "k", 1000, "about").is_err(),
+                "locked"
+            );
         }
         // A record cut by a kill: 8 of its 16 bytes.
         let j = dir.path().join("k/have");

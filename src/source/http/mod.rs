@@ -82,7 +82,10 @@ fn settings() -> Settings {
 
 /// `--state-prefix` asked for: frames' state vectors read from the first bytes of each member.
 pub fn state_prefix() -> bool {
-    SETTINGS.lock().unwrap_or_else(|e| e.into_inner()).state_prefix
+    SETTINGS
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .state_prefix
 }
 
 /// A DATASET that is a URL (`http://` or `https://`, any case).
@@ -196,7 +199,9 @@ fn transport(e: ureq::Error) -> Fail {
 
 /// Keep trying `f` while it fails with [`Fail::Retry`] (and `progress` says nothing arrived),
 /// waiting 0.25 s, 0.5 s, ... 4 s between attempts.
-fn with_retries<T>(mut f: impl FnMut() -> std::result::Result<T, Fail>) -> std::result::Result<T, String> {
+fn with_retries<T>(
+    mut f: impl FnMut() -> std::result::Result<T, Fail>,
+) -> std::result::Result<T, String> {
     let mut attempt = 0;
     loop {
         crate::cancel::check().map_err(|e| e.detail)?;
@@ -280,16 +285,24 @@ pub fn open(url: &str) -> Result<Arc<Remote>> {
     let key = {
         use std::hash::Hasher;
         let mut h = twox_hash::XxHash3_64::new();
-        for part in [url, etag.as_deref().unwrap_or(""), modified.as_deref().unwrap_or("")] {
+        for part in [
+            url,
+            etag.as_deref().unwrap_or(""),
+            modified.as_deref().unwrap_or(""),
+        ] {
             h.write(part.as_bytes());
             h.write(&[0]);
         }
         h.write(&len.to_le_bytes());
         format!("{:016x}", h.finish())
     };
-    let root = set.cache.clone().or_else(cache::default_dir).ok_or_else(|| {
-        err("no cache folder: HOME and XDG_CACHE_HOME are unset; give --cache DIR".into())
-    })?;
+    let root = set
+        .cache
+        .clone()
+        .or_else(cache::default_dir)
+        .ok_or_else(|| {
+            err("no cache folder: HOME and XDG_CACHE_HOME are unset; give --cache DIR".into())
+        })?;
     let about = format!(
         "url: {url}\nsize: {len}\netag: {}\nlast-modified: {}\n",
         etag.as_deref().unwrap_or("-"),
@@ -318,7 +331,9 @@ pub fn open(url: &str) -> Result<Arc<Remote>> {
         multi: std::sync::atomic::AtomicBool::new(true),
         bar,
     });
-    r.stats.bytes.fetch_add(tail.len() as u64, Ordering::Relaxed);
+    r.stats
+        .bytes
+        .fetch_add(tail.len() as u64, Ordering::Relaxed);
     r.stats.requests.fetch_add(1, Ordering::Relaxed);
     for i in 0..connections {
         let w = r.clone();
@@ -339,12 +354,7 @@ fn read_full(r: &mut impl std::io::Read, buf: &mut [u8]) -> std::result::Result<
     let mut got = 0;
     while got < buf.len() {
         match r.read(&mut buf[got..]) {
-            Ok(0) => {
-                return Err(format!(
-                    "the body ended after {got} of {} bytes",
-                    buf.len()
-                ))
-            }
+            Ok(0) => return Err(format!("the body ended after {got} of {} bytes", buf.len())),
             Ok(n) => got += n,
             Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
             Err(e) => return Err(format!("reading the body: {e}")),
@@ -455,7 +465,8 @@ impl Remote {
                 continue;
             };
             let small = e - s < SMALL_PART;
-            if !job.is_empty() && !(small && multi) {
+            let batch = small && multi;
+            if !job.is_empty() && !batch {
                 sh.queue.push_front((a, b));
                 break;
             }
@@ -506,11 +517,7 @@ impl Remote {
                 Ok(()) => return Ok(()),
                 Err(Fail::Fatal(m)) => return Err(m),
                 Err(Fail::Retry(m)) => {
-                    let now = self
-                        .cache
-                        .missing(at, b)
-                        .first()
-                        .map_or(b, |&(s, _)| s);
+                    let now = self.cache.missing(at, b).first().map_or(b, |&(s, _)| s);
                     if now > at {
                         // Progress: a cut body resumes where it stopped.
                         attempt = 0;
@@ -519,10 +526,7 @@ impl Remote {
                     }
                     attempt += 1;
                     if attempt >= RETRIES {
-                        return Err(format!(
-                            "bytes {at}-{}: {m} ({attempt} attempts)",
-                            b - 1
-                        ));
+                        return Err(format!("bytes {at}-{}: {m} ({attempt} attempts)", b - 1));
                     }
                     std::thread::sleep(Duration::from_millis(250u64 << (attempt - 1).min(4)));
                 }
@@ -636,7 +640,9 @@ impl Remote {
                     self.cache.dir.display()
                 ))
             })?;
-            self.stats.bytes.fetch_add(data.len() as u64, Ordering::Relaxed);
+            self.stats
+                .bytes
+                .fetch_add(data.len() as u64, Ordering::Relaxed);
             self.bar.inc(data.len() as u64);
         }
         drop(self.lock());
@@ -646,7 +652,12 @@ impl Remote {
 
     /// A single range's body, `[a, b)` of the file, written to the cache as it arrives: at
     /// most those bytes are read, whatever the headers say.
-    fn store_body(&self, mut reader: impl std::io::Read, a: u64, b: u64) -> std::result::Result<(), Fail> {
+    fn store_body(
+        &self,
+        mut reader: impl std::io::Read,
+        a: u64,
+        b: u64,
+    ) -> std::result::Result<(), Fail> {
         let mut buf = vec![0u8; (b - a).min(64 << 10) as usize];
         let mut at = a;
         while at < b {
@@ -704,7 +715,6 @@ impl Remote {
         self.store_body(r.into_body().into_reader(), a, b)
     }
 }
-
 
 impl ReadAt for Remote {
     fn read_exact_at(&self, buf: &mut [u8], at: u64) -> std::io::Result<()> {
@@ -800,7 +810,10 @@ mod tests {
 
     #[test]
     fn subtract_leaves_the_parts_not_taken() {
-        assert_eq!(subtract(vec![(0, 100)], &[(10, 20), (50, 60)]), [(0, 10), (20, 50), (60, 100)]);
+        assert_eq!(
+            subtract(vec![(0, 100)], &[(10, 20), (50, 60)]),
+            [(0, 10), (20, 50), (60, 100)]
+        );
         assert_eq!(subtract(vec![(0, 100)], &[(0, 100)]), []);
     }
 }

@@ -195,7 +195,10 @@ mod tests {
         let ct = "multipart/byteranges; boundary=00000000000000000001";
         let b = byteranges_boundary(ct).unwrap();
         assert_eq!(b, "00000000000000000001");
-        assert_eq!(byteranges_boundary("multipart/byteranges; boundary=\"a b\""), Some("a b"));
+        assert_eq!(
+            byteranges_boundary("multipart/byteranges; boundary=\"a b\""),
+            Some("a b")
+        );
         assert_eq!(byteranges_boundary("application/zip"), None);
         let body = b"\r\n--00000000000000000001\r\nContent-Type: application/zip\r\nContent-Range: bytes 0-3/100\r\n\r\n--00\r\n--00000000000000000001\r\nContent-Range: bytes 50-51/100\r\n\r\nxy\r\n--00000000000000000001--\r\n";
         let parts = parse_byteranges(body, b).unwrap();

@@ -26,8 +26,8 @@ use crate::source::calvin::archive::{self, Archive, Bytes};
 use crate::source::calvin::npz;
 
 pub(crate) use crate::source::zipfmt::{
-    u16_at, u32_at, u64_at, ReadAt, ZResult, CENTRAL_SIG, DESCRIPTOR_SIG, EOCD_SIG, LOCAL_FIXED, LOCAL_SIG,
-    ZIP64_EOCD_SIG,
+    u16_at, u32_at, u64_at, ReadAt, ZResult, CENTRAL_SIG, DESCRIPTOR_SIG, EOCD_SIG, LOCAL_FIXED,
+    LOCAL_SIG, ZIP64_EOCD_SIG,
 };
 
 /// A frame npz (~0.3-0.6 MB in CALVIN) claiming more than this is refused before allocating.
@@ -358,8 +358,7 @@ impl Zip {
                 // state members of a CALVIN frame take ~1 KiB of it.
                 let mut out = vec![0u8; mem.size.min(PREFIX_OUT) as usize];
                 let mut d = flate2::Decompress::new(false);
-                if d
-                    .decompress(&raw, &mut out, flate2::FlushDecompress::None)
+                if d.decompress(&raw, &mut out, flate2::FlushDecompress::None)
                     .is_err()
                 {
                     // Corrupt: the whole member's read says how.
