@@ -126,6 +126,33 @@ def test_state_prefix_reads_a_few_percent_and_the_same_tables(tmp_path, zips, mu
     assert_same_output(ref, tmp_path / "out", source_names(zp) + url_names(srv.url))
 
 
+def test_state_prefix_falls_back_to_the_whole_member(tmp_path):
+    """Frames whose npz holds its images first (numpy-written, another writer's order): the state
+    members are not in the prefix, so each member is read whole, and the tables are the same."""
+    import numpy as np
+    src = dataset_path("mini_D")
+    root = tmp_path / "mini_D"
+    shutil.copytree(src, root)
+    rng = np.random.default_rng(36)
+    moved = sorted(root.rglob("episode_*.npz"))[::3]
+    for f in moved:
+        with np.load(f) as z:
+            d = {k: z[k] for k in z.files}
+        # A camera image that does not compress, first: the state members lie ~120 KB in.
+        d["rgb_static"] = rng.integers(0, 256, d["rgb_static"].shape, dtype=np.uint8)
+        order = sorted(d, key=lambda k: (not k.startswith(("rgb", "depth")), k))
+        np.savez_compressed(f, **{k: d[k] for k in order})
+    zp = make_archive(root, tmp_path / "mini_D.zip", "infozip")
+    ref = tmp_path / "ref"
+    assert run("convert", zp, "--to", "parquet", "--out", ref, "-q").returncode == 0
+    with serve(zp, tmp_path) as srv:
+        p = run("convert", srv.url, "--to", "parquet", "--state-prefix", "--out", tmp_path / "out", "-q")
+        assert p.returncode == 0, p.stderr
+    # Those frames were read whole (their noise alone is 120 KB each).
+    assert srv.stats.bytes > len(moved) * 120_000, (srv.stats, len(moved))
+    assert_same_output(ref, tmp_path / "out", source_names(zp) + url_names(srv.url))
+
+
 def test_a_killed_run_resumes_from_its_cache(tmp_path, zips):
     zp = zips("mini_D")
     size = zp.stat().st_size
