@@ -215,4 +215,49 @@ mod tests {
         let lie = String::from_utf8_lossy(body).replace("bytes 50-51", "bytes 50-99");
         assert!(parse_byteranges(lie.as_bytes(), b).is_err());
     }
+
+    /// A quick deterministic mutation run over the answer above (cargo-fuzz runs the real one:
+    /// fuzz/fuzz_targets/http_range.rs): flipped, cut and repeated bytes give parts inside the
+    /// body, as long as their ranges, or an error; never a panic.
+    #[test]
+    fn mutated_answers_are_parts_or_errors() {
+        let seed = b"\r\n--B\r\nContent-Range: bytes 0-3/100\r\n\r\n--B!\r\n--B\r\nContent-Range: bytes 50-51/100\r\n\r\nxy\r\n--B--\r\n";
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        for _ in 0..20_000 {
+            let mut m = seed.to_vec();
+            for _ in 0..1 + next() % 4 {
+                if m.is_empty() {
+                    break;
+                }
+                let i = (next() as usize) % m.len();
+                match next() % 4 {
+                    0 => m[i] = next() as u8,
+                    1 => m.truncate(i),
+                    2 => m.insert(i, b"0123456789-/,\r\n"[(next() % 15) as usize]),
+                    _ => {
+                        let tail = m[i..].to_vec();
+                        m.extend_from_slice(&tail[..tail.len().min(16)]);
+                    }
+                }
+            }
+            if let Ok(parts) = parse_byteranges(&m, "B") {
+                for p in parts {
+                    assert!(p.data.end <= m.len());
+                    assert_eq!(p.data.len() as u64, p.last - p.first + 1);
+                }
+            }
+            let text = String::from_utf8_lossy(&m[..m.len().min(40)]).into_owned();
+            if let Ok(r) = parse_content_range(text.trim_start_matches(['\r', '\n', '-'])) {
+                if let Some((a, b)) = r.range {
+                    assert!(a <= b && r.total.is_none_or(|t| b < t));
+                }
+            }
+        }
+    }
 }
