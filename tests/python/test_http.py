@@ -226,3 +226,61 @@ def test_redirects_are_followed(tmp_path, zips):
         p = run("info", old, "--json")
     assert p.returncode == 0, p.stderr
     assert json.loads(p.stdout)["archive"]["members"] == len(zipfile.ZipFile(zp).infolist())
+
+
+def one_annotation(src: Path, dest: Path) -> Path:
+    """`src`'s training split with only its shortest language annotation (auto_lang_ann.npy
+    rewritten by numpy): an annotated subset that is a fraction of the frames (CALVIN's is a
+    third)."""
+    import numpy as np
+    shutil.copytree(src, dest, ignore=lambda d, names: ["validation"] if Path(d) == src else [])
+    for f in dest.glob("*/lang_annotations/auto_lang_ann.npy"):
+        d = np.load(f, allow_pickle=True).item()
+        i = min(range(len(d["info"]["indx"])), key=lambda k: int(d["info"]["indx"][k][1] - d["info"]["indx"][k][0]))
+        d["language"] = {k: v[i:i + 1] for k, v in d["language"].items()}
+        d["info"]["indx"] = d["info"]["indx"][i:i + 1]
+        np.save(f, d, allow_pickle=True)
+    return dest
+
+
+@pytest.mark.parametrize("name", ["mini_D", "sim_sample"])
+def test_to_calvin_and_rlds_from_a_url_equal_the_zip(tool, tmp_path, zips, name):
+    """The newer outputs from a URL: `--to calvin` whole and as an annotated `--keys` subset, and
+    `--to rlds`, equal to the zip's. On CALVIN-sized frames (the simulator sample with one
+    annotation kept) the subset fetches little more than its frames' members (<= 1.1x their
+    compressed bytes + 5 % of the archive), announced ahead.
+    (mini_D's 3 KB frames lie closer than the reader's 64 KiB gap: their ranges merge with the
+    frames between them, so its share says little.)"""
+    import sys
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_calvin_out import expected
+    if name == "sim_sample":
+        src = one_annotation(dataset_path(name), tmp_path / "src" / "calvin_sim_sample")
+        zp = make_archive(src, tmp_path / "sim.zip", "infozip")
+    else:
+        src, zp = dataset_path(name), zips(name)
+    keys = "rgb_static,actions,rel_actions,robot_obs,scene_obs"
+    cases = [("whole", ["--to", "calvin"]),
+             ("subset", ["--to", "calvin", "--keys", keys, "--frames", "annotated"]),
+             ("rlds", ["--to", "rlds"])]
+    for what, args in cases:
+        tool("convert", zp, "--out", tmp_path / "zip" / what, *args, "--quiet")
+    for what, args in cases:
+        with serve(zp, tmp_path) as srv:
+            p = run("convert", srv.url, "--out", tmp_path / "url" / what, *args, "--quiet")
+            assert p.returncode == 0, p.stderr
+            stats = srv.stats
+        assert_same_output(tmp_path / "zip" / what, tmp_path / "url" / what, source_names(zp) + url_names(srv.url))
+        if what == "subset" and name == "sim_sample":
+            kept = {(s, f) for s in ("training", "validation") if (src / s / "ep_start_end_ids.npy").is_file()
+                    for f in expected(src / s, "annotated")[0]}
+            with zipfile.ZipFile(zp) as z:
+                members = [i for i in z.infolist() if i.filename.endswith(".npz")]
+                frames = sum(i.compress_size + 30 + len(i.filename) for i in members
+                             if (i.filename.split("/")[-2], int(i.filename[-11:-4])) in kept)
+            size = zp.stat().st_size
+            assert 0 < len(kept) < 0.6 * len(members), (len(kept), len(members))
+            assert stats.bytes <= 1.1 * frames + 0.05 * size, (stats, frames, size)
+            # announced ahead: about a request a frame (each ~240 KB), not the 4 a frame of reading
+            # its members one at a time (276 here before `--to calvin` announced its windows)
+            assert stats.requests <= 1.1 * len(kept) + 10, (stats, len(kept))

@@ -103,6 +103,22 @@ impl CalvinSink {
     }
 }
 
+/// Frames copied per window (the read-ahead of a remote archive: two windows).
+const WINDOW: usize = 512;
+
+/// Tell the source that the frames of `win` (sorted) are read next, as runs of consecutive ids.
+fn announce(s: &Split, win: &[u64], now: bool) {
+    let mut i = 0;
+    while i < win.len() {
+        let mut j = i;
+        while j + 1 < win.len() && win[j + 1] == win[j] + 1 {
+            j += 1;
+        }
+        s.tree.will_need_whole(&s.dir, win[i], win[j], now);
+        i = j + 1;
+    }
+}
+
 /// Merge inclusive ranges (sorted by start) into disjoint ones.
 fn union(mut r: Vec<(u64, u64)>) -> Vec<(u64, u64)> {
     r.sort_unstable();
@@ -334,19 +350,32 @@ impl Sink for CalvinSink {
         let mut all: Vec<Written> = if self.decoded {
             self.decoded_frames(feed, &frames, &dir, &bar)?
         } else {
-            let batches: Vec<&[u64]> = frames.chunks(64).collect();
-            let written: Vec<Vec<Written>> = batches
-                .par_iter()
-                .map(|batch| {
-                    let mut w = Vec::with_capacity(batch.len());
-                    for &f in batch.iter() {
-                        w.push(self.frame(s, f, &dir)?);
-                        bar.inc(1);
-                    }
-                    Ok(w)
-                })
-                .collect::<Result<_>>()?;
-            written.into_iter().flatten().collect()
+            // A window of frames at a time, the next one announced while this one is copied: a
+            // remote archive (HTTP) fetches them ahead, several requests in flight, instead of
+            // one request per frame as it is read.
+            let windows: Vec<&[u64]> = frames.chunks(WINDOW).collect();
+            let mut all = Vec::with_capacity(frames.len());
+            for (k, win) in windows.iter().enumerate() {
+                if k == 0 {
+                    announce(s, win, true);
+                }
+                if let Some(next) = windows.get(k + 1) {
+                    announce(s, next, false);
+                }
+                let written: Vec<Vec<Written>> = win
+                    .par_chunks(16)
+                    .map(|batch| {
+                        let mut w = Vec::with_capacity(batch.len());
+                        for &f in batch.iter() {
+                            w.push(self.frame(s, f, &dir)?);
+                            bar.inc(1);
+                        }
+                        Ok(w)
+                    })
+                    .collect::<Result<_>>()?;
+                all.extend(written.into_iter().flatten());
+            }
+            all
         };
         bar.finish_and_clear();
         match (&s.store, &s.tree) {

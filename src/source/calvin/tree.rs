@@ -229,6 +229,18 @@ impl Tree {
     /// archive fetches them ahead (their first bytes with `--state-prefix`). `now`: before
     /// anything announced earlier.
     pub fn will_need(&self, dir: &Path, first: u64, last: u64, now: bool) {
+        let prefix =
+            crate::source::http::state_prefix().then_some(crate::source::http::STATE_PREFIX);
+        self.announce(dir, first, last, now, prefix);
+    }
+
+    /// Frames `first..=last` of `dir` are about to be read whole (`--to calvin` copies their
+    /// members): a remote archive fetches them ahead, whole whatever `--state-prefix` says.
+    pub fn will_need_whole(&self, dir: &Path, first: u64, last: u64, now: bool) {
+        self.announce(dir, first, last, now, None);
+    }
+
+    fn announce(&self, dir: &Path, first: u64, last: u64, now: bool, prefix: Option<u64>) {
         let Tree::Zip(z) = self else { return };
         if !z.remote {
             return;
@@ -238,8 +250,6 @@ impl Tree {
         let lo = frames.partition_point(|&(f, _)| (f as u64) < first);
         let hi = frames.partition_point(|&(f, _)| (f as u64) <= last);
         let ms: Vec<u32> = frames[lo..hi].iter().map(|&(_, m)| m).collect();
-        let prefix =
-            crate::source::http::state_prefix().then_some(crate::source::http::STATE_PREFIX);
         z.will_need(&ms, prefix, now);
     }
 
