@@ -81,6 +81,7 @@ fi
 stage "benchmark smoke (bench/run.py)" "$PY" bench/run.py --smoke
 stage "benchmark smoke (bench/archive.py)" "$PY" bench/archive.py --smoke
 stage "benchmark smoke (bench/calvin_out.py)" "$PY" bench/calvin_out.py --smoke
+stage "benchmark smoke (bench/http_remote.py)" "$PY" bench/http_remote.py --smoke
 
 echo "tests/run.sh: summary" >&2
 for l in "${SUMMARY[@]}"; do echo "  $l" >&2; done

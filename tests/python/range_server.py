@@ -1,4 +1,4 @@
-"""A local HTTP server for DATASET http(s):// tests and bench/http.py: Python's ThreadingHTTPServer
+"""A local HTTP server for DATASET http(s):// tests and bench/http_remote.py: Python's ThreadingHTTPServer
 on 127.0.0.1 answering GET with single Range requests (206 + Content-Range, If-Range against an
 ETag made from the file's size and mtime, as nginx makes it), and counting what it sends.
 

@@ -370,12 +370,13 @@ exit 9
     # pytest got the tests' own copy of the binary, not target/release's
     assert ran[1] == f"pytest CALVIN_TOOL={tmp_path}/target/tests-bin/calvin-tool", ran
     assert ran[2:] == ["training", "lerobot --smallest", f"rlds CALVIN_TOOL={tmp_path}/target/tests-bin/calvin-tool",
-                       "bench bench/run.py", "bench bench/archive.py", "bench bench/calvin_out.py"], ran
+                       "bench bench/run.py", "bench bench/archive.py", "bench bench/calvin_out.py",
+                       "bench bench/http_remote.py"], ran
     summary = p.stderr.split("tests/run.sh: summary", 1)[1].splitlines()
     names = ["cargo test", "pytest tests/python", "Slurm test", "training (tests/training/run.sh)",
              "LeRobot loaders (tests/lerobot/run.sh)", "rlds (tests/rlds/run.sh)",
              "benchmark smoke (bench/run.py)", "benchmark smoke (bench/archive.py)",
-             "benchmark smoke (bench/calvin_out.py)"]
+             "benchmark smoke (bench/calvin_out.py)", "benchmark smoke (bench/http_remote.py)"]
     lines = {n: next(l for l in summary if l.strip().startswith(n + " ")) for n in names}
     assert "ok" in lines["cargo test"] and lines["cargo test"].rstrip().endswith(" s")
     assert "FAILED (exit 3)" in lines["pytest tests/python"]

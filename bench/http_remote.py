@@ -2,14 +2,17 @@
 """HTTP benchmark (issue 36): the state tables straight from a zip's URL against "download with
 curl, then convert", on a local server throttled as CALVIN's users see theirs.
 
-    .venv/bin/python bench/http.py [--frames 300] [--throttle-kib 600] [--latency-ms 50] [--write docs/BENCHMARKS.md]
-    .venv/bin/python bench/http.py --smoke    # fixtures/mini_D, no throttle: every way agrees; nothing timed
+    .venv/bin/python bench/http_remote.py [--frames 300] [--throttle-kib 600] [--latency-ms 50] [--write docs/BENCHMARKS.md]
+    .venv/bin/python bench/http_remote.py --smoke    # fixtures/mini_D, no throttle: every way agrees; nothing timed
 
 Data: bench/make_data.py (CALVIN-sized npz, ~245 KB a frame) under /tmp/calvin-bench-<frames>,
 zipped by Info-ZIP as a release is (`zip -r`, deflated). The server is tests/python/range_server.py
 on 127.0.0.1: `--throttle-kib` per connection, `--latency-ms` before every answer. Each way is
 one cold run (an empty cache, a fresh download): the times are the network's, which a second run
 would not pay. Every output is checked equal (Parquet bytes) to the local zip's.
+
+Named http_remote.py, not http.py: a script in bench/ has bench/ first on sys.path, and a
+bench/http.py would shadow the standard library's `http` package (bench/loader.py broke on it).
 """
 import argparse
 import datetime
@@ -28,7 +31,7 @@ sys.path = [q for q in sys.path if os.path.abspath(q or ".") != HERE]
 sys.path.insert(0, os.path.join(ROOT, "tests", "python"))
 from range_server import Server  # noqa: E402
 
-BEGIN, END = "<!-- http:begin (written by bench/http.py) -->", "<!-- http:end -->"
+BEGIN, END = "<!-- http:begin (written by bench/http_remote.py) -->", "<!-- http:end -->"
 TOOL = os.path.join(ROOT, "target", "release", "calvin-tool")
 
 
@@ -98,14 +101,14 @@ def main():
                 rows.append(("aria2c -x16, then convert the zip", t, srv.stats.bytes - b0))
                 same_parquet(o("ref"), o("aria"))
         if a.smoke:
-            print(f"bench/http.py --smoke: {len(rows)} ways agree")
+            print(f"bench/http_remote.py --smoke: {len(rows)} ways agree")
             return
         base = rows[2][1]
         lines = [
             f"Measured {datetime.date.today()} on {platform.machine()}, {os.cpu_count()} cores, "
             f"{a.frames:,} frames (`zip -r` {size / 1e6:.0f} MB), local server throttled to "
             f"{a.throttle_kib} KiB/s per connection with {a.latency_ms} ms before every answer, one cold run "
-            "each, by `bench/http.py`. Target: the state tables (`convert --to parquet`).",
+            "each, by `bench/http_remote.py`. Target: the state tables (`convert --to parquet`).",
             "",
             "| | s | fetched | share of the archive | sooner than curl |",
             "|---|---:|---:|---:|---:|",
