@@ -71,7 +71,11 @@ stage "LeRobot loaders (tests/lerobot/run.sh)" env CALVIN_TOOL="$TOOL" bash test
 # The RLDS export (docs/rlds.md) read by TensorFlow Datasets, in a venv of its own with
 # tensorflow-cpu and tensorflow-datasets (tests/rlds/run.sh makes it; 1.8 GB): skipped with the
 # reason where it cannot be made (no network, no python3 venv).
-if RLDS_WHY=$(bash tests/rlds/run.sh --venv-only 2>&1 | tee /dev/stderr); then
+# (Its output is kept and echoed, not passed through `tee /dev/stderr`: that reopens stderr, and
+# where stderr is a file, CI's log, it truncates everything written before.)
+RLDS_OK=0; RLDS_WHY=$(bash tests/rlds/run.sh --venv-only 2>&1) || RLDS_OK=$?
+[ -n "$RLDS_WHY" ] && echo "$RLDS_WHY" >&2
+if [ "$RLDS_OK" = 0 ]; then
   stage "rlds (tests/rlds/run.sh)" env CALVIN_TOOL="$TOOL" bash tests/rlds/run.sh
 else
   skipped "rlds (tests/rlds/run.sh)" "${RLDS_WHY##*$'\n'}"
