@@ -61,24 +61,31 @@ pub fn special_kind(path: &Path) -> Option<&'static str> {
 /// Open an input file for reading. Non-blocking (a FIFO does not wait for a writer), then the
 /// opened file itself must be regular; a missing file keeps its `NotFound` kind for the caller.
 pub fn open_input(path: &Path) -> std::io::Result<File> {
+    Ok(open_input_sized(path)?.0)
+}
+
+/// [`open_input`] and the file's length, from the one `fstat` that checks its type (a frame
+/// file is opened 20,000 times a benchmark run: a second `fstat` each was 5% of the syscalls).
+pub fn open_input_sized(path: &Path) -> std::io::Result<(File, u64)> {
     let f = OpenOptions::new()
         .read(true)
         .custom_flags(libc::O_NONBLOCK | libc::O_CLOEXEC)
         .open(path)?;
-    let ft = f.metadata()?.file_type();
+    let meta = f.metadata()?;
+    let ft = meta.file_type();
     if !ft.is_file() {
         return Err(std::io::Error::other(format!(
             "is {}, not a regular file",
             kind(ft)
         )));
     }
-    Ok(f)
+    Ok((f, meta.len()))
 }
 
 /// A whole input file (side files, YAML, JSON), through [`open_input`].
 pub fn read_input(path: &Path) -> std::io::Result<Vec<u8>> {
-    let mut f = open_input(path)?;
-    let mut v = Vec::with_capacity(f.metadata().map_or(0, |m| m.len() as usize + 1));
+    let (mut f, len) = open_input_sized(path)?;
+    let mut v = Vec::with_capacity(len as usize + 1);
     f.read_to_end(&mut v)?;
     Ok(v)
 }

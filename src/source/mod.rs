@@ -493,6 +493,32 @@ impl Split {
         first: u64,
         last: u64,
         chunk: u64,
+        f: impl FnMut(&[Frame]) -> Result<()>,
+    ) -> Result<()> {
+        self.chunks_read_by(ep, first, last, chunk, calvin::Tree::read_frame, f)
+    }
+
+    /// As `for_each_chunk_in`, but npz frames as hints (`Tree::state_hint`: from a release zip,
+    /// without inflating each member whole), for what a writer needs before the frames
+    /// themselves and checks against them as it reads them.
+    pub fn for_each_hint_chunk_in(
+        &self,
+        ep: &Episode,
+        first: u64,
+        last: u64,
+        chunk: u64,
+        f: impl FnMut(&[Frame]) -> Result<()>,
+    ) -> Result<()> {
+        self.chunks_read_by(ep, first, last, chunk, calvin::Tree::state_hint, f)
+    }
+
+    fn chunks_read_by(
+        &self,
+        ep: &Episode,
+        first: u64,
+        last: u64,
+        chunk: u64,
+        read: fn(&calvin::Tree, &Path, u64) -> Result<Frame>,
         mut f: impl FnMut(&[Frame]) -> Result<()>,
     ) -> Result<()> {
         let chunk = chunk.max(1);
@@ -515,7 +541,7 @@ impl Split {
                         // A bug tripped by one frame is an error naming that frame's file.
                         .map(|i| {
                             let p = calvin::npz::frame_file(dir, i);
-                            crate::error::catch(&p, || self.tree.read_frame(dir, i))
+                            crate::error::catch(&p, || read(&self.tree, dir, i))
                         })
                         .collect::<Result<_>>()?;
                     f(&frames)?;

@@ -25,6 +25,19 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 
+STEP = 16 << 10
+
+
+def file_pieces(f, n):
+    """n bytes of f from where it stands, STEP at a time (fewer if the file ends first)."""
+    while n > 0:
+        piece = f.read(min(STEP, n))
+        if not piece:
+            return
+        n -= len(piece)
+        yield piece
+
+
 class Knobs:
     def __init__(self):
         self.latency = 0.0
@@ -168,12 +181,10 @@ class Server:
         cut = None
         if rng is None:
             h.send_response(200)
-            body = self.path.read_bytes()
+            a, n = 0, size
         else:
             a, b = rng
-            with open(self.path, "rb") as f:
-                f.seek(a)
-                body = f.read(b + 1 - a)
+            n = b + 1 - a
             h.send_response(206)
             h.send_header("Content-Range", f"bytes {a}-{b}/{size}")
             with s.lock:
@@ -181,7 +192,7 @@ class Server:
                 if k.cut_first > 0:
                     k.cut_first -= 1
                     cut = k.cut_after
-        h.send_header("Content-Length", str(len(body)))
+        h.send_header("Content-Length", str(n))
         h.send_header("Content-Type", "application/zip")
         h.send_header("ETag", etag)
         h.send_header("Last-Modified", modified)
@@ -190,8 +201,12 @@ class Server:
             h.send_header("Connection", "close")
         h.end_headers()
         if cut is not None:
-            body = body[:cut]
-        self.send(h, body, k, s)
+            n = min(n, cut)
+        # Read from the file as it is sent: a whole-file answer to curl or aria2c's ranges over a
+        # benchmark's 5 GB archive stays a buffer's worth of memory.
+        with open(self.path, "rb") as f:
+            f.seek(a)
+            self.send(h, file_pieces(f, n), k, s)
         if cut is not None:
             h.close_connection = True
 
@@ -216,14 +231,12 @@ class Server:
         h.send_header("ETag", etag)
         h.send_header("Last-Modified", modified)
         h.end_headers()
-        self.send(h, body, self.knobs, s)
+        self.send(h, (body[i:i + STEP] for i in range(0, len(body), STEP)), self.knobs, s)
 
-    def send(self, h, body, k, s):
-        step = 16 << 10
+    def send(self, h, pieces, k, s):
         t0 = time.monotonic()
         sent = 0
-        for i in range(0, len(body), step):
-            piece = body[i:i + step]
+        for piece in pieces:
             h.wfile.write(piece)
             sent += len(piece)
             with s.lock:
@@ -233,9 +246,13 @@ class Server:
                     self.changed = True
             if change:
                 # Another version of the file: longer, and a new mtime (so a new ETag).
-                self.path.write_bytes(self.path.read_bytes() + b"\0" * 4096)
+                # Written beside it and renamed over, as a new upload lands: an answer being sent
+                # goes on reading the old file it opened.
+                new = self.path.with_name(self.path.name + ".new")
+                new.write_bytes(self.path.read_bytes() + b"\0" * 4096)
                 st = self.path.stat()
-                os.utime(self.path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+                os.utime(new, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+                os.replace(new, self.path)
             if k.throttle:
                 ahead = sent / k.throttle - (time.monotonic() - t0)
                 if ahead > 0:

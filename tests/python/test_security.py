@@ -459,6 +459,54 @@ def test_a_duplicated_npz_member_is_read_as_numpy_reads_it_and_reported(tmp_path
     assert v.rc == 1 and "episode_0000100.npz" in v.out + v.err and "stored more than once" in v.out + v.err
 
 
+def test_a_duplicated_state_member_in_a_release_zip_gives_the_exact_tcp_path(tmp_path):
+    """From a deflated zip the MCAP file's TCP path (written before its frames) is first read
+    from each member's first bytes, where the first copy of robot_obs is; numpy reads the last.
+    The writer sees the difference at that frame and writes the file again from exact reads:
+    every message equals the folder's, and the path holds the last copy's position."""
+    from mcap_protobuf.decoder import DecoderFactory
+
+    ds = tmp_path / "mini_D"
+    shutil.copytree(MINI, ds)
+    f = ds / "training" / "episode_0000100.npz"
+    import io
+    import warnings
+    b = io.BytesIO()
+    np.lib.format.write_array(b, np.arange(15, dtype=np.float64) + 0.5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with zipfile.ZipFile(f, "a") as z:
+            z.writestr("robot_obs.npy", b.getvalue())
+    zp = tmp_path / "mini_D.zip"
+    subprocess.run(["zip", "-r", "-q", str(zp), "mini_D"], cwd=tmp_path, check=True)
+    with zipfile.ZipFile(zp) as z:
+        assert z.getinfo("mini_D/training/episode_0000100.npz").compress_type == zipfile.ZIP_DEFLATED
+    outs = {}
+    for name, src in (("folder", ds), ("zip", zp)):
+        r = run("convert", src, "--to", "mcap", "--out", tmp_path / name, "--quiet", timeout=120)
+        assert r.rc == 0, r.err
+        outs[name] = sorted((tmp_path / name / "mcap").rglob("*.mcap"))
+    assert [p.name for p in outs["folder"]] == [p.name for p in outs["zip"]]
+
+    def messages(path):
+        with open(path, "rb") as fh:
+            return [(c.topic, m.log_time, m.data) for _, c, m in make_reader(fh).iter_messages()]
+
+    for a, z in zip(outs["folder"], outs["zip"]):
+        assert messages(a) == messages(z), a.name
+    # The recording with frame 100: its path has the last copy's x, y, z at that frame.
+    holder = next(p for p in outs["zip"] if int(p.stem.split("_")[1]) <= 100 <= int(p.stem.split("_")[2]))
+    first_frame = int(holder.stem.split("_")[1])
+    with open(holder, "rb") as fh:
+        (_, _, _, cloud), = [x for x in make_reader(fh, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+            topics=["/scene/tcp_path"])]
+    fields = {fl.name: fl for fl in cloud.fields}
+    row = bytes(cloud.data[(100 - first_frame) * cloud.point_stride:][:cloud.point_stride])
+    dt = {7: "<f4", 8: "<f8"}[fields["x"].type]
+    got = [np.frombuffer(row[fields[k].offset:], dtype=dt, count=1)[0] for k in "xyz"]
+    assert got == [np.array(v, dtype=dt) for v in (0.5, 1.5, 2.5)], got
+
+
 # --- 11. merge verifies content ------------------------------------------------------------------
 
 def shards(tmp_path, ds, name="sh"):

@@ -111,6 +111,28 @@ type Writer = mcap::Writer<BufWriter<File>>;
 type Send<'a> = dyn Fn(&mut Writer, Ch, u64, &[u8]) -> Result<()> + 'a;
 
 fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Sync)) -> Result<()> {
+    match write_with(tmp, s, opts, progress, false) {
+        // A frame's state was not what its hint said (an npz whose state members appear twice:
+        // numpy reads the last copy): the file again, its path read exactly. Never on CALVIN's
+        // own files; the frames written so far are counted again.
+        Err(e) if e.detail == PATH_HINT_WRONG => {
+            std::fs::remove_file(tmp).at(tmp)?;
+            write_with(tmp, s, opts, progress, true)
+        }
+        r => r,
+    }
+}
+
+/// The error a frame's encoding returns when its TCP position differs from the path's hint.
+const PATH_HINT_WRONG: &str = "the TCP path's hint differs from the frame";
+
+fn write_with(
+    tmp: &Path,
+    s: &Slice,
+    opts: &Options,
+    progress: &(dyn Fn(u64) + Sync),
+    exact_path: bool,
+) -> Result<()> {
     let mcap_err = |e: mcap::McapError| mcap_error(tmp, e);
     let mut w = open(tmp, opts)?;
     header_records(&mut w, s, opts).map_err(mcap_err)?;
@@ -135,7 +157,7 @@ fn write_to(tmp: &Path, s: &Slice, opts: &Options, progress: &(dyn Fn(u64) + Syn
         w.write_to_known_channel(&header, data).map_err(mcap_err)
     };
     let npz_dir = dir.filter(|_| opts.images == Images::Raw);
-    let work = Work::gather(s, npz_dir)?;
+    let work = Work::gather(s, npz_dir, exact_path)?;
     let written = write_frames(&mut w, s, opts, &work, &send, progress)?;
     // Every frame must have come back: a task that vanished (a panic) is never a short file.
     if written != work.ids.len() {
@@ -274,7 +296,7 @@ struct Work {
 }
 
 impl Work {
-    fn gather(s: &Slice, npz_dir: Option<std::path::PathBuf>) -> Result<Work> {
+    fn gather(s: &Slice, npz_dir: Option<std::path::PathBuf>, exact_path: bool) -> Result<Work> {
         let ep = s.episode;
         // Frames are read, inflated and encoded as independent rayon tasks, at most IN_FLIGHT at a
         // time, while this thread writes (and zstd-compresses) them in frame order as they complete.
@@ -295,17 +317,24 @@ impl Work {
             None => frames.iter().map(|f| f.frame).collect(),
         };
         // The file's TCP path goes out with its first frame: from the frames at hand, or (images
-        // from npz) a state-only pass first, ~1% of inflating the images.
+        // from npz) a state-only pass first, ~1% of inflating the images. From a release zip it
+        // reads hints (each member's first bytes, not the member inflated whole a second time),
+        // which `write_frames` checks against every frame.
         let mut path: Vec<[f64; 3]> = Vec::with_capacity(ids.len());
         if npz_dir.is_some() {
-            s.split
-                .for_each_chunk_in(ep, s.first, s.last, crate::source::CHUNK, |c| {
-                    path.extend(
-                        c.iter()
-                            .map(|f| [f.robot_obs[0], f.robot_obs[1], f.robot_obs[2]]),
-                    );
-                    Ok(())
-                })?;
+            let tcp = |c: &[Frame]| {
+                path.extend(
+                    c.iter()
+                        .map(|f| [f.robot_obs[0], f.robot_obs[1], f.robot_obs[2]]),
+                );
+                Ok(())
+            };
+            let (a, z, n) = (s.first, s.last, crate::source::CHUNK);
+            if exact_path {
+                s.split.for_each_chunk_in(ep, a, z, n, tcp)?;
+            } else {
+                s.split.for_each_hint_chunk_in(ep, a, z, n, tcp)?;
+            }
         } else {
             path.extend(
                 frames
@@ -346,9 +375,16 @@ fn write_frames(
     let slots = Slots::new(IN_FLIGHT);
     let encode = |i: usize| -> Result<Vec<Msg>> {
         Ok(match &npz_dir {
-            Some(d) => crate::error::catch(&npz::frame_file(d, ids[i]), || {
-                npz_frame_messages(&s.split.tree, d, ids[i], ep.scene, opts)
-            })?,
+            Some(d) => {
+                let (msgs, tcp) = crate::error::catch(&npz::frame_file(d, ids[i]), || {
+                    npz_frame_messages(&s.split.tree, d, ids[i], ep.scene, opts)
+                })?;
+                // Bit for bit (a NaN equals itself): the path drawn is the frames' own.
+                if tcp.map(f64::to_bits) != path[i].map(f64::to_bits) {
+                    return Err(Error::msg(PATH_HINT_WRONG));
+                }
+                msgs
+            }
             None => frame_messages(&frames[i], ep.scene, opts, Vec::new()),
         })
     };

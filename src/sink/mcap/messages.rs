@@ -129,9 +129,34 @@ pub(super) fn split_channels(
     item: usize,
     c: usize,
 ) -> [Vec<u8>; 2] {
-    let px = c * item;
-    let mut a = vec![0u8; PREFIX + h * w * px];
-    let mut b = vec![0u8; PREFIX + h * w * px];
+    // A pixel's bytes as a fixed-size copy for CALVIN's two sensors (rgb8: 3, 32FC1: 4): a
+    // slice copy of a length known only at run time is a memcpy call per pixel (76,800 a
+    // frame, 6-7% of a full convert's CPU in perf).
+    match c * item {
+        3 => split_fixed::<3>(data, h * w),
+        4 => split_fixed::<4>(data, h * w),
+        px => split_any(data, h * w, px),
+    }
+}
+
+fn split_fixed<const N: usize>(data: &[u8], pixels: usize) -> [Vec<u8>; 2] {
+    let mut a = vec![0u8; PREFIX + pixels * N];
+    let mut b = vec![0u8; PREFIX + pixels * N];
+    for ((p, x), y) in data
+        .chunks_exact(2 * N)
+        .zip(a[PREFIX..].chunks_exact_mut(N))
+        .zip(b[PREFIX..].chunks_exact_mut(N))
+    {
+        // N is a constant here: the copies compile to moves.
+        x.copy_from_slice(&p[..N]);
+        y.copy_from_slice(&p[N..]);
+    }
+    [a, b]
+}
+
+fn split_any(data: &[u8], pixels: usize, px: usize) -> [Vec<u8>; 2] {
+    let mut a = vec![0u8; PREFIX + pixels * px];
+    let mut b = vec![0u8; PREFIX + pixels * px];
     for ((p, x), y) in data
         .chunks_exact(2 * px)
         .zip(a[PREFIX..].chunks_exact_mut(px))
@@ -200,7 +225,8 @@ pub fn npz_keys(images: Images, tactile: bool) -> Vec<Key> {
     keys
 }
 
-/// Everything one npz frame contributes, from a single open and one read of the file: the state
+/// Everything one npz frame contributes, from a single open and one read of the file (and its
+/// TCP position, which the writer checks against the file's path drawn before it): the state
 /// vectors and the camera (and tactile) members, encoded.
 pub(super) fn npz_frame_messages(
     tree: &Tree,
@@ -208,7 +234,7 @@ pub(super) fn npz_frame_messages(
     frame: u64,
     scene: Scene,
     opts: &Options,
-) -> Result<Vec<Msg>> {
+) -> Result<(Vec<Msg>, [f64; 3])> {
     let z = tree.npz(dir, frame)?;
     let keys = npz_keys(Images::Raw, opts.tactile);
     let mut bufs = z.members(&keys)?;
@@ -250,7 +276,8 @@ pub(super) fn npz_frame_messages(
             }
         }
     }
-    Ok(frame_messages(&f, scene, opts, planes))
+    let tcp = [f.robot_obs[0], f.robot_obs[1], f.robot_obs[2]];
+    Ok((frame_messages(&f, scene, opts, planes), tcp))
 }
 
 /// The encoded messages of one frame, in write order.

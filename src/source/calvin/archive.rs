@@ -61,14 +61,10 @@ type ZResult<T> = std::result::Result<T, String>;
 impl Archive {
     /// Open and read the central directory. Errors name `path`.
     pub fn open(path: &Path) -> Result<Archive> {
-        let file = crate::fsx::open_input(path).map_err(|e| match e.kind() {
+        let (file, len) = crate::fsx::open_input_sized(path).map_err(|e| match e.kind() {
             std::io::ErrorKind::NotFound => Error::new(path, "missing frame file"),
             _ => Error::new(path, format!("cannot open: {e}")),
         })?;
-        let len = file
-            .metadata()
-            .map_err(|e| Error::new(path, format!("cannot stat: {e}")))?
-            .len();
         Archive::over(
             Bytes::File {
                 file: Arc::new(file),
@@ -424,29 +420,69 @@ impl Archive {
     }
 }
 
+/// libdeflate's decompressor (~32 KiB of tables), made once per thread; null only if that
+/// allocation failed.
+struct Inflater(*mut libdeflate_sys::libdeflate_decompressor);
+
+impl Drop for Inflater {
+    fn drop(&mut self) {
+        if !self.0.is_null() {
+            // SAFETY: allocated by libdeflate_alloc_decompressor, freed once, here.
+            unsafe { libdeflate_sys::libdeflate_free_decompressor(self.0) }
+        }
+    }
+}
+
 thread_local! {
-    // libdeflate's state (~32 KiB of tables), made once per thread.
-    static INFLATER: std::cell::RefCell<libdeflater::Decompressor> =
-        std::cell::RefCell::new(libdeflater::Decompressor::new());
+    // SAFETY: libdeflate_alloc_decompressor has no preconditions (null on failure, checked).
+    static INFLATER: Inflater = Inflater(unsafe { libdeflate_sys::libdeflate_alloc_decompressor() });
 }
 
 /// Raw DEFLATE of a whole member into exactly `size` bytes (the central directory's claim,
 /// already bounded): libdeflate decodes a buffer whole, ~30% less CPU than a streaming zlib
 /// (docs/BENCHMARKS.md), and refuses output beyond the buffer.
+///
+/// The output buffer is not zeroed first: libdeflate only writes it, and the length is set to
+/// what it wrote. (Through libdeflater's safe API the buffer had to be initialised: a memset
+/// of every inflated byte, 6% of a full convert's instructions.)
 pub(crate) fn inflate(data: &[u8], size: u64) -> std::result::Result<Vec<u8>, String> {
-    let mut out = vec![0u8; size as usize];
-    let n = INFLATER
-        .with(|d| d.borrow_mut().deflate_decompress(data, &mut out))
-        .map_err(|e| match e {
-            libdeflater::DecompressionError::InsufficientSpace => {
-                format!("inflates to more than the {size} bytes claimed")
+    use libdeflate_sys as ld;
+    const OK: ld::libdeflate_result = ld::libdeflate_result_LIBDEFLATE_SUCCESS;
+    const FULL: ld::libdeflate_result = ld::libdeflate_result_LIBDEFLATE_INSUFFICIENT_SPACE;
+    let avail = usize::try_from(size).map_err(|_| format!("{size} bytes claimed"))?;
+    let mut out: Vec<u8> = Vec::with_capacity(avail);
+    let mut n = 0usize;
+    let r = INFLATER.with(|d| {
+        if d.0.is_null() {
+            return None;
+        }
+        // SAFETY: `data` is readable for its length; `out` has `avail` bytes of capacity, which
+        // libdeflate writes (never reads), at most `avail` of them, reporting how many in `n`;
+        // the decompressor is this thread's own, used by one call at a time.
+        Some(unsafe {
+            ld::libdeflate_deflate_decompress(
+                d.0,
+                data.as_ptr().cast(),
+                data.len(),
+                out.as_mut_ptr().cast(),
+                avail,
+                &mut n,
+            )
+        })
+    });
+    match r {
+        None => Err("out of memory for the inflater".to_string()),
+        Some(OK) if n <= avail => {
+            // SAFETY: libdeflate wrote the first `n` bytes (n <= capacity).
+            unsafe { out.set_len(n) };
+            if n != avail {
+                return Err(format!("inflated {n} of {size} bytes"));
             }
-            libdeflater::DecompressionError::BadData => "invalid DEFLATE stream".to_string(),
-        })?;
-    if n as u64 != size {
-        return Err(format!("inflated {n} of {size} bytes"));
+            Ok(out)
+        }
+        Some(FULL) => Err(format!("inflates to more than the {size} bytes claimed")),
+        Some(_) => Err("invalid DEFLATE stream".to_string()),
     }
-    Ok(out)
 }
 
 #[cfg(test)]

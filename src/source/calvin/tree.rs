@@ -253,6 +253,29 @@ impl Tree {
         z.will_need(&ms, prefix, now);
     }
 
+    /// A frame's state vectors as a hint, for what is written before the frame itself (an MCAP
+    /// file's TCP path goes out with its first frame). From a DEFLATED member of a local archive
+    /// (CALVIN's release zips) they come from the member's first bytes (`Zip::state_prefix`:
+    /// inflated until the four state members are read, CRC-checked), not from inflating the
+    /// whole member a second time: that doubled the outer inflate of a full convert. A later
+    /// duplicate of a state member (numpy reads the last) is not seen here, so the caller checks
+    /// the hint against the exact frame when it reads that. Elsewhere: `read_frame`.
+    pub fn state_hint(&self, dir: &Path, frame: u64) -> Result<Frame> {
+        if let Tree::Zip(z) = self {
+            let m = self.member(dir, frame)?;
+            if !z.remote && z.members[m as usize].method != 0 {
+                let path = npz::frame_file(dir, frame);
+                if let Some(bufs) = z
+                    .state_prefix(m, crate::source::http::STATE_PREFIX)
+                    .map_err(|e| Error::new(&path, e))?
+                {
+                    return npz::state_frame(&path, frame, &bufs);
+                }
+            }
+        }
+        self.read_frame(dir, frame)
+    }
+
     /// The state vectors of one frame.
     pub fn read_frame(&self, dir: &Path, frame: u64) -> Result<Frame> {
         match self {
