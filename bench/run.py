@@ -278,6 +278,14 @@ def measure(b, data, n):
     if not b.a.smoke:
         r["full"].append(("lower bound via the `zip` crate", b.time("npz_floor all --zip-crate",
                                                                    [b.floor, tr, "all", "--zip-crate"], runs=3)))
+        # CALVIN as it is released: the same folder in a `zip -r` (Info-ZIP's deflate over the
+        # npz), kept beside the data for the next run.
+        zp = release_zip(data)
+        r["full"].append(("calvin-tool, from the release zip (`zip -r`)", b.time(
+            "calvin-tool convert ZIP --to mcap --tactile",
+            [b.tool, "convert", zp, "--force", "--quiet", "--to", "mcap", "--tactile", "--out", f"{w}/mcap_zip"],
+            clean=[f"{w}/mcap_zip"], runs=3)))
+        shutil.rmtree(f"{w}/mcap_zip", ignore_errors=True)
     if not b.a.smoke:  # the smoke check reads them; here they only take disk (2 x 3 GB at 20k)
         shutil.rmtree(f"{w}/mcap_all", ignore_errors=True)
         shutil.rmtree(f"{w}/base_mcap_all", ignore_errors=True)
@@ -308,6 +316,19 @@ def measure(b, data, n):
          [b.tool, "windows", data, "--out", f"{w}/win2", "--quiet", *win], clean=[f"{w}/win2"])),
     ]
     return r
+
+
+def release_zip(data):
+    """`zip -r` of the data folder, as CALVIN's downloads are made, made once beside it."""
+    zp = data.rstrip("/") + ".zip"
+    if not os.path.exists(zp):
+        print(f"  zip -r {zp} (once)", flush=True)
+        tmp = zp + ".partial.zip"
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        subprocess.run(["zip", "-r", "-q", tmp, os.path.basename(data)], cwd=os.path.dirname(data), check=True)
+        os.replace(tmp, zp)
+    return zp
 
 
 def measure_scale(b, big, n):
@@ -343,7 +364,9 @@ def report(r, scale, a):
         ours = rows[0][1][0]
         lines += [f"### {title}", "", "| command | time | frames/s | peak RSS | ratio |", "|:---|---:|---:|---:|---:|"]
         for label, (t, rss) in rows:
-            if label.startswith("calvin-tool"):
+            if label.startswith("calvin-tool, from"):
+                ratio = f"zip / folder = **{t / ours:.2f}x**"
+            elif label.startswith("calvin-tool"):
                 ratio = "1.00"
             elif label.startswith("Python"):
                 ratio = f"baseline / calvin-tool = **{t / ours:.1f}x**"
@@ -360,13 +383,17 @@ def report(r, scale, a):
         lines.append(f"| {label} | {t:.3f} s | {fps(t)} | {rss:.0f} MiB | {ratio} |")
     lines.append("")
     st, fu = r["state"], r["full"]
+    row = {label: t for label, (t, _) in st + fu}
+    zip_t = row.get("calvin-tool, from the release zip (`zip -r`)")
     checks = [
-        ("state-only convert vs its Python baseline", st[1][1][0] / st[0][1][0], ">=", 30),
-        ("state-only convert vs its lower bound", st[0][1][0] / st[2][1][0], "<=", 1.5),
-        ("full convert vs its Python baseline", fu[1][1][0] / fu[0][1][0], ">=", 4),
+        ("state-only convert vs its Python baseline", st[1][1][0] / st[0][1][0], ">=", 40),
+        ("state-only convert vs its lower bound", st[0][1][0] / st[2][1][0], "<=", 1.3),
+        ("full convert vs its Python baseline", fu[1][1][0] / fu[0][1][0], ">=", 5),
         ("full convert vs its lower bound", fu[0][1][0] / fu[2][1][0], "<=", 2),
     ]
-    lines += ["### Against the targets (issue 6)", "", "| target | measured | |", "|:---|---:|:---|"]
+    if zip_t:
+        checks.append(("full convert from the release zip vs the folder", zip_t / fu[0][1][0], "<=", 1.25))
+    lines += ["### Against the targets (issue 38)", "", "| target | measured | |", "|:---|---:|:---|"]
     for label, v, op, t in checks:
         ok = v >= t if op == ">=" else v <= t
         lines.append(f"| {label} {op} {t}x | {v:.2f}x | {'met' if ok else '**missed**'} |")
@@ -374,11 +401,13 @@ def report(r, scale, a):
     if scale:
         small = {r["state"][0][0]: r["state"][0][1], r["full"][0][0]: r["full"][0][1]}
         lines += [f"### Peak RSS as the data grows ({n:,} vs {scale[0][1]:,} frames)", "",
-                  f"| command | RSS at {n:,} | RSS at {scale[0][1]:,} | time at {scale[0][1]:,} | frames/s |",
-                  "|:---|---:|---:|---:|---:|"]
+                  f"| command | RSS at {n:,} | RSS at {scale[0][1]:,} | larger / smaller (flat: <= 1.3) "
+                  f"| time at {scale[0][1]:,} | frames/s |",
+                  "|:---|---:|---:|---:|---:|---:|"]
         small_rss = [small.get(f"calvin-tool {lbl}", (0, 0))[1] for lbl, *_ in scale[:2]] + [r["full"][2][1][1]]
         for (label, m, t, rss), srss in zip(scale, small_rss):
-            lines.append(f"| {label} | {srss:.0f} MiB | {rss:.0f} MiB | {t:.2f} s | {m / t:,.0f} |")
+            k = max(rss, srss) / max(min(rss, srss), 1e-9)
+            lines.append(f"| {label} | {srss:.0f} MiB | {rss:.0f} MiB | {k:.2f}x | {t:.2f} s | {m / t:,.0f} |")
         lines.append("")
     return "\n".join(lines)
 

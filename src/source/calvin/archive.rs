@@ -106,6 +106,23 @@ impl Archive {
         }
     }
 
+    /// As `read_at`, but an npz in memory (a release zip's member, inflated) lends its bytes
+    /// instead of copying them (~245 KB a frame).
+    fn span_at(&self, offset: u64, n: u64) -> ZResult<std::borrow::Cow<'_, [u8]>> {
+        match &self.src {
+            Bytes::Mem(m)
+                if offset
+                    .checked_add(n)
+                    .is_some_and(|end| end <= self.len.min(m.len() as u64)) =>
+            {
+                Ok(std::borrow::Cow::Borrowed(
+                    &m[offset as usize..(offset + n) as usize],
+                ))
+            }
+            _ => self.read_at(offset, n).map(std::borrow::Cow::Owned),
+        }
+    }
+
     fn central_directory(&self) -> ZResult<Vec<Entry>> {
         if self.len < 22 {
             return Err(format!("{} bytes, too short for a zip", self.len));
@@ -248,7 +265,7 @@ impl Archive {
                 hi = hi.max(self.record_end_guess(e));
                 j += 1;
             }
-            let span = self.read_at(lo, hi - lo)?;
+            let span = self.span_at(lo, hi - lo)?;
             for &i in &order[k..j] {
                 let e = wanted[i].0;
                 out[i] = self.member_from_span(e, &span, lo)?;
@@ -356,7 +373,7 @@ impl Archive {
                 hi = hi.max(self.record_end_guess(wanted[order[j]]));
                 j += 1;
             }
-            let span = self.read_at(lo, hi - lo)?;
+            let span = self.span_at(lo, hi - lo)?;
             for &i in &order[k..j] {
                 let e = wanted[i];
                 let s = (e.local_offset - lo) as usize;
