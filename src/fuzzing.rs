@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use crate::source::calvin::npy::{header_len_from_preamble, parse_header, Npy};
 use crate::source::calvin::npz::{Npz, KEYS};
 use crate::source::calvin::{pickle, side};
-use crate::source::Dataset;
+use crate::source::{Dataset, ReadOptions};
 
 /// A per-process scratch folder for the targets that read files.
 fn scratch(what: &str) -> PathBuf {
@@ -69,7 +69,7 @@ pub fn statistics_yaml(data: &[u8]) {
 }
 
 fn read_everything(root: &Path) {
-    if let Ok(ds) = Dataset::open_lenient(root) {
+    if let Ok(ds) = Dataset::open_lenient(root, &ReadOptions::default()) {
         for s in &ds.splits {
             for ep in &s.episodes {
                 let _ = s.for_each_chunk(ep, |_| Ok(()));
@@ -165,23 +165,28 @@ pub fn zip_archive(data: &[u8]) {
         let _ = z.check_members(&|_| ());
         let _ = z.names();
     }
-    if let Ok(ds) = crate::source::zip::open_archive(&path, None) {
-        read_dataset(&ds);
+    if let Ok(z) = crate::source::zip::open_archive(&path) {
+        let t = crate::source::calvin::Tree::Zip(z);
+        if let Ok(ds) = crate::source::calvin::open_archive(&t, None, &ReadOptions::default()) {
+            read_dataset(&ds);
+        }
     }
 }
 
 /// The same bytes arriving through a pipe (DATASET `-`): the streaming scan, data descriptors,
 /// the state rows kept, and the dataset built from them.
 pub fn zip_stream(data: &[u8]) {
-    use crate::source::calvin::{tree, Tree};
+    use crate::source::calvin::Tree;
     use crate::source::zip::stream;
     let root = Path::new("<stdin>");
-    if let Ok(s) = stream::read(data, root, true) {
+    let opts = ReadOptions {
+        quiet: true,
+        ..ReadOptions::default()
+    };
+    if let Ok(s) = stream::read(data, root, &opts) {
         let t = Tree::Stream(std::sync::Arc::new(s));
-        if let Ok(r) = tree::archive_root(&t) {
-            if let Ok(ds) = crate::source::calvin::open_in(&t, &r) {
-                read_dataset(&ds);
-            }
+        if let Ok(ds) = crate::source::calvin::open_archive(&t, None, &opts) {
+            read_dataset(&ds);
         }
     }
 }

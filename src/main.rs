@@ -62,7 +62,7 @@ fn main() -> ExitCode {
         calvin_tool::note!("error: internal error: {text}{at} (a bug; please report it)");
     }));
     let reading = cli.reading;
-    let r = std::panic::catch_unwind(|| reading.apply().and_then(|()| run(cli.cmd)))
+    let r = std::panic::catch_unwind(|| reading.options().and_then(|opts| run(cli.cmd, &opts)))
         .unwrap_or_else(|_| Ok(ExitCode::from(2)));
     // Everything the run made is cleaned up by now; a forced stop under way finishes first.
     calvin_tool::cancel::exiting();
@@ -108,17 +108,18 @@ fn way_forward(cmd: &Cmd) -> Option<&'static str> {
     }
 }
 
-fn run(cmd: Cmd) -> calvin_tool::error::Result<ExitCode> {
+/// Run `cmd`; the commands that read a DATASET read it with `read`.
+fn run(cmd: Cmd, read: &calvin_tool::source::ReadOptions) -> calvin_tool::error::Result<ExitCode> {
     match cmd {
-        Cmd::Info(a) => cli::info::run(a),
-        Cmd::Validate(a) => cli::validate::run(a),
-        Cmd::Convert(a) => cli::convert::run(a),
-        Cmd::Dump(a) => cli::dump::run(a),
-        Cmd::Windows(a) => cli::windows::run(a),
-        Cmd::Stats(a) => cli::stats::run(a),
-        Cmd::Split(a) => cli::split::run(a),
-        Cmd::Merge(a) => cli::merge::run(a),
-        Cmd::Report(a) => cli::report::run(a),
+        Cmd::Info(a) => cli::info::run(a, read),
+        Cmd::Validate(a) => cli::validate::run(a, read),
+        Cmd::Convert(a) => cli::convert::run(a, read),
+        Cmd::Dump(a) => cli::dump::run(a, read),
+        Cmd::Windows(a) => cli::windows::run(a, read),
+        Cmd::Stats(a) => cli::stats::run(a, read),
+        Cmd::Split(a) => cli::split::run(a, read),
+        Cmd::Merge(a) => cli::merge::run(a, read),
+        Cmd::Report(a) => cli::report::run(a, read),
         Cmd::Schema(a) => cli::schema::run(a),
         Cmd::Verify(a) => cli::verify::run(a),
     }

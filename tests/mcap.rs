@@ -36,7 +36,7 @@ fn every_file_reads_back_with_counts_and_values_equal() {
         "--mcap-max-frames",
         "50",
     ]);
-    let ds = Dataset::open(&ds_path).unwrap();
+    let ds = Dataset::open(&ds_path, &Default::default()).unwrap();
     let mut files = 0;
     for split in &ds.splits {
         let dir = split.dir.clone();

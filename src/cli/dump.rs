@@ -6,17 +6,16 @@
 //! (`robot_obs`, `scene_obs`, `actions`, `rel_actions`) and the SO vector in the chosen block
 //! order. Floats print as the shortest text that parses back to the same f64, so the output
 //! round-trips exactly (the tests compare it with numpy bit for bit). For debugging and pipes:
-//! `calvin-tool dump D --episode 0 | jq .so`.
+//! `calvin-tool dump D --episode 0 | jq .so`. This module parses the flags;
+//! `crate::pipeline::dump` reads and prints.
 
-use std::io::Write;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use serde_json::json;
-
-use crate::error::{Error, Result};
+use crate::error::Result;
 use crate::model::BlockOrder;
-use crate::source::Dataset;
+use crate::pipeline::dump::{self, Request};
+use crate::source::ReadOptions;
 
 /// Print frames as JSON lines (exact values).
 #[derive(clap::Args)]
@@ -35,71 +34,14 @@ pub struct Args {
     pub block_order: BlockOrder,
 }
 
-pub fn run(a: Args) -> Result<ExitCode> {
-    let ds = Dataset::open(&a.dataset)?;
-    let splits = ds.select(&a.splits)?;
-    if let Some(i) = a.episode {
-        if splits.len() > 1 {
-            return Err(Error::msg(format!(
-                "--episode {i}: episode indices are per split and DATASET has {}: add --split {}",
-                splits
-                    .iter()
-                    .map(|s| s.name.as_str())
-                    .collect::<Vec<_>>()
-                    .join(" and "),
-                splits[0].name
-            )));
-        }
-        if let Some(s) = splits.first().filter(|s| i >= s.episodes.len()) {
-            return Err(Error::new(
-                &ds.root,
-                format!(
-                    "no episode {i} in {} (it has {} episodes: 0 to {})",
-                    s.name,
-                    s.episodes.len(),
-                    s.episodes.len().saturating_sub(1)
-                ),
-            ));
-        }
-    }
-    let out = std::io::stdout();
-    let mut out = std::io::BufWriter::new(out.lock());
-    for s in splits {
-        for ep in s
-            .episodes
-            .iter()
-            .filter(|e| a.episode.is_none_or(|i| i == e.index))
-        {
-            let mut closed = false;
-            s.for_each_chunk(ep, |frames| {
-                for f in frames {
-                    if closed {
-                        break;
-                    }
-                    let line = json!({
-                        "split": s.name, "scene": ep.scene.letter(), "episode": ep.index, "frame": f.frame,
-                        "robot_obs": f.robot_obs, "scene_obs": f.scene_obs, "actions": f.actions,
-                        "rel_actions": f.rel_actions, "so": f.so(ep.scene, a.block_order),
-                    });
-                    if let Err(e) = writeln!(out, "{line}") {
-                        // `dump | head` closes the pipe early: that is a normal end, not an error.
-                        if e.kind() != std::io::ErrorKind::BrokenPipe {
-                            return Err(Error::msg(format!("stdout: {e}")));
-                        }
-                        closed = true;
-                    }
-                }
-                Ok(())
-            })?;
-            if closed {
-                return Ok(ExitCode::SUCCESS);
-            }
-        }
-    }
-    match out.flush() {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
-            Err(Error::msg(format!("stdout: {e}")))
-        }
-        _ => Ok(ExitCode::SUCCESS),
-    }
+pub fn run(a: Args, read: &ReadOptions) -> Result<ExitCode> {
+    let req = Request {
+        dataset: a.dataset,
+        splits: a.splits,
+        episode: a.episode,
+        block_order: a.block_order,
+        read: read.clone(),
+    };
+    dump::run(&req, std::io::stdout())?;
+    Ok(ExitCode::SUCCESS)
 }

@@ -13,6 +13,7 @@ use std::process::ExitCode;
 
 use crate::error::Result;
 use crate::pipeline::merge;
+use crate::source::ReadOptions;
 
 /// Merge shards into one output, exactly as a single run writes it.
 #[derive(clap::Args)]
@@ -31,8 +32,8 @@ pub struct Args {
     pub quiet: bool,
 }
 
-pub fn run(a: Args) -> Result<ExitCode> {
-    let kinds = merge::merge(&a.shards, &a.out, a.force)?;
+pub fn run(a: Args, read: &ReadOptions) -> Result<ExitCode> {
+    let kinds = merge::merge(&a.shards, &a.out, a.force, read)?;
     if !a.quiet {
         crate::note!(
             "merged the {} output of the shards into {}",

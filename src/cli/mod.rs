@@ -22,6 +22,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use crate::error::{Error, Result};
 use crate::model::Scene;
+use crate::source::ReadOptions;
 
 /// Options of reading a DATASET that every command shares (given before or after the command).
 #[derive(clap::Args, Debug)]
@@ -53,8 +54,9 @@ pub struct Reading {
 }
 
 impl Reading {
-    /// Hand the options to the source readers (before any dataset is opened).
-    pub fn apply(&self) -> Result<()> {
+    /// The options every command reads its DATASET with, built once from the flags (and
+    /// checked, before any command runs) and passed down to the source readers.
+    pub fn options(&self) -> Result<ReadOptions> {
         let scene = match &self.scene {
             None => None,
             Some(s) => Some(
@@ -62,7 +64,6 @@ impl Reading {
                     .ok_or_else(|| Error::msg(format!("--scene {s:?}: expected A, B, C or D")))?,
             ),
         };
-        crate::source::calvin::assume_scene(scene);
         if let Some(h) = &self.sha256 {
             if h.len() != 64 || !h.bytes().all(|b| b.is_ascii_hexdigit()) {
                 return Err(Error::msg(format!(
@@ -70,15 +71,16 @@ impl Reading {
                 )));
             }
         }
-        crate::source::zip::expect_sha256(self.sha256.clone());
-        crate::source::zip::stream::set_memory_limit(self.stream_memory_mb.saturating_mul(1 << 20));
-        crate::source::http::configure(crate::source::http::Settings {
+        Ok(ReadOptions {
+            scene,
+            sha256: self.sha256.as_ref().map(|h| h.to_lowercase()),
+            stream_memory: self.stream_memory_mb.saturating_mul(1 << 20),
             connections: self.connections,
             cache: self.cache.clone(),
             state_prefix: self.state_prefix,
-            quiet: false,
-        });
-        Ok(())
+            // A pipe's: set by the commands that write OUT (`pipeline::before_reading`).
+            ..ReadOptions::default()
+        })
     }
 }
 

@@ -15,6 +15,7 @@ use std::process::ExitCode;
 
 use crate::error::Result;
 use crate::pipeline::split::{self, Request};
+use crate::source::ReadOptions;
 use crate::source::DEFAULT_LANG;
 
 /// Few-shot splits of the labeled windows.
@@ -45,7 +46,7 @@ pub struct Args {
     pub quiet: bool,
 }
 
-pub fn run(a: Args) -> Result<ExitCode> {
+pub fn run(a: Args, read: &ReadOptions) -> Result<ExitCode> {
     split::run(&Request {
         dataset: a.dataset,
         out: a.out,
@@ -55,6 +56,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         lang_folder: a.lang_folder,
         force: a.force,
         quiet: a.quiet,
+        read: read.clone(),
     })?;
     Ok(ExitCode::SUCCESS)
 }

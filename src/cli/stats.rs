@@ -23,6 +23,7 @@ use crate::model::BlockOrder;
 use crate::pipeline::shard;
 use crate::pipeline::stats::{self, Request};
 use crate::schema::DiffDirection;
+use crate::source::ReadOptions;
 
 /// Column statistics (and CALVIN's statistics.yaml) over a split.
 #[derive(clap::Args)]
@@ -60,7 +61,7 @@ pub struct Args {
     pub shard_index: Option<usize>,
 }
 
-pub fn run(a: Args) -> Result<ExitCode> {
+pub fn run(a: Args, read: &ReadOptions) -> Result<ExitCode> {
     stats::run(&Request {
         dataset: a.dataset,
         out: a.out,
@@ -73,6 +74,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         skip_bad: a.skip_bad,
         num_shards: a.num_shards,
         shard_index: a.shard_index,
+        read: read.clone(),
     })?;
     Ok(ExitCode::SUCCESS)
 }

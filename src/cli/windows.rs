@@ -19,6 +19,7 @@ use crate::model::BlockOrder;
 use crate::pipeline::shard;
 use crate::pipeline::windows::{self, Request};
 use crate::schema::DiffDirection;
+use crate::source::ReadOptions;
 use crate::source::DEFAULT_LANG;
 
 /// Cut labeled and unlabeled windows into .npy tensors.
@@ -87,7 +88,7 @@ pub struct Args {
     pub quiet: bool,
 }
 
-pub fn run(a: Args) -> Result<ExitCode> {
+pub fn run(a: Args, read: &ReadOptions) -> Result<ExitCode> {
     windows::run(&Request {
         dataset: a.dataset,
         out: a.out,
@@ -107,6 +108,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         num_shards: a.num_shards,
         shard_index: a.shard_index,
         quiet: a.quiet,
+        read: read.clone(),
     })?;
     Ok(ExitCode::SUCCESS)
 }

@@ -20,7 +20,7 @@ use crate::schema::DiffDirection;
 use crate::sink::output::Output;
 use crate::sink::{Feed, RowsFn, Sink, Written};
 use crate::source::calvin::npz::Key;
-use crate::source::{Dataset, FrameStore, Split, DEFAULT_LANG};
+use crate::source::{Dataset, FrameStore, ReadOptions, Split, DEFAULT_LANG};
 
 /// One convert run, as the command parsed it.
 pub struct Request {
@@ -34,6 +34,8 @@ pub struct Request {
     pub shard_index: Option<usize>,
     pub force: bool,
     pub quiet: bool,
+    /// How DATASET is read (the reading flags every command shares).
+    pub read: ReadOptions,
     /// Everything that makes two shards parts of the same run, given the source path
     /// (`merge` requires it equal in all shards).
     pub identity: Box<dyn Fn(&str) -> Value>,
@@ -113,8 +115,15 @@ pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
     let shard = shard::from_args(req.num_shards, req.shard_index, req.skip_bad)?;
     super::refuse_out_inside(&req.dataset, &req.out, false)?;
     let keys = keys(&sinks);
-    super::before_reading(&req.dataset, &req.out, req.quiet, &keys, shard.is_some())?;
-    let (ds, problems) = Dataset::open_frames(&req.dataset, req.skip_bad, &keys, req.quiet)?;
+    let opts = super::before_reading(
+        &req.dataset,
+        &req.out,
+        req.quiet,
+        &keys,
+        shard.is_some(),
+        &req.read,
+    )?;
+    let (ds, problems) = Dataset::open_frames(&req.dataset, req.skip_bad, &keys, req.quiet, &opts)?;
     let splits = ds.select(&req.splits)?;
     if req.lang_folder != DEFAULT_LANG
         && !splits

@@ -1,13 +1,17 @@
 //! Runs beneath the cli: what each command owns in OUT, the convert pipeline ([`convert`]: a
 //! source's frames to sinks), the reading half every frame-reading command shares ([`stream`]),
 //! how a run is cut into shards, and how shards are merged back into exactly the single run's
-//! output.
+//! output; the runs of `windows`, `stats`, `split`, `validate`, `dump` and `report`, each
+//! called by its cli module with the flags parsed.
 pub mod convert;
+pub mod dump;
 pub mod merge;
+pub mod report;
 pub mod shard;
 pub mod split;
 pub mod stats;
 pub mod stream;
+pub mod validate;
 pub mod windows;
 
 use std::path::Path;
@@ -16,7 +20,7 @@ use crate::error::Result;
 use crate::sink::output::Spec;
 use crate::sink::{write_json, Written};
 use crate::source::skip::Problem;
-use crate::source::Split;
+use crate::source::{ReadOptions, Split};
 
 /// convert's outputs in OUT; the manifest is moved into place last.
 pub const CONVERT: Spec = Spec {
@@ -51,16 +55,19 @@ pub const STATS_VALUES: &str = "stats_values.npy";
 /// DATASET `-` (an archive from a pipe): settled before the run reads it. The stream is read
 /// once and keeps each frame's state vectors only, so outputs needing images are refused here
 /// (before a byte is read), as are shards (each task would read the whole stream again, and
-/// `merge` could not read it back); state rows spill beside OUT.
+/// `merge` could not read it back); state rows spill beside OUT. The options to read it with:
+/// `read` completed with where to spill and `quiet`.
 pub(crate) fn before_reading(
     dataset: &Path,
     out: &Path,
     quiet: bool,
     keys: &[crate::source::calvin::npz::Key],
     sharded: bool,
-) -> Result<()> {
+    read: &ReadOptions,
+) -> Result<ReadOptions> {
+    let mut opts = read.clone();
     if dataset != Path::new("-") {
-        return Ok(());
+        return Ok(opts);
     }
     if sharded {
         return Err(crate::error::Error::new(
@@ -83,9 +90,9 @@ pub(crate) fn before_reading(
             ),
         ));
     }
-    crate::source::zip::stream::spill_beside(out);
-    crate::source::zip::set_quiet(quiet);
-    Ok(())
+    opts.spill_beside(out);
+    opts.quiet = quiet;
+    Ok(opts)
 }
 
 /// OUT inside DATASET (or equal to it) would write into the dataset being read, which no

@@ -332,7 +332,7 @@ mod tests {
     #[test]
     fn shards_are_disjoint_cover_every_frame_and_balance() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/mini_D");
-        let ds = crate::source::Dataset::open(&root).unwrap();
+        let ds = crate::source::Dataset::open(&root, &Default::default()).unwrap();
         let splits: Vec<&Split> = ds.splits.iter().collect();
         let all: Vec<(usize, u64)> = splits
             .iter()

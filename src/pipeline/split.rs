@@ -15,7 +15,7 @@ use crate::model::{Annotation, TASKS};
 use crate::sink::output::{Output, Spec};
 use crate::sink::parquet::write_table;
 use crate::sink::write_json;
-use crate::source::{Dataset, Split};
+use crate::source::{Dataset, ReadOptions, Split};
 
 /// One split run: the flags of `calvin-tool split` (cli/split.rs documents each).
 pub struct Request {
@@ -27,6 +27,8 @@ pub struct Request {
     pub lang_folder: String,
     pub force: bool,
     pub quiet: bool,
+    /// How DATASET is read (the reading flags every command shares).
+    pub read: ReadOptions,
 }
 
 /// split's outputs in OUT; splits/manifest.json lists them and is moved into place last.
@@ -64,7 +66,7 @@ fn record(id: usize, a: &Annotation, rank: Option<usize>) -> serde_json::Value {
 /// Draw the splits of `a.dataset`'s labeled windows into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
     super::refuse_out_inside(&a.dataset, &a.out, true)?;
-    let ds = Dataset::open(&a.dataset)?;
+    let ds = Dataset::open(&a.dataset, &a.read)?;
     let train = ds
         .split("training")
         .ok_or_else(|| Error::new(&ds.root, "no training split"))?;

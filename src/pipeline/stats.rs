@@ -19,7 +19,7 @@ use crate::sink::npy::NpyWriter;
 use crate::sink::output::Output;
 use crate::sink::write_text;
 use crate::source::calvin::npz;
-use crate::source::Dataset;
+use crate::source::{Dataset, ReadOptions};
 
 /// One stats run: the flags of `calvin-tool stats` (cli/stats.rs documents each).
 pub struct Request {
@@ -34,14 +34,23 @@ pub struct Request {
     pub skip_bad: bool,
     pub num_shards: Option<usize>,
     pub shard_index: Option<usize>,
+    /// How DATASET is read (the reading flags every command shares).
+    pub read: ReadOptions,
 }
 
 /// Describe one split of `a.dataset` into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
     let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
     super::refuse_out_inside(&a.dataset, &a.out, true)?;
-    super::before_reading(&a.dataset, &a.out, a.quiet, &npz::STATE, shard.is_some())?;
-    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
+    let opts = super::before_reading(
+        &a.dataset,
+        &a.out,
+        a.quiet,
+        &npz::STATE,
+        shard.is_some(),
+        &a.read,
+    )?;
+    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet, &opts)?;
     let s = match &a.split {
         Some(name) => ds.split(name).ok_or_else(|| {
             let have: Vec<&str> = ds.splits.iter().map(|s| s.name.as_str()).collect();

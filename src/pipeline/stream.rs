@@ -181,7 +181,7 @@ mod tests {
     #[test]
     fn rows_match_whole_episodes_across_chunk_boundaries() {
         let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/mini_D");
-        let ds = Dataset::open(&root).unwrap();
+        let ds = Dataset::open(&root, &Default::default()).unwrap();
         let s = ds.split("training").unwrap();
         for diff in [DiffDirection::Backward, DiffDirection::Forward] {
             let mut want: Vec<(u64, [f64; WIDTH])> = Vec::new();

@@ -22,7 +22,7 @@ use crate::sink::npy::NpyWriter;
 use crate::sink::output::Output;
 use crate::sink::parquet::write_table;
 use crate::source::calvin::npz;
-use crate::source::Dataset;
+use crate::source::{Dataset, ReadOptions};
 
 /// One windows run: the flags of `calvin-tool windows` (cli/windows.rs documents each).
 pub struct Request {
@@ -43,6 +43,8 @@ pub struct Request {
     pub skip_bad: bool,
     pub num_shards: Option<usize>,
     pub shard_index: Option<usize>,
+    /// How DATASET is read (the reading flags every command shares).
+    pub read: ReadOptions,
     pub quiet: bool,
 }
 
@@ -160,8 +162,15 @@ fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
 pub fn run(a: &Request) -> Result<()> {
     let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
     super::refuse_out_inside(&a.dataset, &a.out, true)?;
-    super::before_reading(&a.dataset, &a.out, a.quiet, &npz::STATE, shard.is_some())?;
-    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet)?;
+    let opts = super::before_reading(
+        &a.dataset,
+        &a.out,
+        a.quiet,
+        &npz::STATE,
+        shard.is_some(),
+        &a.read,
+    )?;
+    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet, &opts)?;
     let splits = ds.select(&a.splits)?;
     if a.labeled_len == 0 || a.unlabeled_len == 0 || a.stride == 0 {
         return Err(Error::msg(

@@ -7,7 +7,12 @@ use crate::error::Result;
 use crate::model::TASKS;
 use crate::source::calvin::npz::frame_file;
 use crate::source::calvin::Tree;
-use crate::source::{Dataset, FrameStore, Split};
+use crate::source::{Dataset, FrameStore, ReadOptions, Split};
+
+/// The document of the dataset at `path`, opened leniently (its problems are in the document).
+pub fn open(path: &std::path::Path, opts: &ReadOptions) -> Result<Value> {
+    document(&Dataset::open_lenient(path, opts)?)
+}
 
 fn npz_keys(split: &Split) -> Result<Value> {
     // A pipe's frames keep only their state vectors: no npy headers to show.

@@ -34,6 +34,63 @@ pub enum FrameStore {
     Parquet(Vec<PathBuf>),
 }
 
+/// How a DATASET is read: built once by the cli from its flags (`--scene`, `--sha256`,
+/// `--stream-memory-mb`, `--connections`, `--cache`, `--state-prefix`), completed by the
+/// pipeline for a pipe (where it spills, whether its bar shows), and handed to
+/// [`Dataset::open`] and down to the readers that use it. One value passed down, not
+/// process-wide settings: what a run reads with is what its caller gave.
+#[derive(Debug, Clone)]
+pub struct ReadOptions {
+    /// `--scene`: the scene of training splits whose `scene_info.npy` is missing.
+    pub scene: Option<Scene>,
+    /// `--sha256` (lowercase hex): the digest the bytes of DATASET `-` must have.
+    pub sha256: Option<String>,
+    /// `--stream-memory-mb`, in bytes: what DATASET `-` may hold in memory.
+    pub stream_memory: u64,
+    /// Where DATASET `-` spills state rows past half of `stream_memory` (the folder that holds
+    /// OUT's staging); `None` for a command without OUT.
+    pub spill_dir: Option<PathBuf>,
+    /// No progress bar while an archive is read (a pipe's, or a URL's fetching).
+    pub quiet: bool,
+    /// `--connections`: range requests in flight for a URL.
+    pub connections: usize,
+    /// `--cache`: where a URL's bytes are kept (default: the user's cache folder).
+    pub cache: Option<PathBuf>,
+    /// `--state-prefix`: a URL's frames' state vectors read from the first bytes of each member.
+    pub state_prefix: bool,
+}
+
+impl Default for ReadOptions {
+    /// The flags' defaults.
+    fn default() -> ReadOptions {
+        ReadOptions {
+            scene: None,
+            sha256: None,
+            stream_memory: 512 << 20,
+            spill_dir: None,
+            quiet: false,
+            connections: 8,
+            cache: None,
+            state_prefix: false,
+        }
+    }
+}
+
+impl ReadOptions {
+    /// Spill beside `out` (where its staging folder goes): its nearest existing ancestor.
+    pub fn spill_beside(&mut self, out: &Path) {
+        let abs = std::path::absolute(out).unwrap_or(out.to_path_buf());
+        let mut dir = abs.parent().map(Path::to_path_buf);
+        while let Some(d) = &dir {
+            if d.is_dir() {
+                break;
+            }
+            dir = d.parent().map(Path::to_path_buf);
+        }
+        self.spill_dir = dir;
+    }
+}
+
 /// Frames read per parallel batch: bounds memory, keeps both cores busy.
 pub const CHUNK: u64 = 2048;
 
@@ -193,8 +250,8 @@ fn derived_only(path: &Path) -> Option<String> {
 
 impl Dataset {
     /// Open and require a consistent dataset: no side-file problem, no missing frame.
-    pub fn open(path: &Path) -> Result<Dataset> {
-        let ds = Dataset::open_lenient(path)?;
+    pub fn open(path: &Path, opts: &ReadOptions) -> Result<Dataset> {
+        let ds = Dataset::open_lenient(path, opts)?;
         ds.require_clean(true)?;
         Ok(ds)
     }
@@ -207,11 +264,12 @@ impl Dataset {
         skip_bad: bool,
         keys: &[calvin::npz::Key],
         quiet: bool,
+        opts: &ReadOptions,
     ) -> Result<(Dataset, Vec<skip::Problem>)> {
         if !skip_bad {
-            return Ok((Dataset::open(path)?, Vec::new()));
+            return Ok((Dataset::open(path, opts)?, Vec::new()));
         }
-        let mut ds = Dataset::open_lenient(path)?;
+        let mut ds = Dataset::open_lenient(path, opts)?;
         ds.require_clean(false)?;
         let problems = skip::cut_bad(&mut ds, keys, quiet)?;
         Ok((ds, problems))
@@ -266,14 +324,16 @@ impl Dataset {
 
     /// Open, collecting side-file problems instead of failing on them: a CALVIN root or split
     /// folder, our Parquet output (`OUT` of `convert`), or our MCAP (a `.mcap` or a folder of them).
-    pub fn open_lenient(path: &Path) -> Result<Dataset> {
+    pub fn open_lenient(path: &Path, opts: &ReadOptions) -> Result<Dataset> {
         if path == Path::new("-") {
-            let ds = zip::open_stdin()?;
+            let tree = calvin::Tree::Stream(zip::open_stdin(opts)?);
+            let ds = calvin::open_archive(&tree, None, opts)?;
             ds.check_names()?;
             return Ok(ds);
         }
         if http::is_url(path) {
-            let ds = zip::open_url(path)?;
+            let tree = calvin::Tree::Zip(zip::open_url(path, opts)?);
+            let ds = calvin::open_archive(&tree, None, opts)?;
             ds.check_names()?;
             return Ok(ds);
         }
@@ -282,7 +342,8 @@ impl Dataset {
             // name an archive's dataset.
             if let Some(archive) = path.ancestors().skip(1).find(|a| a.is_file()) {
                 if zip::is_zip(archive) {
-                    let ds = zip::open_archive(archive, Some(path))?;
+                    let tree = calvin::Tree::Zip(zip::open_archive(archive)?);
+                    let ds = calvin::open_archive(&tree, Some(path), opts)?;
                     ds.check_names()?;
                     return Ok(ds);
                 }
@@ -300,7 +361,8 @@ impl Dataset {
             .any(|d| d.join("ep_start_end_ids.npy").is_file());
         if !calvin_folder {
             if let Some(archive) = zip::archive_of(path)? {
-                let ds = zip::open_archive(&archive, None)?;
+                let tree = calvin::Tree::Zip(zip::open_archive(&archive)?);
+                let ds = calvin::open_archive(&tree, None, opts)?;
                 ds.check_names()?;
                 return Ok(ds);
             }
@@ -333,7 +395,7 @@ impl Dataset {
             .chain(SPLITS.iter().map(|s| path.join(s)))
             .any(|d| d.join("ep_start_end_ids.npy").is_file());
         let ds = if calvin_marker {
-            calvin::open(path)
+            calvin::open(path, opts)
         } else if parquet::is_parquet_output(path) {
             parquet::open(path)
         } else if mcap::is_mcap_input(path) {
@@ -345,14 +407,14 @@ impl Dataset {
                 .is_file()
         }) {
             // A convert OUT holding `--to calvin`'s output (and no Parquet): its CALVIN dataset.
-            calvin::open(&path.join("calvin"))
+            calvin::open(&path.join("calvin"), opts)
         } else if let Some(what) = derived_only(path) {
             return Err(Error::new(
                 path,
                 format!("holds only {what}, which keep no frames: give the DATASET it was made from, or write the frames here first with `calvin-tool convert DATASET --out {}` (our Parquet and MCAP are a DATASET)", path.display()),
             ));
         } else {
-            calvin::open(path)
+            calvin::open(path, opts)
         }?;
         ds.check_names()?;
         Ok(ds)

@@ -13,6 +13,14 @@
 //!
 //! Leaf module: it uses nothing of the crate.
 
+/// A frame npz (~0.3-0.6 MB in CALVIN) claiming more than this is refused before allocating.
+/// Kept with the format, not in `source::zip`: the zip reader and the CALVIN reader (its
+/// `side_limit`, its tree's reads) bound their reads by it and by [`SIDE_LIMIT`] alike.
+pub const FRAME_LIMIT: u64 = 64 << 20;
+/// A side file (`auto_lang_ann.npy` with embeddings is tens of MB); each is bounded further by
+/// what it can hold for the frames present (`source::calvin::side_limit`).
+pub const SIDE_LIMIT: u64 = 1 << 30;
+
 pub const LOCAL_SIG: u32 = 0x0403_4b50;
 pub const CENTRAL_SIG: u32 = 0x0201_4b50;
 pub const EOCD_SIG: u32 = 0x0605_4b50;

@@ -25,13 +25,14 @@ use std::process::ExitCode;
 use serde_json::{json, Map, Value};
 
 use crate::error::{Error, Result};
+use crate::source::ReadOptions;
 
 mod args;
 use crate::pipeline::convert::{self as pipeline, Request};
 use crate::sink::{calvin, lerobot, mcap as mcap_sink, parquet as pq, rlds, Sink};
 pub use args::{Args, Target};
 
-pub fn run(a: Args) -> Result<ExitCode> {
+pub fn run(a: Args, read: &ReadOptions) -> Result<ExitCode> {
     if a.row_group_rows == 0 || a.rows_per_file == 0 {
         return Err(Error::msg(
             "--row-group-rows and --rows-per-file must be positive",
@@ -176,6 +177,7 @@ pub fn run(a: Args) -> Result<ExitCode> {
         shard_index: a.shard_index,
         force: a.force,
         quiet: a.quiet,
+        read: read.clone(),
         identity: Box::new(move |source| {
             let mut v = identity.clone();
             v["source"] = json!(source);

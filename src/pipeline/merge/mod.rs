@@ -23,6 +23,7 @@ use super::shard::{dir_name, parse_dir_name};
 use super::{CONVERT, STATS, WINDOWS};
 use crate::error::{Error, IoContext, Result};
 use crate::sink::output::{Output, Spec};
+use crate::source::ReadOptions;
 use convert::merge_convert;
 use stats::merge_stats;
 use windows::merge_windows;
@@ -197,7 +198,7 @@ pub(super) fn first_difference(a: &Value, b: &Value) -> String {
 }
 
 /// Load and check the shards of one kind: complete, same run, same cuts, contiguous.
-pub(super) fn load(kind: Kind, shards: &[ShardDir]) -> Result<Vec<Loaded>> {
+pub(super) fn load(kind: Kind, shards: &[ShardDir], read: &ReadOptions) -> Result<Vec<Loaded>> {
     let manifest = kind.spec().manifest;
     let mut out: Vec<Loaded> = Vec::new();
     for s in shards {
@@ -335,21 +336,21 @@ pub(super) fn load(kind: Kind, shards: &[ShardDir]) -> Result<Vec<Loaded>> {
             doc,
         });
     }
-    check_source(kind, &out)?;
+    check_source(kind, &out, read)?;
     Ok(out)
 }
 
 /// Every shard read the source as it is now: each shard's fingerprint of its own frames and the
 /// side files, computed again here. A source changed between array tasks (or after them) is
 /// refused; one no longer at its path cannot be checked, and the merge says so.
-pub(super) fn check_source(kind: Kind, shards: &[Loaded]) -> Result<()> {
+pub(super) fn check_source(kind: Kind, shards: &[Loaded], read: &ReadOptions) -> Result<()> {
     let Some(first) = shards.first() else {
         return Ok(());
     };
     let Some(src) = first.doc["shard"]["run"]["source"].as_str() else {
         return Ok(());
     };
-    let ds = match crate::source::Dataset::open_lenient(Path::new(src)) {
+    let ds = match crate::source::Dataset::open_lenient(Path::new(src), read) {
         Ok(ds) => ds,
         Err(_) => {
             crate::note!(
@@ -427,8 +428,14 @@ pub(super) fn one_copy(shards: &[Loaded], rel: &str, out: &Output, rows: u64) ->
     file_entry(out, &dst, rows)
 }
 
-/// Merge every kind of output the shards hold into `out`. Returns the kinds merged.
-pub fn merge(inputs: &[PathBuf], out: &Path, force: bool) -> Result<Vec<&'static str>> {
+/// Merge every kind of output the shards hold into `out`, reading their source again with
+/// `read` (to check it). Returns the kinds merged.
+pub fn merge(
+    inputs: &[PathBuf],
+    out: &Path,
+    force: bool,
+    read: &ReadOptions,
+) -> Result<Vec<&'static str>> {
     let shards = find(inputs)?;
     // A merge into one of its own shards would link files onto themselves.
     if let Ok(o) = out.canonicalize() {
@@ -459,7 +466,7 @@ pub fn merge(inputs: &[PathBuf], out: &Path, force: bool) -> Result<Vec<&'static
     // Every check of every kind before the first byte is written.
     let loaded: Vec<(Kind, Vec<Loaded>)> = present
         .iter()
-        .map(|&k| load(k, &shards).map(|l| (k, l)))
+        .map(|&k| load(k, &shards, read).map(|l| (k, l)))
         .collect::<Result<_>>()?;
     // One transaction for all kinds: a failed or interrupted merge leaves OUT as it was.
     let specs: Vec<Spec> = present.iter().map(|k| k.spec()).collect();

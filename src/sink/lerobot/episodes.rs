@@ -225,8 +225,11 @@ mod tests {
     use crate::source::Dataset;
 
     fn mini_d() -> Dataset {
-        Dataset::open(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/mini_D"))
-            .unwrap()
+        Dataset::open(
+            &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("fixtures/mini_D"),
+            &Default::default(),
+        )
+        .unwrap()
     }
 
     #[test]

@@ -1,9 +1,10 @@
 //! `report`'s output: one self-contained HTML page ([`page`]) with plotters' SVG charts
 //! ([`charts`]), written atomically ([`write_atomic`]). Dependencies run one way:
-//! page -> charts -> html.
+//! page -> charts -> html. `info`'s text is worded here too ([`text`]).
 pub mod charts;
 pub mod html;
 pub mod page;
+pub mod text;
 
 use std::io::Write;
 use std::path::Path;

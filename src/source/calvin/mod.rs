@@ -15,24 +15,42 @@ pub mod tree;
 
 use std::path::Path;
 
-use super::{zip, Dataset, FrameStore, LangFolder, Split, DEFAULT_LANG, SPLITS};
+use super::{Dataset, FrameStore, LangFolder, ReadOptions, Split, DEFAULT_LANG, SPLITS};
 use crate::error::{Error, Result};
 use crate::model::{task_id, Annotation, Episode, Scene};
 pub use tree::Tree;
 
 /// Open a CALVIN root or split folder.
-pub fn open(path: &Path) -> Result<Dataset> {
+pub fn open(path: &Path, opts: &ReadOptions) -> Result<Dataset> {
     if !path.is_dir() {
         return Err(Error::new(
             path,
             "not a folder (expected a CALVIN dataset root or split folder)",
         ));
     }
-    open_in(&Tree::Disk, path)
+    open_in(&Tree::Disk, path, opts)
+}
+
+/// The CALVIN dataset in the archive `tree` (a zip opened by `source::zip`, in place or from a
+/// pipe): at `inner` in it when given (a path that starts with the archive's), else at the
+/// folder holding its splits. The zip reader hands its archive up and this reads the layout in
+/// it, so that `source::zip` never calls back into the CALVIN reader.
+pub fn open_archive(tree: &Tree, inner: Option<&Path>, opts: &ReadOptions) -> Result<Dataset> {
+    let root = match inner {
+        Some(r) if tree.is_dir(r) => r.to_path_buf(),
+        Some(r) => {
+            return Err(Error::new(
+                r,
+                format!("no such folder in {}", tree.root().display()),
+            ))
+        }
+        None => tree::archive_root(tree)?,
+    };
+    open_in(tree, &root, opts)
 }
 
 /// Open the CALVIN layout at `path` of `tree` (a folder, or the root inside an archive).
-pub fn open_in(tree: &Tree, path: &Path) -> Result<Dataset> {
+pub fn open_in(tree: &Tree, path: &Path, opts: &ReadOptions) -> Result<Dataset> {
     let mut splits = Vec::new();
     // In an archive, a split is a folder with frames or ep_start_end_ids.npy (a truncated
     // one may lack the side file); on disk, the side file marks it.
@@ -45,12 +63,12 @@ pub fn open_in(tree: &Tree, path: &Path) -> Result<Dataset> {
             Some(n @ ("training" | "validation")) => n.to_string(),
             _ => "training".to_string(),
         };
-        splits.push(open_split(tree, path, &name)?);
+        splits.push(open_split(tree, path, &name, opts.scene)?);
     } else {
         for name in SPLITS {
             let dir = path.join(name);
             if is_split(&dir) {
-                splits.push(open_split(tree, &dir, name)?);
+                splits.push(open_split(tree, &dir, name, opts.scene)?);
             } else if tree.is_dir(&dir) && !tree.is_archive() {
                 return Err(Error::new(dir.join("ep_start_end_ids.npy"), "missing"));
             }
@@ -66,17 +84,6 @@ pub fn open_in(tree: &Tree, path: &Path) -> Result<Dataset> {
         root: path.to_path_buf(),
         splits,
     })
-}
-
-/// The scene a user names for training splits whose `scene_info.npy` is missing (`--scene`).
-static ASSUMED_SCENE: std::sync::Mutex<Option<Scene>> = std::sync::Mutex::new(None);
-
-pub fn assume_scene(scene: Option<Scene>) {
-    *ASSUMED_SCENE.lock().unwrap_or_else(|e| e.into_inner()) = scene;
-}
-
-fn assumed_scene() -> Option<Scene> {
-    *ASSUMED_SCENE.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// Recordings of a split whose `ep_start_end_ids.npy` did not arrive: runs of consecutive
@@ -113,10 +120,12 @@ pub fn side_limit(file: &str, frames: usize) -> u64 {
         "statistics.yaml" | "embeddings.npy" => 64 << 20,
         _ => (256 << 20) + 4096 * frames as u64,
     };
-    limit.min(zip::SIDE_LIMIT)
+    limit.min(super::zipfmt::SIDE_LIMIT)
 }
 
-fn open_split(tree: &Tree, dir: &Path, name: &str) -> Result<Split> {
+/// `assumed`: the scene a user names (`--scene`) for training splits whose `scene_info.npy`
+/// is missing.
+fn open_split(tree: &Tree, dir: &Path, name: &str, assumed: Option<Scene>) -> Result<Split> {
     let ids_path = dir.join("ep_start_end_ids.npy");
     let mut problems = Vec::new();
     let mut notes = Vec::new();
@@ -197,7 +206,6 @@ fn open_split(tree: &Tree, dir: &Path, name: &str) -> Result<Split> {
     } else {
         None
     };
-    let assumed = assumed_scene();
     let scene_missing = scene_info.is_none() && name != "validation" && assumed.is_none();
 
     // Episodes sorted by start, each with its scene.

@@ -9,7 +9,8 @@ use std::sync::Arc;
 use super::npz::{self, Npz};
 use crate::error::{Error, IoContext, Result};
 use crate::model::Frame;
-use crate::source::zip::{stream::Streamed, Truncation, Zip, SIDE_LIMIT};
+use crate::source::zip::{stream::Streamed, Truncation, Zip};
+use crate::source::zipfmt::{FRAME_LIMIT, SIDE_LIMIT};
 
 /// A folder's frame ids (sorted) and its other entries as (name, is_folder).
 pub type Listing = (Vec<u64>, Vec<(String, bool)>);
@@ -24,7 +25,7 @@ pub enum Tree {
 
 impl Tree {
     /// The archive's own path (every path of the tree starts with it).
-    fn root(&self) -> &Path {
+    pub fn root(&self) -> &Path {
         match self {
             Tree::Disk => Path::new(""),
             Tree::Zip(z) => &z.path,
@@ -196,7 +197,7 @@ impl Tree {
             Tree::Zip(z) => {
                 crate::cancel::check()?;
                 let m = self.member(dir, frame)?;
-                z.read(m, crate::source::zip::FRAME_LIMIT)
+                z.read(m, FRAME_LIMIT)
                     .map_err(|e| Error::new(&path, e))
             }
             Tree::Stream(_) => Err(Error::new(
@@ -216,7 +217,7 @@ impl Tree {
             Tree::Zip(z) => {
                 let m = self.member(dir, frame)?;
                 if z.members[m as usize].method == 0 {
-                    z.read(m, crate::source::zip::FRAME_LIMIT)
+                    z.read(m, FRAME_LIMIT)
                         .map_err(|e| Error::new(npz::frame_file(dir, frame), e))?;
                 }
                 Ok(())
@@ -229,8 +230,10 @@ impl Tree {
     /// archive fetches them ahead (their first bytes with `--state-prefix`). `now`: before
     /// anything announced earlier.
     pub fn will_need(&self, dir: &Path, first: u64, last: u64, now: bool) {
-        let prefix =
-            crate::source::http::state_prefix().then_some(crate::source::http::STATE_PREFIX);
+        let prefix = match self {
+            Tree::Zip(z) => z.state_bytes,
+            _ => None,
+        };
         self.announce(dir, first, last, now, prefix);
     }
 
@@ -256,11 +259,11 @@ impl Tree {
     /// The state vectors of one frame.
     pub fn read_frame(&self, dir: &Path, frame: u64) -> Result<Frame> {
         match self {
-            Tree::Zip(z) if z.remote && crate::source::http::state_prefix() => {
+            Tree::Zip(z) if z.state_bytes.is_some() => {
                 let m = self.member(dir, frame)?;
                 let path = npz::frame_file(dir, frame);
                 match z
-                    .state_prefix(m, crate::source::http::STATE_PREFIX)
+                    .state_prefix(m, z.state_bytes.unwrap_or_default())
                     .map_err(|e| Error::new(&path, e))?
                 {
                     Some(bufs) => npz::state_frame(&path, frame, &bufs),

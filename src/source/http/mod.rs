@@ -28,13 +28,14 @@ pub mod range;
 
 use std::collections::VecDeque;
 use std::io::Read;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::Duration;
 
 use crate::error::{Error, Result};
 use crate::source::zipfmt::ReadAt;
+use crate::source::ReadOptions;
 
 /// A piece of a range taken by one request at most: a kill loses at most this per connection,
 /// and a few MB of frames keep all connections busy.
@@ -55,38 +56,6 @@ pub const MAX_PARTS: usize = 64;
 const NO_MULTI: &str = "the server does not answer multi-range requests";
 /// `--state-prefix`: bytes of each frame member's data fetched and inflated.
 pub const STATE_PREFIX: u64 = 1536;
-
-/// How URLs are read (`--connections`, `--cache`, `--state-prefix`), set once by the command.
-#[derive(Debug, Clone)]
-pub struct Settings {
-    pub connections: usize,
-    pub cache: Option<PathBuf>,
-    pub state_prefix: bool,
-    pub quiet: bool,
-}
-
-static SETTINGS: Mutex<Settings> = Mutex::new(Settings {
-    connections: 8,
-    cache: None,
-    state_prefix: false,
-    quiet: false,
-});
-
-pub fn configure(s: Settings) {
-    *SETTINGS.lock().unwrap_or_else(|e| e.into_inner()) = s;
-}
-
-fn settings() -> Settings {
-    SETTINGS.lock().unwrap_or_else(|e| e.into_inner()).clone()
-}
-
-/// `--state-prefix` asked for: frames' state vectors read from the first bytes of each member.
-pub fn state_prefix() -> bool {
-    SETTINGS
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .state_prefix
-}
 
 /// A DATASET that is a URL (`http://` or `https://`, any case).
 pub fn is_url(p: &Path) -> bool {
@@ -219,11 +188,13 @@ fn with_retries<T>(
     }
 }
 
-/// Archives opened in this process by URL (`report` opens its DATASET twice).
+/// Archives opened in this process by URL (`report` opens its DATASET twice): a registry of
+/// open connections and caches, not a setting (those come with [`open`]'s options).
 static OPENED: Mutex<Vec<Arc<Remote>>> = Mutex::new(Vec::new());
 
-/// Open `url`: probe it, open its cache, start the connections.
-pub fn open(url: &str) -> Result<Arc<Remote>> {
+/// Open `url`: probe it, open its cache, start the connections (`opts`: how many, the cache
+/// folder, whether the bar shows).
+pub fn open(url: &str, opts: &ReadOptions) -> Result<Arc<Remote>> {
     if let Some(r) = OPENED
         .lock()
         .unwrap_or_else(|e| e.into_inner())
@@ -232,8 +203,7 @@ pub fn open(url: &str) -> Result<Arc<Remote>> {
     {
         return Ok(r.clone());
     }
-    let set = settings();
-    let connections = set.connections.clamp(1, 64);
+    let connections = opts.connections.clamp(1, 64);
     let agent = agent(connections);
     let err = |d: String| Error::new(url, d);
     // The probe: the last bytes, the size and the validators.
@@ -296,7 +266,7 @@ pub fn open(url: &str) -> Result<Arc<Remote>> {
         h.write(&len.to_le_bytes());
         format!("{:016x}", h.finish())
     };
-    let root = set
+    let root = opts
         .cache
         .clone()
         .or_else(cache::default_dir)
@@ -313,7 +283,7 @@ pub fn open(url: &str) -> Result<Arc<Remote>> {
         .write(len - tail.len() as u64, &tail)
         .map_err(|e| Error::new(&cache.dir, format!("cannot write the cache: {e}")))?;
     let host = url.split('/').nth(2).unwrap_or(url).to_string();
-    let bar = crate::progress::bytes_bar(&format!("fetching from {host}"), set.quiet);
+    let bar = crate::progress::bytes_bar(&format!("fetching from {host}"), opts.quiet);
     let r = Arc::new(Remote {
         url: url.to_string(),
         len,

@@ -24,17 +24,14 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::source::calvin::archive::{self, Archive, Bytes};
 use crate::source::calvin::npz;
+use crate::source::ReadOptions;
 
 pub(crate) use crate::source::zipfmt::{
     u16_at, u32_at, u64_at, ReadAt, ZResult, CENTRAL_SIG, DESCRIPTOR_SIG, EOCD_SIG, LOCAL_FIXED,
     LOCAL_SIG, ZIP64_EOCD_SIG,
 };
 
-/// A frame npz (~0.3-0.6 MB in CALVIN) claiming more than this is refused before allocating.
-pub const FRAME_LIMIT: u64 = 64 << 20;
-/// A side file (`auto_lang_ann.npy` with embeddings is tens of MB); each is bounded further by
-/// what it can hold for the frames present (`source::calvin::side_limit`).
-pub const SIDE_LIMIT: u64 = 1 << 30;
+use crate::source::zipfmt::{FRAME_LIMIT, SIDE_LIMIT};
 
 /// One member as the central directory (or its local header) describes it.
 #[derive(Debug, Clone, Copy)]
@@ -246,6 +243,9 @@ pub struct Zip {
     pub len: u64,
     /// Read over HTTP (`source::http`): a URL, not a file.
     pub remote: bool,
+    /// A URL read with `--state-prefix`: the bytes of each frame member's data read for its
+    /// state vectors ([`Zip::state_prefix`]); `None`, whole members.
+    pub state_bytes: Option<u64>,
     pub members: Vec<Member>,
     pub index: Index,
     /// Set when the archive has no (readable) central directory: what the scan found.
@@ -289,6 +289,7 @@ impl Zip {
             file,
             len,
             remote: false,
+            state_bytes: None,
             members,
             index,
             truncated,
@@ -315,6 +316,7 @@ impl Zip {
             file: src,
             len,
             remote: true,
+            state_bytes: None,
             members,
             index,
             truncated: None,
@@ -633,88 +635,63 @@ pub fn archive_of(path: &Path) -> Result<Option<PathBuf>> {
     }
 }
 
-/// Archives opened in this process, by path: `report` opens its DATASET twice, and the
-/// central directory of ABC takes seconds.
+/// Archives opened in this process, by path or URL: `report` opens its DATASET twice, and the
+/// central directory of ABC takes seconds. A registry of what is open, not a setting: how an
+/// archive is read comes with each call ([`ReadOptions`]).
 static OPENED: std::sync::Mutex<Vec<(PathBuf, Arc<Zip>)>> = std::sync::Mutex::new(Vec::new());
 
-/// The CALVIN dataset inside the archive at `path` (at `root` in it, when given: a path that
-/// starts with `path`; else the folder holding its splits).
-pub fn open_archive(path: &Path, root: Option<&Path>) -> Result<crate::source::Dataset> {
-    let zip = {
-        let mut opened = OPENED.lock().unwrap_or_else(|e| e.into_inner());
-        match opened.iter().find(|(p, _)| p == path) {
-            Some((_, z)) => z.clone(),
-            None => {
-                let z = Arc::new(Zip::open(path)?);
-                opened.push((path.to_path_buf(), z.clone()));
-                z
-            }
+/// The archive at `path`, opened once per process. It is handed up to `source::calvin` (which
+/// reads the CALVIN layout in it): this module reads zips and knows nothing of that reader.
+pub fn open_archive(path: &Path) -> Result<Arc<Zip>> {
+    let mut opened = OPENED.lock().unwrap_or_else(|e| e.into_inner());
+    Ok(match opened.iter().find(|(p, _)| p == path) {
+        Some((_, z)) => z.clone(),
+        None => {
+            let z = Arc::new(Zip::open(path)?);
+            opened.push((path.to_path_buf(), z.clone()));
+            z
         }
-    };
-    let tree = crate::source::calvin::Tree::Zip(zip);
-    let root = match root {
-        Some(r) if tree.is_dir(r) => r.to_path_buf(),
-        Some(r) => {
-            return Err(Error::new(
-                r,
-                format!("no such folder in {}", path.display()),
-            ))
-        }
-        None => crate::source::calvin::tree::archive_root(&tree)?,
-    };
-    crate::source::calvin::open_in(&tree, &root)
+    })
 }
 
-/// The CALVIN dataset inside the zip archive at `url` (`http://` or `https://`), read by ranges.
-pub fn open_url(url: &Path) -> Result<crate::source::Dataset> {
+/// The zip archive at `url` (`http://` or `https://`), read by ranges as `opts` say.
+pub fn open_url(url: &Path, opts: &ReadOptions) -> Result<Arc<Zip>> {
     let path = url.to_path_buf();
-    let zip = {
-        let found = OPENED
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .iter()
-            .find(|(p, _)| *p == path)
-            .map(|(_, z)| z.clone());
-        match found {
-            Some(z) => z,
-            None => {
-                let s = url.to_str().ok_or_else(|| Error::new(url, "not a URL"))?;
-                let remote = crate::source::http::open(s)?;
-                let len = remote.len;
-                let z = Arc::new(Zip::open_at(url, remote, len)?);
-                // Every command opens the dataset, which reads every side file (the splits'
-                // .npy and .yaml, each language folder's annotations): fetched together.
-                let side: Vec<u32> = z.index.files.values().copied().collect();
-                z.will_need(&side, None, true);
-                OPENED
-                    .lock()
-                    .unwrap_or_else(|e| e.into_inner())
-                    .push((path, z.clone()));
-                z
-            }
-        }
-    };
-    let tree = crate::source::calvin::Tree::Zip(zip);
-    let root = crate::source::calvin::tree::archive_root(&tree)?;
-    crate::source::calvin::open_in(&tree, &root)
+    let found = OPENED
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .iter()
+        .find(|(p, _)| *p == path)
+        .map(|(_, z)| z.clone());
+    if let Some(z) = found {
+        return Ok(z);
+    }
+    let s = url.to_str().ok_or_else(|| Error::new(url, "not a URL"))?;
+    let remote = crate::source::http::open(s, opts)?;
+    let len = remote.len;
+    let mut z = Zip::open_at(url, remote, len)?;
+    z.state_bytes = opts
+        .state_prefix
+        .then_some(crate::source::http::STATE_PREFIX);
+    let z = Arc::new(z);
+    // Every command opens the dataset, which reads every side file (the splits' .npy and
+    // .yaml, each language folder's annotations): fetched together.
+    let side: Vec<u32> = z.index.files.values().copied().collect();
+    z.will_need(&side, None, true);
+    OPENED
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .push((path, z.clone()));
+    Ok(z)
 }
 
-/// Standard input, read once per process however often the dataset is opened.
+/// Standard input, read once per process however often the dataset is opened (`report` opens
+/// it twice): a registry of what was read, not a setting.
 static STDIN: std::sync::Mutex<Option<Arc<stream::Streamed>>> = std::sync::Mutex::new(None);
-/// `--sha256`: the digest the stream must have.
-static EXPECT_SHA256: std::sync::Mutex<Option<String>> = std::sync::Mutex::new(None);
-static QUIET: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
-pub fn expect_sha256(hex: Option<String>) {
-    *EXPECT_SHA256.lock().unwrap_or_else(|e| e.into_inner()) = hex.map(|h| h.to_lowercase());
-}
-
-pub fn set_quiet(q: bool) {
-    QUIET.store(q, std::sync::atomic::Ordering::Relaxed);
-}
-
-/// DATASET `-`: the archive on standard input.
-pub fn open_stdin() -> Result<crate::source::Dataset> {
+/// DATASET `-`: the archive on standard input, read as `opts` say (`--sha256`, its memory
+/// limit, where it spills, its progress bar).
+pub fn open_stdin(opts: &ReadOptions) -> Result<Arc<stream::Streamed>> {
     let root = PathBuf::from("<stdin>");
     let s = {
         let mut cached = STDIN.lock().unwrap_or_else(|e| e.into_inner());
@@ -727,9 +704,8 @@ pub fn open_stdin() -> Result<crate::source::Dataset> {
                         "DATASET - reads a zip archive from standard input, which is a terminal: pipe one in (curl -s URL | calvin-tool ... -)",
                     ));
                 }
-                let quiet = QUIET.load(std::sync::atomic::Ordering::Relaxed);
-                let s = Arc::new(stream::read(std::io::stdin().lock(), &root, quiet)?);
-                if let Some(want) = &*EXPECT_SHA256.lock().unwrap_or_else(|e| e.into_inner()) {
+                let s = Arc::new(stream::read(std::io::stdin().lock(), &root, opts)?);
+                if let Some(want) = &opts.sha256 {
                     if *want != s.sha256 {
                         return Err(Error::new(
                             "-",
@@ -754,9 +730,7 @@ pub fn open_stdin() -> Result<crate::source::Dataset> {
             ),
         ));
     }
-    let tree = crate::source::calvin::Tree::Stream(s);
-    let root = crate::source::calvin::tree::archive_root(&tree)?;
-    crate::source::calvin::open_in(&tree, &root)
+    Ok(s)
 }
 
 #[cfg(test)]

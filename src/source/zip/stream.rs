@@ -23,41 +23,18 @@ use std::fs::File;
 use std::io::{Read, Write};
 use std::os::unix::fs::FileExt;
 use std::path::{Path, PathBuf};
-use std::sync::Mutex;
 
 use rayon::prelude::*;
 use sha2::{Digest, Sha256};
 
 use super::scan::{Pipe, Scanner, Want};
-use super::{Index, Truncation, FRAME_LIMIT};
+use super::{Index, Truncation};
 use crate::error::{Error, Result};
 use crate::model::Frame;
 use crate::source::calvin::archive::{self, Archive, Bytes};
 use crate::source::calvin::npz::{self, Npz};
-use crate::source::zipfmt::{self, EOCD_SEARCH};
-
-/// Where a run that reads a pipe may spill state rows: set by commands that write OUT (the
-/// folder that holds OUT's staging), before the dataset is opened.
-static SPILL_DIR: Mutex<Option<PathBuf>> = Mutex::new(None);
-/// `--stream-memory-mb`, in bytes.
-static MEMORY: Mutex<u64> = Mutex::new(512 << 20);
-
-pub fn set_memory_limit(bytes: u64) {
-    *MEMORY.lock().unwrap_or_else(|e| e.into_inner()) = bytes;
-}
-
-/// Spill beside `out` (where its staging folder goes): its nearest existing ancestor.
-pub fn spill_beside(out: &Path) {
-    let abs = std::path::absolute(out).unwrap_or(out.to_path_buf());
-    let mut dir = abs.parent().map(Path::to_path_buf);
-    while let Some(d) = &dir {
-        if d.is_dir() {
-            break;
-        }
-        dir = d.parent().map(Path::to_path_buf);
-    }
-    *SPILL_DIR.lock().unwrap_or_else(|e| e.into_inner()) = dir;
-}
+use crate::source::zipfmt::{self, EOCD_SEARCH, FRAME_LIMIT};
+use crate::source::ReadOptions;
 
 const RECORD: usize = 8 + 8 * (15 + 24 + 7 + 7);
 /// A state row held in memory.
@@ -79,10 +56,13 @@ pub const INDEX_FLOOR: u64 = 4 << 20;
 /// A parse batch is flushed at this many raw bytes (or [`BATCH`] frames).
 pub const BATCH_BYTES: usize = 32 << 20;
 
-/// Bytes held in memory by rows and side files, against half of `--stream-memory-mb`.
+/// Bytes held in memory by rows and side files, against half of `--stream-memory-mb`, and
+/// where the rest spills.
 struct Budget {
     limit: u64,
     used: u64,
+    /// [`ReadOptions::spill_dir`].
+    spill_dir: Option<PathBuf>,
 }
 
 impl Budget {
@@ -97,17 +77,13 @@ impl Budget {
 }
 
 /// An unlinked file in the spill folder, made on first use.
-fn spill_file(what: &str) -> Result<File> {
-    let dir = SPILL_DIR
-        .lock()
-        .unwrap_or_else(|e| e.into_inner())
-        .clone()
-        .ok_or_else(|| {
+fn spill_file(dir: Option<&Path>, what: &str) -> Result<File> {
+    let dir = dir.ok_or_else(|| {
             Error::msg(format!(
                 "the stream's {what} exceed half the --stream-memory-mb limit, and this command has no OUT to spill beside: raise the limit"
             ))
         })?;
-    unlinked_file(&dir)
+    unlinked_file(dir)
 }
 
 /// State rows: the first ones in memory, the rest in an unlinked file.
@@ -126,7 +102,7 @@ impl Records {
             return Ok(slot);
         }
         if self.spill.is_none() {
-            self.spill = Some(spill_file("state rows")?);
+            self.spill = Some(spill_file(budget.spill_dir.as_deref(), "state rows")?);
         }
         let mut b = [0u8; RECORD];
         b[..8].copy_from_slice(&f.frame.to_le_bytes());
@@ -250,7 +226,7 @@ impl Sides {
             Held::Mem(bytes)
         } else {
             if self.spill.is_none() {
-                self.spill = Some(spill_file("side files")?);
+                self.spill = Some(spill_file(budget.spill_dir.as_deref(), "side files")?);
             }
             let f = self.spill.as_mut().expect("spill file");
             f.write_all(&bytes)
@@ -463,9 +439,10 @@ impl Kept {
 /// Members parsed in parallel per batch: bounds the raw bytes held (~64 x 0.3 MB).
 pub const BATCH: usize = 64;
 
-/// Read an archive from `input` to its end. `root` names it in messages.
-pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
-    let bar = crate::progress::bytes_bar("reading the archive from the pipe", quiet);
+/// Read an archive from `input` to its end. `root` names it in messages; `opts` gives the
+/// memory limit, the spill folder and whether the bar shows.
+pub fn read(input: impl Read, root: &Path, opts: &ReadOptions) -> Result<Streamed> {
+    let bar = crate::progress::bytes_bar("reading the archive from the pipe", opts.quiet);
     let hashing = Hashing {
         r: input,
         h: Sha256::new(),
@@ -473,10 +450,11 @@ pub fn read(input: impl Read, root: &Path, quiet: bool) -> Result<Streamed> {
         bar: bar.clone(),
     };
     let mut s = Scanner::new(Pipe(std::io::BufReader::with_capacity(1 << 20, hashing)));
-    let memory = *MEMORY.lock().unwrap_or_else(|e| e.into_inner());
+    let memory = opts.stream_memory;
     let budget = Budget {
         limit: memory / 2,
         used: 0,
+        spill_dir: opts.spill_dir.clone(),
     };
     let index_limit = (memory / 2).max(INDEX_FLOOR);
     let mut held = Kept {
