@@ -20,7 +20,7 @@ use crate::schema::DiffDirection;
 use crate::sink::output::Output;
 use crate::sink::{Feed, RowsFn, Sink, Written};
 use crate::source::calvin::npz::Key;
-use crate::source::{Dataset, FrameStore, ReadOptions, Split, DEFAULT_LANG};
+use crate::source::{FrameStore, ReadOptions, Split, DEFAULT_LANG};
 
 /// One convert run, as the command parsed it.
 pub struct Request {
@@ -112,18 +112,24 @@ fn cuts(sinks: &[Box<dyn Sink>], splits: &[&Split]) -> Cuts {
 /// Convert `req.dataset` into `req.out` with `sinks` (in the order they write each split).
 /// `Ok(false)`: a shard that was complete already (nothing to do).
 pub fn run(req: &Request, mut sinks: Vec<Box<dyn Sink>>) -> Result<bool> {
-    let shard = shard::from_args(req.num_shards, req.shard_index, req.skip_bad)?;
-    super::refuse_out_inside(&req.dataset, &req.out, false)?;
     let keys = keys(&sinks);
-    let opts = super::before_reading(
-        &req.dataset,
-        &req.out,
-        req.quiet,
+    let super::Source {
+        shard,
+        ds,
+        problems,
+    } = super::Source::open(
+        super::SourceArgs {
+            dataset: &req.dataset,
+            out: &req.out,
+            quiet: req.quiet,
+            skip_bad: req.skip_bad,
+            num_shards: req.num_shards,
+            shard_index: req.shard_index,
+            read: &req.read,
+        },
         &keys,
-        shard.is_some(),
-        &req.read,
+        false,
     )?;
-    let (ds, problems) = Dataset::open_frames(&req.dataset, req.skip_bad, &keys, req.quiet, &opts)?;
     let splits = ds.select(&req.splits)?;
     if req.lang_folder != DEFAULT_LANG
         && !splits

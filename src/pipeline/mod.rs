@@ -51,6 +51,45 @@ pub const STATS: Spec = Spec {
 /// quantiles of the merged split need every value).
 pub const STATS_VALUES: &str = "stats_values.npy";
 
+/// How a command that reads a DATASET's frames starts: its shard (if any), OUT refused inside
+/// DATASET (`own_output`: as `refuse_out_inside`), a stream's options (`before_reading`), and
+/// the dataset opened for `keys` (with `--skip-bad`, the frames it skips).
+pub(crate) struct Source {
+    pub shard: Option<crate::model::Shard>,
+    pub ds: crate::source::Dataset,
+    pub problems: Vec<Problem>,
+}
+
+/// The flags every reading command shares, as `Source::open` takes them.
+pub(crate) struct SourceArgs<'a> {
+    pub dataset: &'a Path,
+    pub out: &'a Path,
+    pub quiet: bool,
+    pub skip_bad: bool,
+    pub num_shards: Option<usize>,
+    pub shard_index: Option<usize>,
+    pub read: &'a ReadOptions,
+}
+
+impl Source {
+    pub(crate) fn open(
+        a: SourceArgs,
+        keys: &[crate::source::calvin::npz::Key],
+        own_output: bool,
+    ) -> Result<Source> {
+        let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
+        refuse_out_inside(a.dataset, a.out, own_output)?;
+        let opts = before_reading(a.dataset, a.out, a.quiet, keys, shard.is_some(), a.read)?;
+        let (ds, problems) =
+            crate::source::Dataset::open_frames(a.dataset, a.skip_bad, keys, a.quiet, &opts)?;
+        Ok(Source {
+            shard,
+            ds,
+            problems,
+        })
+    }
+}
+
 /// `problems.json` of a `--skip-bad` run: what was left out and why (empty when nothing was).
 /// DATASET `-` (an archive from a pipe): settled before the run reads it. The stream is read
 /// once and keeps each frame's state vectors only, so outputs needing images are refused here

@@ -19,7 +19,7 @@ use crate::sink::npy::NpyWriter;
 use crate::sink::output::Output;
 use crate::sink::write_text;
 use crate::source::calvin::npz;
-use crate::source::{Dataset, ReadOptions};
+use crate::source::ReadOptions;
 
 /// One stats run: the flags of `calvin-tool stats` (cli/stats.rs documents each).
 pub struct Request {
@@ -40,17 +40,23 @@ pub struct Request {
 
 /// Describe one split of `a.dataset` into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
-    let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
-    super::refuse_out_inside(&a.dataset, &a.out, true)?;
-    let opts = super::before_reading(
-        &a.dataset,
-        &a.out,
-        a.quiet,
+    let super::Source {
+        shard,
+        ds,
+        problems,
+    } = super::Source::open(
+        super::SourceArgs {
+            dataset: &a.dataset,
+            out: &a.out,
+            quiet: a.quiet,
+            skip_bad: a.skip_bad,
+            num_shards: a.num_shards,
+            shard_index: a.shard_index,
+            read: &a.read,
+        },
         &npz::STATE,
-        shard.is_some(),
-        &a.read,
+        true,
     )?;
-    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet, &opts)?;
     let s = match &a.split {
         Some(name) => ds.split(name).ok_or_else(|| {
             let have: Vec<&str> = ds.splits.iter().map(|s| s.name.as_str()).collect();

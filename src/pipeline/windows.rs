@@ -22,7 +22,7 @@ use crate::sink::npy::NpyWriter;
 use crate::sink::output::Output;
 use crate::sink::parquet::write_table;
 use crate::source::calvin::npz;
-use crate::source::{Dataset, ReadOptions};
+use crate::source::ReadOptions;
 
 /// One windows run: the flags of `calvin-tool windows` (cli/windows.rs documents each).
 pub struct Request {
@@ -160,17 +160,23 @@ fn load_norm(path: &Path, names: &[String]) -> Result<(Vec<f64>, Vec<f64>)> {
 
 /// Cut the windows of `a.dataset` into `a.out`.
 pub fn run(a: &Request) -> Result<()> {
-    let shard = shard::from_args(a.num_shards, a.shard_index, a.skip_bad)?;
-    super::refuse_out_inside(&a.dataset, &a.out, true)?;
-    let opts = super::before_reading(
-        &a.dataset,
-        &a.out,
-        a.quiet,
+    let super::Source {
+        shard,
+        ds,
+        problems,
+    } = super::Source::open(
+        super::SourceArgs {
+            dataset: &a.dataset,
+            out: &a.out,
+            quiet: a.quiet,
+            skip_bad: a.skip_bad,
+            num_shards: a.num_shards,
+            shard_index: a.shard_index,
+            read: &a.read,
+        },
         &npz::STATE,
-        shard.is_some(),
-        &a.read,
+        true,
     )?;
-    let (ds, problems) = Dataset::open_frames(&a.dataset, a.skip_bad, &npz::STATE, a.quiet, &opts)?;
     let splits = ds.select(&a.splits)?;
     if a.labeled_len == 0 || a.unlabeled_len == 0 || a.stride == 0 {
         return Err(Error::msg(

@@ -557,24 +557,13 @@ impl Split {
         chunk: u64,
         f: impl FnMut(&[Frame]) -> Result<()>,
     ) -> Result<()> {
-        self.chunks_read_by(ep, first, last, chunk, calvin::Tree::read_frame, f)
+        self.for_each_chunk_read_by(ep, first, last, chunk, calvin::Tree::read_frame, f)
     }
 
-    /// As `for_each_chunk_in`, but npz frames as hints (`Tree::state_hint`: from a release zip,
-    /// without inflating each member whole), for what a writer needs before the frames
-    /// themselves and checks against them as it reads them.
-    pub fn for_each_hint_chunk_in(
-        &self,
-        ep: &Episode,
-        first: u64,
-        last: u64,
-        chunk: u64,
-        f: impl FnMut(&[Frame]) -> Result<()>,
-    ) -> Result<()> {
-        self.chunks_read_by(ep, first, last, chunk, calvin::Tree::state_hint, f)
-    }
-
-    fn chunks_read_by(
+    /// As `for_each_chunk_in`, npz frames read by `read`: `Tree::read_frame` (exact), or
+    /// `Tree::state_hint` (from a release zip without inflating each member whole) for what a
+    /// writer needs before the frames themselves and checks against them as it reads them.
+    pub fn for_each_chunk_read_by(
         &self,
         ep: &Episode,
         first: u64,

@@ -145,3 +145,29 @@ def test_mcap_compression_choices_read_back_exactly(tool, tmp_path, flags, want)
         b = pq.read_table(tmp_path / "b" / "parquet" / "frames" / f"split={split}")
         c = pq.read_table(tmp_path / "c" / "parquet" / "frames" / f"split={split}")
         assert b.num_rows == c.num_rows > 0 and b.equals(c), split
+
+
+def test_tactile_planes_are_the_npz_halves_pixel_for_pixel(tool, tmp_path):
+    """--tactile splits CALVIN's (H, W, 6) rgb_tactile and (H, W, 2) depth_tactile into one
+    RawImage per sensor: each must be its half of numpy's array, byte for byte, every frame."""
+    from mcap_protobuf.decoder import DecoderFactory
+
+    d = cn.FIXTURES / "mini_D"
+    tool("convert", d, "--out", tmp_path / "o", "--to", "mcap", "--tactile", "--quiet")
+    topics = {"/tactile/rgb_0": ("rgb_tactile", slice(0, 3)), "/tactile/rgb_1": ("rgb_tactile", slice(3, 6)),
+              "/tactile/depth_0": ("depth_tactile", slice(0, 1)), "/tactile/depth_1": ("depth_tactile", slice(1, 2))}
+    seen = 0
+    for path in sorted((tmp_path / "o" / "mcap").rglob("*.mcap")):
+        split = path.parent.name
+        with open(path, "rb") as f:
+            for _, ch, msg, img in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages(
+                    topics=list(topics)):
+                key, half = topics[ch.topic]
+                frame = round(msg.log_time * 30 / 10**9)
+                want = np.ascontiguousarray(np.load(d / split / f"episode_{frame:07d}.npz")[key][..., half])
+                h, w = want.shape[:2]
+                assert (img.height, img.width, img.step) == (h, w, w * want.shape[2] * want.itemsize), ch.topic
+                assert img.encoding == ("rgb8" if key == "rgb_tactile" else "32FC1")
+                assert bytes(img.data) == want.tobytes(), (ch.topic, frame)
+                seen += 1
+    assert seen == 4 * 340  # four planes of every frame of both splits

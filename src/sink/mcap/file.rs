@@ -330,11 +330,13 @@ impl Work {
                 Ok(())
             };
             let (a, z, n) = (s.first, s.last, crate::source::CHUNK);
-            if exact_path {
-                s.split.for_each_chunk_in(ep, a, z, n, tcp)?;
+            use crate::source::calvin::Tree;
+            let read: fn(&Tree, &std::path::Path, u64) -> Result<Frame> = if exact_path {
+                Tree::read_frame
             } else {
-                s.split.for_each_hint_chunk_in(ep, a, z, n, tcp)?;
-            }
+                Tree::state_hint
+            };
+            s.split.for_each_chunk_read_by(ep, a, z, n, read, tcp)?;
         } else {
             path.extend(
                 frames
