@@ -382,7 +382,7 @@ fn write_frames(
                     npz_frame_messages(&s.split.tree, d, ids[i], ep.scene, opts)
                 })?;
                 // Bit for bit (a NaN equals itself): the path drawn is the frames' own.
-                if tcp.map(f64::to_bits) != path[i].map(f64::to_bits) {
+                if path.get(i).map(|p| p.map(f64::to_bits)) != Some(tcp.map(f64::to_bits)) {
                     return Err(Error::msg(PATH_HINT_WRONG));
                 }
                 msgs
