@@ -33,16 +33,21 @@ SMALL = ["--lerobot-segment-frames", "64", "--lerobot-data-file-mb", "0.02", "--
          "--lerobot-video-file-mb", "0.4"]
 
 
+# Every pair of values of (version, dataset, layout) in 4 cases, not the 8 of the whole cross
+# product (each case encodes its videos four times over: 20-55 s on 2 cores). 1 shard, and the
+# layouts by version in every combination, are also covered without videos, below.
+PAIRWISE = [("3.0", "mini_D", "annotations"), ("3.0", "sim_sample", "recordings"),
+            ("2.1", "mini_D", "recordings"), ("2.1", "sim_sample", "annotations")]
+
+
 @needs_ffmpeg
-@pytest.mark.parametrize("version", ["3.0", "2.1"])
-@pytest.mark.parametrize("name", ["mini_D", "sim_sample"])
-@pytest.mark.parametrize("layout", ["annotations", "recordings"])
+@pytest.mark.parametrize("version,name,layout", PAIRWISE)
 def test_sharded_videos_merge_into_the_single_run(tool, tmp_path, name, layout, version):
     src = FIXTURES / "mini_D" if name == "mini_D" else dataset_path("sim_sample")
     opts = [*LOSSLESS, *SMALL, "--lerobot-episodes", layout, "--lerobot-version", version]
     export(tool, src, tmp_path / "single", *opts)
     single = tmp_path / "single" / "lerobot"
-    for n in [1, 3, 7]:
+    for n in [3, 7]:
         merged = sharded(tool, src, tmp_path / f"n{n}", n, *opts)
         for split in sorted(p.name for p in single.iterdir()):
             assert_same_dataset(single / split, merged / split)

@@ -20,4 +20,4 @@ if [ ! -x "$PY" ] || ! "$PY" -c "import torch, numpy, pyarrow, yaml, pytest, mat
 fi
 # This checkout, as a user installs it (no build isolation: maturin is in the venv already).
 PATH="$VENV/bin:$PATH" "$PY" -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation --force-reinstall .
-PATH="$VENV/bin:$PATH" "$PY" -m pytest -q -rs tests/training "$@"
+PATH="$VENV/bin:$PATH" "$PY" -m pytest -q -rs --durations=8 tests/training "$@"
