@@ -53,7 +53,7 @@ mkdir -p target/tests-bin && cp -f target/release/calvin-tool "$TOOL.tmp" && mv 
   || TOOL="$PWD/target/release/calvin-tool"
 # On every core (pytest-xdist): each test has its own temporary folders, and session fixtures are
 # made once per worker. CALVIN_TEST_WORKERS=0 runs them in this process, one after another.
-stage "pytest tests/python" env CALVIN_TOOL="$TOOL" "$PY" -m pytest -q -rs --durations=12 -n "${CALVIN_TEST_WORKERS:-2}" tests/python
+stage "pytest tests/python" env CALVIN_TOOL="$TOOL" "$PY" -m pytest -q -rs --durations=12 -n "${CALVIN_TEST_WORKERS:-2}" --dist worksteal tests/python
 # Sharded runs through a real one-node Slurm (needs root and Debian's slurm packages; .ci/run
 # installs them): a 4-task array and a dependent merge, equal to a single run; a fault case.
 if [ "$(id -u)" = 0 ] && command -v slurmctld >/dev/null && command -v sbatch >/dev/null && command -v munged >/dev/null; then

@@ -2,6 +2,7 @@
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -37,14 +38,35 @@ def tool():
     return run
 
 
+def made_once(tmp_path_factory, name, make):
+    """A read-only input folder made once per pytest run, not once per xdist worker: the first
+    worker to ask makes it under the run's shared temporary root, holding a lock the others wait
+    on (numpy's ~20 s for the cluster data, which both workers need)."""
+    import fcntl
+    base = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        base = base.parent  # the run's root, above each worker's own popen-gwN
+    root, done = base / f"shared-{name}", base / f"shared-{name}.done"
+    with open(base / f"shared-{name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(root, ignore_errors=True)  # a worker that died half-way
+            make(root)
+            done.touch()
+    return root
+
+
 @pytest.fixture(scope="session")
 def cluster_data(tmp_path_factory):
-    """fixtures/make_fixtures.py --cluster: ~3,000 frames, gaps, overlapping annotations (numpy-written)."""
+    """fixtures/make_fixtures.py --cluster: ~3,000 frames, gaps, overlapping annotations (numpy-written).
+    Shared by every test and both workers: tests read it, and copy it to change it."""
     import sys
-    root = tmp_path_factory.mktemp("cluster") / "data"
-    subprocess.run([sys.executable, str(FIXTURES / "make_fixtures.py"), "--cluster", str(root)], check=True,
-                   capture_output=True)
-    return root
+
+    def make(root):
+        subprocess.run([sys.executable, str(FIXTURES / "make_fixtures.py"), "--cluster", str(root / "data")],
+                       check=True, capture_output=True)
+
+    return made_once(tmp_path_factory, "cluster", make) / "data"
 
 
 DATASETS = ["mini_D", "mini_ABC", "sim_sample"]
