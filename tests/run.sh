@@ -52,7 +52,9 @@ TOOL="$PWD/target/tests-bin/calvin-tool"
 mkdir -p target/tests-bin && cp -f target/release/calvin-tool "$TOOL.tmp" && mv -f "$TOOL.tmp" "$TOOL" \
   || TOOL="$PWD/target/release/calvin-tool"
 # On every core (pytest-xdist): each test has its own temporary folders, and session fixtures are
-# made once per worker. CALVIN_TEST_WORKERS=0 runs them in this process, one after another.
+# made once per worker (the cluster data once per run: conftest's made_once). --dist worksteal: a
+# worker that runs out takes queued tests from the other. CALVIN_TEST_WORKERS=0 runs them in this
+# process, one after another.
 stage "pytest tests/python" env CALVIN_TOOL="$TOOL" "$PY" -m pytest -q -rs --durations=12 -n "${CALVIN_TEST_WORKERS:-2}" --dist worksteal tests/python
 # Sharded runs through a real one-node Slurm (needs root and Debian's slurm packages; .ci/run
 # installs them): a 4-task array and a dependent merge, equal to a single run; a fault case.
