@@ -23,7 +23,8 @@ import run as bench  # noqa: E402
 
 BEGIN, END = "<!-- compression:begin (written by bench/compression.py) -->", "<!-- compression:end -->"
 CHOICES = [
-    ("zstd, level 3 (default)", []),
+    ("zstd, default: level 1 with an 8 MiB window and a 2^17 hash table", []),
+    ("zstd, level 3 (the default before 2026-12-24)", ["--mcap-zstd-level", "3"]),
     ("zstd, level 1", ["--mcap-zstd-level", "1"]),
     ("zstd, level 9", ["--mcap-zstd-level", "9"]),
     ("lz4", ["--mcap-compression", "lz4"]),
@@ -53,6 +54,7 @@ def main():
     p.add_argument("--runs", type=int, default=3)
     p.add_argument("--data-root", default="/tmp")
     p.add_argument("--baseline", help="another calvin-tool binary whose default MCAP to time too")
+    p.add_argument("--baseline-label", default="previous build", help="its row's name in the table")
     p.add_argument("--write")
     a = p.parse_args()
     tool = os.path.join(bench.ROOT, "target", "release", "calvin-tool")
@@ -63,7 +65,7 @@ def main():
     try:
         binaries = [(label, tool, flags) for label, flags in CHOICES]
         if a.baseline:
-            binaries.insert(1, ("zstd, level 3: previous build (no 3D scene)", a.baseline, []))
+            binaries.insert(1, (a.baseline_label, a.baseline, []))
         for label, exe, flags in binaries:
             out = f"{work}/o"
             w = timed([exe, "convert", data, "--to", "mcap", "--quiet", "--force", "--out", out, *flags], a.runs, out)

@@ -28,6 +28,9 @@ PY="${PY:-../.venv/bin/python}"
 JOBS="${FUZZ_JOBS:-$(nproc)}"
 LOGS=$(mktemp -d)
 trap 'rm -rf "$LOGS"' EXIT
+# The targets' scratch files (src/fuzzing.rs) go under LOGS: libFuzzer exits without cleaning up.
+export TMPDIR="$LOGS/tmp"
+mkdir "$TMPDIR"
 fuzz_one() {
   local t=$1
   # -malloc_limit_mb: a lying size that becomes a 1 GiB allocation is a finding, not a slow run.

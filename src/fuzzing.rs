@@ -17,6 +17,21 @@ fn scratch(what: &str) -> PathBuf {
     d
 }
 
+/// Removes this process's scratch folders: a libFuzzer run exits without unwinding, so fuzz/run.sh
+/// points TMPDIR at a folder it removes; the regression test calls this when it is done.
+pub fn remove_scratch() {
+    let suffix = format!("-{}", std::process::id());
+    if let Ok(rd) = std::fs::read_dir(std::env::temp_dir()) {
+        for e in rd.flatten() {
+            let name = e.file_name();
+            let name = name.to_string_lossy();
+            if name.starts_with("calvin-fuzz-") && name.ends_with(&suffix) {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+}
+
 /// An `episode_*.npz`: our zip central-directory reader, every member's npy header, inflate,
 /// and the frame model.
 pub fn npz(data: &[u8]) {

@@ -12,7 +12,11 @@ each compression, with --tactile and --images none; LeRobot in both episode layo
 without videos; sharded convert/windows/stats and their merge; --to calvin whole and a
 --keys/--frames subset; --skip-bad on a copy of mini_D with a
 truncated frame; windows, stats (--calvin-yaml), split; all on fixtures/mini_D and the simulator
-sample. Build BEFORE from the old commit (e.g. `git worktree add /tmp/old OLD && cargo build
+sample. `--mcap-decoded` is for a change of MCAP chunk compression (issue 38's zstd window): an
+MCAP file that differs must then hold the same records decoded (header, schemas, channels, every
+message's channel, times, sequence and bytes, attachments, metadata, statistics; not the chunks'
+compressed bytes, their offsets or CRCs), and a manifest.json may differ only in the sizes and
+digests of those files. Build BEFORE from the old commit (e.g. `git worktree add /tmp/old OLD && cargo build
 --release --manifest-path /tmp/old/Cargo.toml`), AFTER from the new.
 """
 import argparse
@@ -77,6 +81,43 @@ def run(binary, argv, cwd):
     return p.returncode, p.stderr
 
 
+def mcap_records(path):
+    """An MCAP file's content as records, decoded: what a reader sees whatever the compression."""
+    from mcap.records import (Attachment, Channel, Header, Message, Metadata, Schema, Statistics)
+    from mcap.stream_reader import StreamReader
+
+    channels, out = {}, []
+    with open(path, "rb") as f:
+        for r in StreamReader(f, validate_crcs=True).records:
+            if isinstance(r, Channel):
+                channels[r.id] = r.topic
+            if isinstance(r, Message):
+                out.append(("message", channels[r.channel_id], r.log_time, r.publish_time, r.sequence, bytes(r.data)))
+            elif isinstance(r, (Header, Schema, Channel, Attachment, Metadata, Statistics)):
+                out.append((type(r).__name__, repr(r)))
+    return out
+
+
+def same_decoded(bd, ad, f, differing):
+    """With --mcap-decoded: an MCAP file's records, or a manifest with the sizes and digests of the
+    `differing` MCAPs taken out, are the same on both sides."""
+    if f.endswith(".mcap"):
+        return mcap_records(bd / f) == mcap_records(ad / f)
+    if f.endswith("manifest.json"):
+        import json
+
+        def strip(root):
+            m = json.loads((root / f).read_text())
+            base = Path(f).parent
+            for e in m.get("files", []):
+                if str(base / e["path"]) in differing:
+                    e.pop("bytes", None)
+                    e.pop("xxh3", None)  # a shard's digest of the file, for merge
+            return m
+        return strip(bd) == strip(ad)
+    return False
+
+
 def tree(root):
     return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and p.name != ".calvin-tool.lock")
 
@@ -88,6 +129,8 @@ def main():
     ap.add_argument("--sample", default=str(SAMPLE))
     ap.add_argument("--work", default=None)
     ap.add_argument("--only", default=None, help="run the cases whose name contains this")
+    ap.add_argument("--mcap-decoded", action="store_true",
+                    help="MCAP files may differ in their compressed bytes if their records decode the same")
     a = ap.parse_args()
     work = Path(a.work or tempfile.mkdtemp(prefix="calvin-before-after-"))
     mini = REPO / "fixtures" / "mini_D"
@@ -125,14 +168,21 @@ def main():
             continue
         diff = [f for f in tb if not filecmp.cmp(bd / f, ad / f, shallow=False)]
         compared += len(tb)
+        decoded = []
+        if a.mcap_decoded:
+            mcaps = {f for f in diff if f.endswith(".mcap")}
+            decoded = [f for f in diff if same_decoded(bd, ad, f, mcaps)]
+            diff = [f for f in diff if f not in decoded]
         if diff:
             failures.append(f"{name}: {len(diff)} of {len(tb)} files differ: {diff[:6]}")
+        elif decoded:
+            print(f"{name}: {len(tb) - len(decoded)} files byte-identical, {len(decoded)} decode the same")
         else:
             print(f"{name}: {len(tb)} files byte-identical")
     if failures:
         print("\n".join(["before_after: DIFFERENT"] + failures))
         return 1
-    print(f"before_after: all {compared} files byte-identical (work folder {work})")
+    print(f"before_after: all {compared} files {'the same' if a.mcap_decoded else 'byte-identical'} (work folder {work})")
     return 0
 
 

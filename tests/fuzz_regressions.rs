@@ -45,6 +45,7 @@ fn every_fuzz_finding_returns_cleanly() {
             n += 1;
         }
     }
+    calvin_tool::fuzzing::remove_scratch();
     assert!(n >= 4, "the regression inputs are missing ({n} found)");
     println!("replayed {n} fuzz findings");
 }

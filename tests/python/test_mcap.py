@@ -122,6 +122,36 @@ def test_rerun_converts_an_episode_with_transforms_images_text_and_values(conver
         assert task in text and ann in text
 
 
+@pytest.mark.parametrize("flags,window", [([], 8 << 20), (["--mcap-zstd-level", "3"], 2 << 20)])
+def test_zstd_chunks_have_the_chunk_as_window_and_decode_exactly(tool, tmp_path, flags, window):
+    """docs/mcap.md "Compression": the default's zstd frames declare the whole 8 MiB chunk as their
+    window, an explicit level keeps zstd's own (level 3: 2 MiB), and every chunk decodes with a stock
+    zstd (zstandard's libzstd, not ours) to the bytes the MCAP reader checks against the chunk's CRC.
+    The default (level 1, 2^17 hash table) is smaller than level 1 on the sim sample's renders."""
+    import zlib
+    import zstandard
+    from mcap.records import Chunk
+    from conftest import dataset_path
+
+    def chunks(out):
+        for path in sorted((out / "mcap").rglob("*.mcap")):
+            with open(path, "rb") as f:
+                yield from (r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk))
+
+    src = dataset_path("sim_sample")
+    tool("convert", src, "--out", tmp_path / "a", "--to", "mcap", "--quiet", *flags)
+    got = list(chunks(tmp_path / "a"))
+    assert got and {c.compression for c in got} == {"zstd"}
+    for c in got:
+        assert zstandard.get_frame_parameters(c.data).window_size == window
+        data = zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size)
+        assert len(data) == c.uncompressed_size and zlib.crc32(data) == c.uncompressed_crc
+    if not flags:
+        tool("convert", src, "--out", tmp_path / "l1", "--to", "mcap", "--quiet", "--mcap-zstd-level", "1")
+        size = lambda out: sum(len(c.data) for c in chunks(out))  # noqa: E731
+        assert size(tmp_path / "a") < size(tmp_path / "l1")
+
+
 @pytest.mark.parametrize("flags,want", [(["--mcap-compression", "lz4"], "lz4"), (["--mcap-compression", "none"], ""),
                                         (["--mcap-zstd-level", "19"], "zstd")])
 def test_mcap_compression_choices_read_back_exactly(tool, tmp_path, flags, want):

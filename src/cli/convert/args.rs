@@ -78,7 +78,9 @@ pub struct Args {
     /// MCAP: chunk compression (docs/BENCHMARKS.md compares them)
     #[arg(long, value_enum, default_value = "zstd")]
     pub mcap_compression: mcap_sink::Compression,
-    /// MCAP: zstd level, 1 (fastest) to 19 (smallest); 0 is zstd's default (3)
+    /// MCAP: zstd level, 1 (fastest) to 19 (smallest); 0: calvin-tool's default, level 1 with the
+    /// whole 8 MiB chunk as window and a larger hash table (smaller than level 3 on CALVIN's images,
+    /// and faster; docs/mcap.md)
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u32).range(0..=19))]
     pub mcap_zstd_level: u32,
     /// LeRobot: one episode per language annotation, or per CALVIN recording (every frame)

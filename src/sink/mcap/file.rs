@@ -48,6 +48,27 @@ pub struct Slice<'a> {
 /// memory to ~40 MB a file whatever its length, and keeps the pool fed while zstd runs.
 const IN_FLIGHT: usize = 64;
 const CHUNK_BYTES: u64 = 8 << 20;
+const _: () = assert!(CHUNK_BYTES.is_power_of_two());
+
+/// What zstd is told beyond its level (docs/mcap.md, "Compression"; measured in docs/BENCHMARKS.md).
+/// The default (`level` 0) is zstd's level 1 (its fast strategy) with two changes. A window as
+/// large as the chunk: a reader inflates a chunk whole, so the window costs it nothing, and a
+/// frame's images then match the previous frame's (~600 KB back with `--tactile`; level 1's own
+/// window is 512 KiB); it also keeps zstd's streaming input in one piece for the whole chunk (the
+/// slower `extDict` match finder ran 17 % of the convert at level 3). And a hash table of 2^17
+/// entries instead of 2^13. Against level 3, the default before: 16 % fewer instructions for the
+/// whole `--tactile` convert and 3 % smaller files (bench frames; the simulator sample: 2.6 %).
+/// An explicit level is zstd's own, unchanged: level 9 with the chunk as window took twice as long.
+pub(super) fn zstd_parameters(level: u32) -> Vec<zstd::zstd_safe::CParameter> {
+    use zstd::zstd_safe::CParameter;
+    match level {
+        0 => vec![
+            CParameter::WindowLog(CHUNK_BYTES.trailing_zeros()),
+            CParameter::HashLog(17),
+        ],
+        _ => Vec::new(),
+    }
+}
 
 /// A counting semaphore: the feeder takes a slot per frame it starts, the writer gives one back
 /// per frame it has written. `stop` wakes and ends the feeder.
@@ -181,13 +202,14 @@ fn mcap_error(tmp: &Path, e: mcap::McapError) -> Error {
 fn open(tmp: &Path, opts: &Options) -> Result<Writer> {
     let file = crate::fsx::create_new(tmp)?;
     let (compression, level) = match opts.compression {
-        Compression::Zstd => (Some(mcap::Compression::Zstd), opts.zstd_level),
+        Compression::Zstd => (Some(mcap::Compression::Zstd), opts.zstd_level.max(1)),
         Compression::Lz4 => (Some(mcap::Compression::Lz4), 0),
         Compression::None => (None, 0),
     };
     mcap::WriteOptions::new()
         .compression(compression)
         .compression_level(level)
+        .zstd_parameters(zstd_parameters(opts.zstd_level))
         // zstd in this thread: the rayon pool is already busy inflating and encoding the next
         // batch, so zstd worker threads would only add contention.
         .compression_threads(0)
