@@ -59,14 +59,18 @@ const _: () = assert!(CHUNK_BYTES.is_power_of_two());
 /// entries instead of 2^13. Against level 3, the default before: 16 % fewer instructions for the
 /// whole `--tactile` convert and 3 % smaller files (bench frames; the simulator sample: 2.6 %).
 /// An explicit level is zstd's own, unchanged: level 9 with the chunk as window took twice as long.
-pub(super) fn zstd_parameters(level: u32) -> Vec<zstd::zstd_safe::CParameter> {
+/// Returns the level to give the `mcap` writer and the parameters set after it.
+fn zstd_setting(level: u32) -> (u32, Vec<zstd::zstd_safe::CParameter>) {
     use zstd::zstd_safe::CParameter;
     match level {
-        0 => vec![
-            CParameter::WindowLog(CHUNK_BYTES.trailing_zeros()),
-            CParameter::HashLog(17),
-        ],
-        _ => Vec::new(),
+        0 => (
+            1,
+            vec![
+                CParameter::WindowLog(CHUNK_BYTES.trailing_zeros()),
+                CParameter::HashLog(17),
+            ],
+        ),
+        n => (n, Vec::new()),
     }
 }
 
@@ -201,15 +205,15 @@ fn mcap_error(tmp: &Path, e: mcap::McapError) -> Error {
 /// The writer, with the chunking and compression every file uses.
 fn open(tmp: &Path, opts: &Options) -> Result<Writer> {
     let file = crate::fsx::create_new(tmp)?;
-    let (compression, level) = match opts.compression {
-        Compression::Zstd => (Some(mcap::Compression::Zstd), opts.zstd_level.max(1)),
-        Compression::Lz4 => (Some(mcap::Compression::Lz4), 0),
-        Compression::None => (None, 0),
+    let (compression, (level, zstd_parameters)) = match opts.compression {
+        Compression::Zstd => (Some(mcap::Compression::Zstd), zstd_setting(opts.zstd_level)),
+        Compression::Lz4 => (Some(mcap::Compression::Lz4), (0, Vec::new())),
+        Compression::None => (None, (0, Vec::new())),
     };
     mcap::WriteOptions::new()
         .compression(compression)
         .compression_level(level)
-        .zstd_parameters(zstd_parameters(opts.zstd_level))
+        .zstd_parameters(zstd_parameters)
         // zstd in this thread: the rayon pool is already busy inflating and encoding the next
         // batch, so zstd worker threads would only add contention.
         .compression_threads(0)

@@ -55,7 +55,7 @@ pub enum Compression {
 pub struct Options {
     pub images: Images,
     pub compression: Compression,
-    /// zstd level; 0 = calvin-tool's default (`file::zstd_parameters`)
+    /// zstd level; 0 = calvin-tool's default (`file::zstd_setting`)
     pub zstd_level: u32,
     pub tactile: bool,
     pub block_order: BlockOrder,
