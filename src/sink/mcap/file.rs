@@ -2,7 +2,6 @@
 //! and encoded in parallel and written in frame order.
 
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::io::BufWriter;
 use std::path::Path;
 
@@ -15,6 +14,7 @@ use super::{frame_ns, Compression, Images, Options};
 use crate::error::{Error, IoContext, Result};
 use crate::model::{Annotation, Episode, Frame};
 use crate::msg::topics;
+use crate::sink::output::WriteBehind;
 use crate::sink::{temp_name, Written};
 use crate::source::calvin::npz::{self};
 use crate::source::{FrameStore, Split, TaskEmbedding};
@@ -131,7 +131,7 @@ pub fn write_slice(
     })
 }
 
-type Writer = mcap::Writer<BufWriter<File>>;
+type Writer = mcap::Writer<BufWriter<WriteBehind>>;
 /// Writes one message of a channel at a frame's time.
 type Send<'a> = dyn Fn(&mut Writer, Ch, u64, &[u8]) -> Result<()> + 'a;
 
@@ -222,7 +222,8 @@ fn open(tmp: &Path, opts: &Options) -> Result<Writer> {
         .chunk_size(Some(CHUNK_BYTES))
         .profile("")
         .library(format!("calvin-tool {}", env!("CARGO_PKG_VERSION")))
-        .create(BufWriter::with_capacity(1 << 20, file))
+        // The disk writes while the cores compress (`WriteBehind`).
+        .create(BufWriter::with_capacity(1 << 20, WriteBehind::new(file)))
         .map_err(|e| mcap_error(tmp, e))
 }
 

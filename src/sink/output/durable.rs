@@ -55,3 +55,177 @@ pub(crate) fn fsync_on() -> bool {
 pub(crate) fn sync_dir(d: &Path) -> Result<()> {
     File::open(d).and_then(|f| f.sync_all()).at(d)
 }
+
+/// A file being written front to back (an MCAP file, a TFRecord shard) that starts the kernel's
+/// writeback of its bytes as it goes, a [`WRITE_BEHIND`] step behind the end, when the run
+/// fsyncs (`fsync_on`). Without it a multi-GB file is all dirty pages when it is finished, and
+/// its fsync (in the [`Syncer`], and for the last file before the commit) writes it all then:
+/// ~1 s a GB here, in the run's tail with nothing left to overlap. With it the disk writes
+/// while the cores compress, and the fsync waits for the last step's bytes. The start is
+/// `sync_file_range(SYNC_FILE_RANGE_WRITE)`: it queues the pages and does not wait for them, and
+/// durability still comes from the fsync alone.
+pub struct WriteBehind {
+    file: File,
+    /// The position of the next write, and where the started range ends.
+    pos: u64,
+    started_to: u64,
+    on: bool,
+}
+
+/// How far behind the end the writeback runs, and its step: a write may seek back to patch a
+/// header (the `mcap` writer rewrites each 8 MiB chunk's), and a page rewritten after its
+/// writeback started is only written twice, never lost; 32 MiB keeps that off the common path.
+pub const WRITE_BEHIND: u64 = 32 << 20;
+
+impl WriteBehind {
+    pub fn new(file: File) -> WriteBehind {
+        WriteBehind {
+            file,
+            pos: 0,
+            started_to: 0,
+            on: cfg!(target_os = "linux") && fsync_on(),
+        }
+    }
+
+    /// Start the writeback of `started_to..pos - WRITE_BEHIND` once that is a step long.
+    fn start_behind(&mut self) -> std::io::Result<()> {
+        let upto = self.pos.saturating_sub(WRITE_BEHIND);
+        if !self.on || upto < self.started_to + WRITE_BEHIND {
+            return Ok(());
+        }
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::fd::AsRawFd;
+            let len = upto - self.started_to;
+            // SAFETY: a plain syscall on our own open descriptor; no memory is passed.
+            let r = unsafe {
+                libc::sync_file_range(
+                    self.file.as_raw_fd(),
+                    self.started_to as libc::off64_t,
+                    len as libc::off64_t,
+                    libc::SYNC_FILE_RANGE_WRITE,
+                )
+            };
+            if r != 0 {
+                let e = std::io::Error::last_os_error();
+                match e.raw_os_error() {
+                    // A file system or descriptor without it: the fsync does the work, as before.
+                    Some(libc::EINVAL | libc::ESPIPE | libc::ENOSYS | libc::EOPNOTSUPP) => {
+                        self.on = false;
+                        return Ok(());
+                    }
+                    // EIO, ENOSPC: the disk's answer now rather than at the fsync.
+                    _ => return Err(e),
+                }
+            }
+        }
+        self.started_to = upto;
+        Ok(())
+    }
+}
+
+impl std::io::Write for WriteBehind {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        // Before the write, so that an error never follows bytes reported written.
+        self.start_behind()?;
+        let n = self.file.write(buf)?;
+        self.pos += n as u64;
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.file.flush()
+    }
+}
+
+impl std::io::Seek for WriteBehind {
+    fn seek(&mut self, p: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.pos = self.file.seek(p)?;
+        Ok(self.pos)
+    }
+}
+
+#[cfg(all(test, target_os = "linux"))]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    /// `cachestat(2)` (Linux 6.5; 451 on every architecture): a range's pages in the cache, and
+    /// how many are dirty.
+    fn dirty_pages(f: &File, off: u64, len: u64) -> (u64, u64) {
+        use std::os::fd::AsRawFd;
+        let range = [off, len];
+        let mut stat = [0u64; 5]; // nr_cache, nr_dirty, nr_writeback, nr_evicted, nr_recently_evicted
+                                  // SAFETY: both pointers are to live arrays of the kernel's struct layouts.
+        let r =
+            unsafe { libc::syscall(451, f.as_raw_fd(), range.as_ptr(), stat.as_mut_ptr(), 0u32) };
+        assert_eq!(r, 0, "cachestat: {}", std::io::Error::last_os_error());
+        (stat[0], stat[1])
+    }
+
+    /// Written through `WriteBehind`, everything a step behind the end has left the dirty pages
+    /// before any fsync, and the file holds exactly what was written.
+    #[test]
+    fn write_behind_starts_the_writeback_behind_the_end() {
+        let tmp = crate::testing::tempdir().unwrap();
+        let dir = tmp.path();
+        let path = dir.join("f");
+        let file = File::create(&path).unwrap();
+        // SAFETY: statfs into a zeroed struct of its own type.
+        let mut sfs: libc::statfs = unsafe { std::mem::zeroed() };
+        let c = std::ffi::CString::new(dir.to_str().unwrap()).unwrap();
+        assert_eq!(unsafe { libc::statfs(c.as_ptr(), &mut sfs) }, 0);
+        if sfs.f_type == libc::TMPFS_MAGIC {
+            // tmpfs has no writeback to start: nothing to test.
+            eprintln!("skipped: {} is on tmpfs", dir.display());
+            return;
+        }
+        let mut w = WriteBehind {
+            file,
+            pos: 0,
+            started_to: 0,
+            on: true,
+        };
+        let block: Vec<u8> = (0..1 << 20).map(|i| (i % 251) as u8).collect();
+        let steps = 4;
+        for _ in 0..steps * (WRITE_BEHIND >> 20) {
+            w.write_all(&block).unwrap();
+        }
+        assert!(w.on, "sync_file_range was refused here");
+        // The last write saw 4 steps less one MiB behind it: two steps started.
+        assert_eq!(w.started_to, 2 * WRITE_BEHIND);
+        let (cached, dirty) = dirty_pages(&w.file, 0, w.started_to);
+        assert!(cached > 0, "the pages just written are in the cache");
+        assert_eq!(
+            dirty, 0,
+            "of {cached} pages started, {dirty} are still dirty"
+        );
+        drop(w);
+        let back = std::fs::read(&path).unwrap();
+        assert_eq!(back.len() as u64, steps * WRITE_BEHIND);
+        assert!(back.chunks(1 << 20).all(|c| c == &block[..]));
+    }
+
+    /// Where the call is refused (a character device here), the writes go on as before.
+    #[test]
+    fn write_behind_on_a_device_just_writes() {
+        let file = std::fs::OpenOptions::new()
+            .write(true)
+            .open("/dev/null")
+            .unwrap();
+        let mut w = WriteBehind {
+            file,
+            pos: 0,
+            started_to: 0,
+            on: true,
+        };
+        let block = vec![7u8; 1 << 20];
+        for _ in 0..3 * (WRITE_BEHIND >> 20) {
+            w.write_all(&block).unwrap();
+        }
+        assert!(
+            !w.on,
+            "sync_file_range on /dev/null should be refused (ESPIPE)"
+        );
+        assert_eq!(w.pos, 3 * WRITE_BEHIND);
+    }
+}

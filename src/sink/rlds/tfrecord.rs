@@ -25,7 +25,7 @@ pub fn frame(data: &[u8]) -> ([u8; 12], [u8; 4]) {
 /// A TFRecord file being written (under its temporary name until [`Writer::finish`]).
 pub struct Writer {
     tmp: PathBuf,
-    file: std::io::BufWriter<std::fs::File>,
+    file: std::io::BufWriter<crate::sink::output::WriteBehind>,
     pub records: u64,
     pub bytes: u64,
 }
@@ -34,7 +34,8 @@ impl Writer {
     /// A new file whose temporary name is made from `path` (its final name is given at the end).
     pub fn create(path: &Path) -> Result<Writer> {
         let tmp = crate::sink::temp_name(path);
-        let file = std::io::BufWriter::with_capacity(1 << 20, crate::fsx::create_new(&tmp)?);
+        let f = crate::sink::output::WriteBehind::new(crate::fsx::create_new(&tmp)?);
+        let file = std::io::BufWriter::with_capacity(1 << 20, f);
         Ok(Writer {
             tmp,
             file,
