@@ -332,7 +332,7 @@ def release_zip(data):
 
 
 def measure_scale(b, big, n):
-    print(f"peak RSS at {n} frames (one run each)")
+    print(f"peak RSS at {n} frames (one run each, after a warm-up run)")
     w = b.work
     out = []
     for label, args, clean in [
@@ -340,10 +340,12 @@ def measure_scale(b, big, n):
         ("`convert --to mcap --tactile`", ["--to", "mcap", "--tactile", "--out", f"{w}/big_mcap"], f"{w}/big_mcap"),
     ]:
         t, rss = b.time(f"{n}: calvin-tool convert {args[1]}", [b.tool, "convert", big, "--force", "--quiet"] + args,
-                        clean=[clean], runs=1, warmup=False)
+                        clean=[clean], runs=1)
         shutil.rmtree(clean, ignore_errors=True)
         out.append((label, n, t, rss))
-    t, rss = b.time(f"{n}: npz_floor all", [b.floor, os.path.join(big, "training"), "all"], runs=1, warmup=False)
+    # Each after a warm-up, as at --frames: peak RSS follows how far the reading gets ahead of
+    # the writers, so a cold read beside warm ones would measure the disk, not the growth in N.
+    t, rss = b.time(f"{n}: npz_floor all", [b.floor, os.path.join(big, "training"), "all"], runs=1)
     out.append(("lower bound, all members", n, t, rss))
     return out
 

@@ -45,8 +45,11 @@ pub struct Slice<'a> {
 }
 
 /// Frames read and encoded ahead of the writer (images make a frame ~600 KB of messages): bounds
-/// memory to ~40 MB a file whatever its length, and keeps the pool fed while zstd runs.
-const IN_FLIGHT: usize = 64;
+/// memory to ~10 MB a file whatever its length, and keeps the pool fed while zstd runs. 16, not
+/// the 64 before: as fast (both cores stay busy at 2 writers x 16), and peak RSS no longer
+/// depends on how far the reading gets ahead (20,000 warm bench frames `--tactile`: 59-65 MiB,
+/// was 69-130 MiB; docs/BENCHMARKS.md).
+const IN_FLIGHT: usize = 16;
 const CHUNK_BYTES: u64 = 8 << 20;
 const _: () = assert!(CHUNK_BYTES.is_power_of_two());
 

@@ -114,7 +114,7 @@ impl WriteBehind {
                         self.on = false;
                         return Ok(());
                     }
-                    // EIO, ENOSPC: the disk's answer now rather than at the fsync.
+                    // EIO: the disk's answer now rather than at the fsync.
                     _ => return Err(e),
                 }
             }
