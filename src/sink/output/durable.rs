@@ -153,9 +153,11 @@ mod tests {
     /// how many are dirty.
     fn dirty_pages(f: &File, off: u64, len: u64) -> (u64, u64) {
         use std::os::fd::AsRawFd;
+        // struct cachestat_range { off, len } and struct cachestat { nr_cache, nr_dirty,
+        // nr_writeback, nr_evicted, nr_recently_evicted }: all u64.
         let range = [off, len];
-        let mut stat = [0u64; 5]; // nr_cache, nr_dirty, nr_writeback, nr_evicted, nr_recently_evicted
-                                  // SAFETY: both pointers are to live arrays of the kernel's struct layouts.
+        let mut stat = [0u64; 5];
+        // SAFETY: both pointers are to live arrays laid out as the kernel's structs.
         let r =
             unsafe { libc::syscall(451, f.as_raw_fd(), range.as_ptr(), stat.as_mut_ptr(), 0u32) };
         assert_eq!(r, 0, "cachestat: {}", std::io::Error::last_os_error());
