@@ -75,6 +75,38 @@ class Bench:
         print(f"  {label:<58} {med:8.3f} s  (runs {', '.join(f'{t:.3f}' for t in times)})  {rss:7.1f} MiB", flush=True)
         return med, rss
 
+    def side_by_side(self, entries):
+        """Time a section's commands round by round, each once a round, so that every ratio in
+        the section compares runs made minutes apart under the same machine state, not blocks of
+        runs made one command after another: this shared machine's speed drifts by up to ~30 %
+        within an hour, and a block-by-block ratio took the drift in (the state-only ratio to
+        its bound read 1.08x and 1.85x with the same code). Round 0 is the warm-up of every
+        entry that has one; an entry without one (a slow Python baseline) runs from round 1.
+
+        entries: (label, row label, cmd, {clean, runs, warmup}); returns [(row label, (median
+        seconds, peak RSS MiB))] in entry order."""
+        plan = []
+        for label, row, cmd, kw in entries:
+            runs = 1 if self.a.smoke else (kw.get("runs") or self.a.runs)
+            warm = kw.get("warmup", True) and not self.a.smoke
+            plan.append((label, row, cmd, kw.get("clean", ()), range(0 if warm else 1, runs + 1), []))
+        for k in range(max(p[4].stop for p in plan)):
+            for label, row, cmd, clean, rounds, times in plan:
+                if k not in rounds:
+                    continue
+                for c in clean:
+                    shutil.rmtree(c, ignore_errors=True) if os.path.isdir(c) else (os.path.exists(c) and os.remove(c))
+                dt, r = run_once(cmd)
+                times.append((k, dt, r))
+        out = []
+        for label, row, _, _, _, times in plan:
+            kept = [dt for k, dt, _ in times if k > 0 or self.a.smoke]
+            med, rss = statistics.median(kept), max(r for _, _, r in times)
+            print(f"  {label:<58} {med:8.3f} s  (runs {', '.join(f'{t:.3f}' for t in kept)})  {rss:7.1f} MiB",
+                  flush=True)
+            out.append((row, (med, rss)))
+        return out
+
 
 def publish(lines, path, begin, end):
     """Print a result section; with a path (BENCHMARKS.md), put it between its markers `begin` and `end`."""
@@ -253,51 +285,52 @@ def measure(b, data, n):
     conv = [b.tool, "convert", data, "--force", "--quiet"]
     r = {"frames": n}
     print(f"{n} frames in {data}")
-    print("state only: frames table")
-    r["state"] = [
-        ("calvin-tool `convert --to parquet`", b.time("calvin-tool convert --to parquet",
-                                                      conv + ["--to", "parquet", "--out", f"{w}/pq"])),
-        ("Python: `np.load` 4 vectors/frame + pyarrow", b.time("python baseline_parquet.py",
-         [b.py, f"{HERE}/baseline_parquet.py", tr, f"{w}/baseline.parquet"], runs=b.a.baseline_runs)),
-        ("lower bound: open + inflate 4 vectors", b.time("npz_floor state", [b.floor, tr, "state"])),
+    print("state only: frames table (side by side, round by round)")
+    state = [
+        ("calvin-tool convert --to parquet", "calvin-tool `convert --to parquet`",
+         conv + ["--to", "parquet", "--out", f"{w}/pq"], {}),
+        ("python baseline_parquet.py", "Python: `np.load` 4 vectors/frame + pyarrow",
+         [b.py, f"{HERE}/baseline_parquet.py", tr, f"{w}/baseline.parquet"], {"runs": b.a.baseline_runs}),
+        ("npz_floor state", "lower bound: open + inflate 4 vectors", [b.floor, tr, "state"], {}),
     ]
     # The generic-reader bound needs the floor built with `--features zip-bound` (full runs only:
     # the smoke run uses what `cargo test --release` built).
     if not b.a.smoke:
-        r["state"].append(("lower bound via the `zip` crate", b.time("npz_floor state --zip-crate",
-                                                                    [b.floor, tr, "state", "--zip-crate"])))
-    print("full: every member to MCAP (--tactile)")
-    r["full"] = [
-        ("calvin-tool `convert --to mcap --tactile`", b.time("calvin-tool convert --to mcap --tactile",
-         conv + ["--to", "mcap", "--tactile", "--out", f"{w}/mcap_all"], clean=[f"{w}/mcap_all"], runs=3)),
-        ("Python: `np.load` every member + `mcap` writer", b.time("python baseline_mcap.py --tactile",
-         [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap_all", "--tactile"], clean=[f"{w}/base_mcap_all"],
-         runs=b.a.baseline_runs, warmup=False)),
-        ("lower bound: open + inflate all 10 members", b.time("npz_floor all", [b.floor, tr, "all"], runs=3)),
+        state.append(("npz_floor state --zip-crate", "lower bound via the `zip` crate",
+                      [b.floor, tr, "state", "--zip-crate"], {}))
+    r["state"] = b.side_by_side(state)
+    print("full: every member to MCAP (--tactile; side by side, round by round)")
+    full = [
+        ("calvin-tool convert --to mcap --tactile", "calvin-tool `convert --to mcap --tactile`",
+         conv + ["--to", "mcap", "--tactile", "--out", f"{w}/mcap_all"], {"clean": [f"{w}/mcap_all"], "runs": 3}),
+        ("python baseline_mcap.py --tactile", "Python: `np.load` every member + `mcap` writer",
+         [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap_all", "--tactile"],
+         {"clean": [f"{w}/base_mcap_all"], "runs": b.a.baseline_runs, "warmup": False}),
+        ("npz_floor all", "lower bound: open + inflate all 10 members", [b.floor, tr, "all"], {"runs": 3}),
     ]
     if not b.a.smoke:
-        r["full"].append(("lower bound via the `zip` crate", b.time("npz_floor all --zip-crate",
-                                                                   [b.floor, tr, "all", "--zip-crate"], runs=3)))
+        full.append(("npz_floor all --zip-crate", "lower bound via the `zip` crate",
+                     [b.floor, tr, "all", "--zip-crate"], {"runs": 3}))
         # CALVIN as it is released: the same folder in a `zip -r` (Info-ZIP's deflate over the
         # npz), kept beside the data for the next run.
         zp = release_zip(data)
-        r["full"].append(("calvin-tool, from the release zip (`zip -r`)", b.time(
-            "calvin-tool convert ZIP --to mcap --tactile",
-            [b.tool, "convert", zp, "--force", "--quiet", "--to", "mcap", "--tactile", "--out", f"{w}/mcap_zip"],
-            clean=[f"{w}/mcap_zip"], runs=3)))
-        shutil.rmtree(f"{w}/mcap_zip", ignore_errors=True)
+        full.append(("calvin-tool convert ZIP --to mcap --tactile", "calvin-tool, from the release zip (`zip -r`)",
+                     [b.tool, "convert", zp, "--force", "--quiet", "--to", "mcap", "--tactile", "--out", f"{w}/mcap_zip"],
+                     {"clean": [f"{w}/mcap_zip"], "runs": 3}))
+    r["full"] = b.side_by_side(full)
+    shutil.rmtree(f"{w}/mcap_zip", ignore_errors=True)
     if not b.a.smoke:  # the smoke check reads them; here they only take disk (2 x 3 GB at 20k)
         shutil.rmtree(f"{w}/mcap_all", ignore_errors=True)
         shutil.rmtree(f"{w}/base_mcap_all", ignore_errors=True)
-    print("cameras: default MCAP (state + 2 RGB + 2 depth)")
-    r["cameras"] = [
-        ("calvin-tool `convert --to mcap`", b.time("calvin-tool convert --to mcap",
-         conv + ["--to", "mcap", "--out", f"{w}/mcap"], clean=[f"{w}/mcap"], runs=3)),
-        ("Python: `np.load` 8 members + `mcap` writer", b.time("python baseline_mcap.py",
-         [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap"], clean=[f"{w}/base_mcap"],
-         runs=b.a.baseline_runs, warmup=False)),
-        ("lower bound: open + inflate 8 members", b.time("npz_floor images", [b.floor, tr, "images"], runs=3)),
-    ]
+    print("cameras: default MCAP (state + 2 RGB + 2 depth; side by side, round by round)")
+    r["cameras"] = b.side_by_side([
+        ("calvin-tool convert --to mcap", "calvin-tool `convert --to mcap`",
+         conv + ["--to", "mcap", "--out", f"{w}/mcap"], {"clean": [f"{w}/mcap"], "runs": 3}),
+        ("python baseline_mcap.py", "Python: `np.load` 8 members + `mcap` writer",
+         [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap"],
+         {"clean": [f"{w}/base_mcap"], "runs": b.a.baseline_runs, "warmup": False}),
+        ("npz_floor images", "lower bound: open + inflate 8 members", [b.floor, tr, "images"], {"runs": 3}),
+    ])
     shutil.rmtree(f"{w}/base_mcap", ignore_errors=True)
     shutil.rmtree(f"{w}/mcap", ignore_errors=True)
     print("derived: on the Parquet output")
@@ -357,7 +390,9 @@ def report(r, scale, a):
              f"{f' --scale-frames {a.scale_frames}' if a.scale_frames else ''} --runs {a.runs}"
              f" --write docs/BENCHMARKS.md` on: {machine()}.", "",
              f"{n:,} frames; times are the median of {a.runs} runs (Python baselines: {a.baseline_runs}; MCAP and "
-             "lower bounds of full and cameras: 3) after a warm-up run, warm page cache. Ratios: the baseline's time "
+             "lower bounds of full and cameras: 3) after a warm-up run, warm page cache. A section's commands run "
+             "side by side: round by round, each once a round, so its ratios compare runs made under the same "
+             "machine state. Ratios: the baseline's time "
              "over calvin-tool's (higher is better for us), and calvin-tool's time over the lower bound's "
              "(1.0 is the floor).", ""]
     for key, title in (("state", "State only (Parquet)"), ("full", "Full: every member to MCAP"),

@@ -418,10 +418,11 @@ impl FramesWriter {
             rows_per_file,
             batch_rows,
             split: split.to_string(),
-            scene: Vec::new(),
-            episode: Vec::new(),
-            frame: Vec::new(),
-            values: vec![Vec::with_capacity(batch_rows); n],
+            scene: Vec::with_capacity(batch_rows),
+            episode: Vec::with_capacity(batch_rows),
+            frame: Vec::with_capacity(batch_rows),
+            // Not `vec![Vec::with_capacity(..); n]`: a clone of a Vec keeps none of its capacity.
+            values: (0..n).map(|_| Vec::with_capacity(batch_rows)).collect(),
             current: None,
             part: 0,
             written: Vec::new(),
@@ -464,19 +465,28 @@ impl FramesWriter {
         if rows == 0 {
             return Ok(());
         }
-        let frame = std::mem::take(&mut self.frame);
+        // The next batch's buffers are sized up front: grown from empty they were reallocated
+        // ~13 times a column a batch.
+        let cap = self.batch_rows;
+        let frame = std::mem::replace(&mut self.frame, Vec::with_capacity(cap));
         let timestamp: Vec<f64> = frame.iter().map(|&f| f as f64 / 30.0).collect();
         let mut cols: Vec<ArrayRef> = vec![
             Arc::new(StringArray::from(vec![self.split.as_str(); rows])),
-            Arc::new(StringArray::from(std::mem::take(&mut self.scene))),
-            Arc::new(Int64Array::from(std::mem::take(&mut self.episode))),
+            Arc::new(StringArray::from(std::mem::replace(
+                &mut self.scene,
+                Vec::with_capacity(cap),
+            ))),
+            Arc::new(Int64Array::from(std::mem::replace(
+                &mut self.episode,
+                Vec::with_capacity(cap),
+            ))),
             Arc::new(Int64Array::from(frame)),
             Arc::new(Float64Array::from(timestamp)),
         ];
         for v in self.values.iter_mut() {
             cols.push(Arc::new(Float64Array::from(std::mem::replace(
                 v,
-                Vec::with_capacity(self.batch_rows),
+                Vec::with_capacity(cap),
             ))));
         }
         let batch = RecordBatch::try_new(self.schema.clone(), cols)

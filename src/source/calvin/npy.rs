@@ -120,6 +120,20 @@ pub fn header_len_from_preamble(buf: &[u8]) -> Result<usize> {
     Ok(start + len)
 }
 
+/// Headers this thread parsed, by their bytes (preamble included), most recent last.
+///
+/// Every frame of a dataset repeats the same few headers, which numpy writes byte for byte the
+/// same for one dtype and shape: with this, a state-only frame's four parses (~300 ns each, a
+/// tenth of what the convert does beyond inflating) become four compares. Only headers that
+/// parsed are kept, and only equal bytes hit, so the result is the parse's own.
+const SEEN_HEADERS: usize = 16;
+/// numpy pads headers to 64 bytes (a 10-d shape still fits 128); longer ones are parsed each time.
+const SEEN_HEADER_BYTES: usize = 256;
+
+thread_local! {
+    static SEEN: std::cell::RefCell<Vec<(Vec<u8>, Header)>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
 pub fn parse_header(buf: &[u8]) -> Result<Header> {
     let end = header_len_from_preamble(buf)?;
     if buf.len() < end {
@@ -128,13 +142,34 @@ pub fn parse_header(buf: &[u8]) -> Result<Header> {
             buf.len()
         )));
     }
+    let bytes = &buf[..end];
+    if end > SEEN_HEADER_BYTES {
+        return parse_text(buf, end);
+    }
+    if let Some(h) = SEEN.with_borrow(|seen| {
+        seen.iter()
+            .rev()
+            .find(|(b, _)| b.as_slice() == bytes)
+            .map(|(_, h)| h.clone())
+    }) {
+        return Ok(h);
+    }
+    let h = parse_text(buf, end)?;
+    SEEN.with_borrow_mut(|seen| {
+        if seen.len() == SEEN_HEADERS {
+            seen.remove(0);
+        }
+        seen.push((bytes.to_vec(), h.clone()));
+    });
+    Ok(h)
+}
+
+/// The header dict of `buf[..end]` (`end` from [`header_len_from_preamble`]), parsed.
+fn parse_text(buf: &[u8], end: usize) -> Result<Header> {
     let start = if buf[6] == 1 { 10 } else { 12 };
     let text = std::str::from_utf8(&buf[start..end])
         .map_err(|_| Error::msg("npy header is not valid text"))?;
-    let mut p = DictParser {
-        s: text.as_bytes(),
-        i: 0,
-    };
+    let mut p = DictParser { s: text, i: 0 };
     let (descr, fortran_order, shape) = p
         .parse()
         .map_err(|e| Error::msg(format!("bad npy header {:?}: {e}", text.trim_end())))?;
@@ -148,20 +183,26 @@ pub fn parse_header(buf: &[u8]) -> Result<Header> {
 
 /// Parser for the one Python dict literal numpy writes: `{'descr': '<f8', 'fortran_order':
 /// False, 'shape': (15,), }`. Structured dtypes (a list as descr) are rejected.
+/// It borrows its keys and words from the header text (already checked to be UTF-8) rather than
+/// allocating them: it runs four times a frame.
 struct DictParser<'a> {
-    s: &'a [u8],
+    s: &'a str,
     i: usize,
 }
 
-impl DictParser<'_> {
+impl<'a> DictParser<'a> {
+    fn bytes(&self) -> &'a [u8] {
+        self.s.as_bytes()
+    }
     fn ws(&mut self) {
-        while self.i < self.s.len() && (self.s[self.i] as char).is_ascii_whitespace() {
+        let b = self.bytes();
+        while self.i < b.len() && b[self.i].is_ascii_whitespace() {
             self.i += 1;
         }
     }
     fn eat(&mut self, c: u8) -> std::result::Result<(), String> {
         self.ws();
-        if self.s.get(self.i) == Some(&c) {
+        if self.bytes().get(self.i) == Some(&c) {
             self.i += 1;
             Ok(())
         } else {
@@ -170,33 +211,37 @@ impl DictParser<'_> {
     }
     fn peek(&mut self) -> Option<u8> {
         self.ws();
-        self.s.get(self.i).copied()
+        self.bytes().get(self.i).copied()
     }
-    fn string(&mut self) -> std::result::Result<String, String> {
+    fn string(&mut self) -> std::result::Result<&'a str, String> {
         self.ws();
-        let q = *self.s.get(self.i).ok_or("unexpected end")?;
+        let b = self.bytes();
+        let q = *b.get(self.i).ok_or("unexpected end")?;
         if q != b'\'' && q != b'"' {
             return Err(format!("expected a string at {}", self.i));
         }
         self.i += 1;
         let st = self.i;
-        while self.i < self.s.len() && self.s[self.i] != q {
+        while self.i < b.len() && b[self.i] != q {
             self.i += 1;
         }
-        if self.i >= self.s.len() {
+        if self.i >= b.len() {
             return Err("unterminated string".into());
         }
-        let out = String::from_utf8_lossy(&self.s[st..self.i]).into_owned();
+        // Both ends are ASCII quotes, so the slice falls on character boundaries.
+        let out = &self.s[st..self.i];
         self.i += 1;
         Ok(out)
     }
-    fn word(&mut self) -> String {
+    fn word(&mut self) -> &'a str {
         self.ws();
+        let b = self.bytes();
         let st = self.i;
-        while self.i < self.s.len() && (self.s[self.i] as char).is_ascii_alphanumeric() {
+        while self.i < b.len() && b[self.i].is_ascii_alphanumeric() {
             self.i += 1;
         }
-        String::from_utf8_lossy(&self.s[st..self.i]).into_owned()
+        // Only ASCII bytes were passed over: a character boundary.
+        &self.s[st..self.i]
     }
     fn parse(&mut self) -> std::result::Result<(String, bool, Vec<u64>), String> {
         let (mut descr, mut fortran, mut shape) = (None, None, None);
@@ -207,15 +252,15 @@ impl DictParser<'_> {
             }
             let key = self.string()?;
             self.eat(b':')?;
-            match key.as_str() {
+            match key {
                 "descr" => {
                     if self.peek() == Some(b'[') {
                         return Err("structured dtypes are not supported".into());
                     }
-                    descr = Some(self.string()?)
+                    descr = Some(self.string()?.to_string())
                 }
                 "fortran_order" => {
-                    fortran = Some(match self.word().as_str() {
+                    fortran = Some(match self.word() {
                         "True" => true,
                         "False" => false,
                         w => return Err(format!("fortran_order {w:?}")),
@@ -223,10 +268,10 @@ impl DictParser<'_> {
                 }
                 "shape" => {
                     self.eat(b'(')?;
-                    let mut dims = Vec::new();
+                    let mut dims = Vec::with_capacity(4);
                     while self.peek() != Some(b')') {
                         let w = self.word();
-                        let w = w.strip_suffix('L').unwrap_or(&w);
+                        let w = w.strip_suffix('L').unwrap_or(w);
                         dims.push(
                             w.parse::<u64>()
                                 .map_err(|_| format!("bad dimension {w:?}"))?,
@@ -420,6 +465,35 @@ mod tests {
         v.extend(u32::MAX.to_le_bytes());
         let e = parse_header(&v).unwrap_err().to_string();
         assert!(e.contains("exceeds numpy's limit"), "{e}");
+    }
+
+    /// The per-thread cache of parsed headers answers only for the very same bytes: a header
+    /// of the same length with one other digit, a damaged copy of a cached one, and more
+    /// distinct headers than it keeps all parse as they would without it.
+    #[test]
+    fn seen_headers_answer_only_for_the_same_bytes() {
+        let a = npy("<f8", &[15], &[0; 120]);
+        let b = npy("<f8", &[16], &[0; 128]);
+        assert_eq!(a[..10], b[..10], "same preamble: same header length");
+        assert_eq!(parse_header(&a).unwrap().shape, vec![15]);
+        assert_eq!(parse_header(&b).unwrap().shape, vec![16]);
+        assert_eq!(parse_header(&a).unwrap().shape, vec![15]);
+        let mut bad = a.clone();
+        let at = bad.iter().position(|&c| c == b'(').unwrap();
+        bad[at] = b'[';
+        let e = parse_header(&bad).unwrap_err().to_string();
+        assert!(e.contains("expected '('"), "{e}");
+        assert_eq!(parse_header(&a).unwrap().shape, vec![15]);
+        for n in 0..(2 * SEEN_HEADERS as u64) {
+            let h = parse_header(&npy("<f4", &[n, 3], &[])).unwrap();
+            assert_eq!((h.descr.as_str(), h.shape), ("<f4", vec![n, 3]));
+        }
+        assert!(SEEN.with_borrow(|s| s.len()) <= SEEN_HEADERS);
+        let h = parse_header(&b).unwrap();
+        assert_eq!(
+            (h.descr.as_str(), h.shape, h.data_offset),
+            ("<f8", vec![16], b.len() - 128)
+        );
     }
 
     #[test]
