@@ -286,18 +286,21 @@ def measure(b, data, n):
     r = {"frames": n}
     print(f"{n} frames in {data}")
     print("state only: frames table (side by side, round by round)")
+    # A state-only run is ~0.3 s, where this machine's run-to-run spread is +-15 %: three times
+    # the rounds (a second each) for a steadier median.
+    quick = {"runs": 3 * b.a.runs}
     state = [
         ("calvin-tool convert --to parquet", "calvin-tool `convert --to parquet`",
-         conv + ["--to", "parquet", "--out", f"{w}/pq"], {}),
+         conv + ["--to", "parquet", "--out", f"{w}/pq"], quick),
         ("python baseline_parquet.py", "Python: `np.load` 4 vectors/frame + pyarrow",
          [b.py, f"{HERE}/baseline_parquet.py", tr, f"{w}/baseline.parquet"], {"runs": b.a.baseline_runs}),
-        ("npz_floor state", "lower bound: open + inflate 4 vectors", [b.floor, tr, "state"], {}),
+        ("npz_floor state", "lower bound: open + inflate 4 vectors", [b.floor, tr, "state"], quick),
     ]
     # The generic-reader bound needs the floor built with `--features zip-bound` (full runs only:
     # the smoke run uses what `cargo test --release` built).
     if not b.a.smoke:
         state.append(("npz_floor state --zip-crate", "lower bound via the `zip` crate",
-                      [b.floor, tr, "state", "--zip-crate"], {}))
+                      [b.floor, tr, "state", "--zip-crate"], quick))
     r["state"] = b.side_by_side(state)
     print("full: every member to MCAP (--tactile; side by side, round by round)")
     full = [
@@ -389,7 +392,8 @@ def report(r, scale, a):
     lines = [f"Measured {datetime.date.today().isoformat()} by `.venv/bin/python bench/run.py --frames {a.frames}"
              f"{f' --scale-frames {a.scale_frames}' if a.scale_frames else ''} --runs {a.runs}"
              f" --write docs/BENCHMARKS.md` on: {machine()}.", "",
-             f"{n:,} frames; times are the median of {a.runs} runs (Python baselines: {a.baseline_runs}; MCAP and "
+             f"{n:,} frames; times are the median of {a.runs} runs (state only: {3 * a.runs}; Python baselines: "
+             f"{a.baseline_runs}; MCAP and "
              "lower bounds of full and cameras: 3) after a warm-up run, warm page cache. A section's commands run "
              "side by side: round by round, each once a round, so its ratios compare runs made under the same "
              "machine state. Ratios: the baseline's time "

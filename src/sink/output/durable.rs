@@ -69,6 +69,8 @@ pub struct WriteBehind {
     /// The position of the next write, and where the started range ends.
     pos: u64,
     started_to: u64,
+    /// How far behind the end the writeback runs, and its step.
+    step: u64,
     on: bool,
 }
 
@@ -77,20 +79,30 @@ pub struct WriteBehind {
 /// writeback started is only written twice, never lost; 32 MiB keeps that off the common path.
 pub const WRITE_BEHIND: u64 = 32 << 20;
 
+/// The step for a file written strictly front to back (Parquet: nothing is patched later), small
+/// because such files are: a state-only convert writes ~0.5 MB of Parquet per 1,000 frames, and
+/// with 32 MiB a split's 11 MB file was all still dirty at its fsync, 20 ms of the run's tail.
+pub const WRITE_BEHIND_APPEND: u64 = 2 << 20;
+
 impl WriteBehind {
     pub fn new(file: File) -> WriteBehind {
+        WriteBehind::with_step(file, WRITE_BEHIND)
+    }
+
+    pub fn with_step(file: File, step: u64) -> WriteBehind {
         WriteBehind {
             file,
             pos: 0,
             started_to: 0,
+            step: step.max(1),
             on: cfg!(target_os = "linux") && fsync_on(),
         }
     }
 
-    /// Start the writeback of `started_to..pos - WRITE_BEHIND` once that is a step long.
+    /// Start the writeback of `started_to..pos - step` once that is a step long.
     fn start_behind(&mut self) -> std::io::Result<()> {
-        let upto = self.pos.saturating_sub(WRITE_BEHIND);
-        if !self.on || upto < self.started_to + WRITE_BEHIND {
+        let upto = self.pos.saturating_sub(self.step);
+        if !self.on || upto < self.started_to + self.step {
             return Ok(());
         }
         #[cfg(target_os = "linux")]
@@ -168,6 +180,13 @@ mod tests {
     /// before any fsync, and the file holds exactly what was written.
     #[test]
     fn write_behind_starts_the_writeback_behind_the_end() {
+        // MCAP's step, and Parquet's.
+        for step in [WRITE_BEHIND, WRITE_BEHIND_APPEND] {
+            starts_the_writeback_behind_the_end(step);
+        }
+    }
+
+    fn starts_the_writeback_behind_the_end(step: u64) {
         let tmp = crate::testing::tempdir().unwrap();
         let dir = tmp.path();
         let path = dir.join("f");
@@ -185,16 +204,17 @@ mod tests {
             file,
             pos: 0,
             started_to: 0,
+            step,
             on: true,
         };
         let block: Vec<u8> = (0..1 << 20).map(|i| (i % 251) as u8).collect();
         let steps = 4;
-        for _ in 0..steps * (WRITE_BEHIND >> 20) {
+        for _ in 0..steps * (step >> 20) {
             w.write_all(&block).unwrap();
         }
         assert!(w.on, "sync_file_range was refused here");
         // The last write saw 4 steps less one MiB behind it: two steps started.
-        assert_eq!(w.started_to, 2 * WRITE_BEHIND);
+        assert_eq!(w.started_to, 2 * step, "step {step}");
         let (cached, dirty) = dirty_pages(&w.file, 0, w.started_to);
         assert!(cached > 0, "the pages just written are in the cache");
         assert_eq!(
@@ -203,7 +223,7 @@ mod tests {
         );
         drop(w);
         let back = std::fs::read(&path).unwrap();
-        assert_eq!(back.len() as u64, steps * WRITE_BEHIND);
+        assert_eq!(back.len() as u64, steps * step);
         assert!(back.chunks(1 << 20).all(|c| c == &block[..]));
     }
 
@@ -218,6 +238,7 @@ mod tests {
             file,
             pos: 0,
             started_to: 0,
+            step: WRITE_BEHIND,
             on: true,
         };
         let block = vec![7u8; 1 << 20];

@@ -52,7 +52,7 @@ use owned::*;
 use recover::*;
 
 pub use crate::fsx::LOCK;
-pub(crate) use durable::{fsync_on, sync_dir, WriteBehind};
+pub(crate) use durable::{fsync_on, sync_dir, WriteBehind, WRITE_BEHIND_APPEND};
 pub use files::{content_hash, files_below};
 pub const INTENT: &str = ".calvin-tool-commit.json";
 
