@@ -720,7 +720,12 @@ impl super::Sink for ParquetSink {
             },
         )?;
         pb.finish_and_clear();
-        w.finish()
+        let written = w.finish()?;
+        // Their fsyncs run beside the rest of the run (the tables below, the next split).
+        for f in &written {
+            out.sync_soon(Path::new(&f.path));
+        }
+        Ok(written)
     }
 
     fn finish(
