@@ -52,6 +52,47 @@ pub(crate) fn fsync_on() -> bool {
     std::env::var("CALVIN_TOOL_FSYNC").map_or(true, |v| v != "0")
 }
 
+/// fsync many files at the commit: first their writeback started all at once
+/// (`sync_file_range(SYNC_FILE_RANGE_WRITE)`, Linux; a refusal leaves it to the fsync), then
+/// the fsyncs on [`SYNC_THREADS`] threads, so that the disk gets its writes in large batches and
+/// concurrent fsyncs share the journal's commits. One fsync at a time per core made a
+/// `--to calvin` run (a file per frame) 7x slower with fsync than without; 5,000 frames
+/// (1.2 GB in 5,006 files): 3.3-4.0 s before, 2.4 s after, near the disk's ~2.2 s for it.
+pub(super) fn sync_files(paths: &[PathBuf]) -> Result<()> {
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::fd::AsRawFd;
+        for p in paths {
+            if let Ok(f) = File::open(p) {
+                // SAFETY: a plain syscall on our own open descriptor; no memory is passed.
+                // Its errors are the fsync's to report.
+                unsafe { libc::sync_file_range(f.as_raw_fd(), 0, 0, libc::SYNC_FILE_RANGE_WRITE) };
+            }
+        }
+    }
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    std::thread::scope(|s| {
+        let workers: Vec<_> = (0..SYNC_THREADS.min(paths.len()))
+            .map(|_| {
+                s.spawn(|| loop {
+                    let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(p) = paths.get(i) else {
+                        return Ok(());
+                    };
+                    File::open(p).and_then(|h| h.sync_all()).at(p)?;
+                })
+            })
+            .collect();
+        workers.into_iter().try_for_each(|w| {
+            w.join()
+                .unwrap_or_else(|_| Err(Error::msg("internal error: an fsync thread panicked")))
+        })
+    })
+}
+
+/// fsyncs in flight at the commit: they mostly wait on the disk, not on a core.
+const SYNC_THREADS: usize = 8;
+
 pub(crate) fn sync_dir(d: &Path) -> Result<()> {
     File::open(d).and_then(|f| f.sync_all()).at(d)
 }
@@ -225,6 +266,22 @@ mod tests {
         let back = std::fs::read(&path).unwrap();
         assert_eq!(back.len() as u64, steps * step);
         assert!(back.chunks(1 << 20).all(|c| c == &block[..]));
+    }
+
+    /// The commit's fsync of many files: all of them done, and a file that cannot be synced
+    /// (gone here) is an error naming it, whichever thread met it.
+    #[test]
+    fn sync_files_syncs_every_file_and_names_a_failure() {
+        let tmp = crate::testing::tempdir().unwrap();
+        let paths: Vec<PathBuf> = (0..40).map(|i| tmp.path().join(format!("f{i}"))).collect();
+        for p in &paths {
+            std::fs::write(p, vec![1u8; 10_000]).unwrap();
+        }
+        sync_files(&paths).unwrap();
+        sync_files(&[]).unwrap();
+        std::fs::remove_file(&paths[27]).unwrap();
+        let e = sync_files(&paths).unwrap_err().to_string();
+        assert!(e.contains("f27"), "{e}");
     }
 
     /// Where the call is refused (a character device here), the writes go on as before.

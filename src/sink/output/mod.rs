@@ -334,13 +334,12 @@ impl Output {
         let fsync = fsync_on();
         let synced = self.syncer.finish()?;
         if fsync {
-            new.par_iter().try_for_each(|f| {
-                let p = self.staging.join(f);
-                if synced.contains(&p) {
-                    return Ok(());
-                }
-                File::open(&p).and_then(|h| h.sync_all()).at(&p)
-            })?;
+            let left: Vec<PathBuf> = new
+                .iter()
+                .map(|f| self.staging.join(f))
+                .filter(|p| !synced.contains(p))
+                .collect();
+            durable::sync_files(&left)?;
         }
         // From here a signal waits for the commit (or, arrived just before, stops it here).
         cancel::begin_commit()?;
