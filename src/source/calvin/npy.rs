@@ -476,7 +476,16 @@ mod tests {
         let b = npy("<f8", &[16], &[0; 128]);
         assert_eq!(a[..10], b[..10], "same preamble: same header length");
         assert_eq!(parse_header(&a).unwrap().shape, vec![15]);
+        // It is the cache answering from here: `a`'s header bytes are kept.
+        let kept = |buf: &[u8], data: usize| {
+            SEEN.with_borrow(|s| {
+                s.iter()
+                    .any(|(k, _)| k.as_slice() == &buf[..buf.len() - data])
+            })
+        };
+        assert!(kept(&a, 120), "a parsed header is kept");
         assert_eq!(parse_header(&b).unwrap().shape, vec![16]);
+        assert!(kept(&b, 128));
         assert_eq!(parse_header(&a).unwrap().shape, vec![15]);
         let mut bad = a.clone();
         let at = bad.iter().position(|&c| c == b'(').unwrap();
