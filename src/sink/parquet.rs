@@ -324,8 +324,8 @@ impl TableWriter {
         let tmp = temp_name(path);
         let file = crate::fsx::create_new(&tmp)?;
         let p = props(&schema, row_group_rows);
-        // parquet's own 8 KiB buffer would make ~1,300 write calls per 10 MB file. The disk
-        // writes as the rows come (`WriteBehind`), so the commit's fsync has little left.
+        // parquet's own 8 KiB buffer would make ~1,300 write calls per 10 MB file. The file is
+        // flushed as the row groups come (`WriteBehind`), so the commit's fsync has little left.
         let file =
             BufWriter::with_capacity(1 << 20, WriteBehind::with_step(file, WRITE_BEHIND_APPEND));
         let writer = ArrowWriter::try_new(file, schema, Some(p)).at(&tmp)?;
@@ -348,14 +348,16 @@ impl TableWriter {
 
     pub fn finish(mut self) -> Result<Written> {
         // into_inner writes the footer; the BufWriter's into_inner flushes (and reports a failed
-        // write); the file closes on drop.
+        // write); `finish` reports a failed flush behind; the file closes on drop.
         self.writer
             .take()
             .expect("not finished")
             .into_inner()
             .at(&self.tmp)?
             .into_inner()
-            .map_err(|e| Error::new(&self.tmp, e.to_string()))?;
+            .map_err(|e| Error::new(&self.tmp, e.to_string()))?
+            .finish()
+            .at(&self.tmp)?;
         std::fs::rename(&self.tmp, &self.final_path).at(&self.final_path)?;
         // from here on the file is complete under its final name
         let bytes = std::fs::metadata(&self.final_path)

@@ -197,7 +197,9 @@ fn write_with(
     w.finish().map_err(mcap_err)?;
     let buf = w.into_inner();
     buf.into_inner()
-        .map_err(|e| Error::new(tmp, e.to_string()))?;
+        .map_err(|e| Error::new(tmp, e.to_string()))?
+        .finish()
+        .at(tmp)?;
     Ok(())
 }
 
@@ -225,7 +227,7 @@ fn open(tmp: &Path, opts: &Options) -> Result<Writer> {
         .chunk_size(Some(CHUNK_BYTES))
         .profile("")
         .library(format!("calvin-tool {}", env!("CARGO_PKG_VERSION")))
-        // The disk writes while the cores compress (`WriteBehind`).
+        // The file is flushed while the cores compress (`WriteBehind`).
         .create(BufWriter::with_capacity(1 << 20, WriteBehind::new(file)))
         .map_err(|e| mcap_error(tmp, e))
 }

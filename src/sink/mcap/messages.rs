@@ -1,6 +1,7 @@
 //! A frame's messages, encoded: the state vectors, the cameras (images encoded in place around
 //! their pixels), the tactile sensors, the scene drawn at a file's first frame, the annotations.
 
+use std::mem::MaybeUninit;
 use std::path::Path;
 
 use foxglove::messages::{
@@ -140,32 +141,67 @@ pub(super) fn split_channels(
 }
 
 fn split_fixed<const N: usize>(data: &[u8], pixels: usize) -> [Vec<u8>; 2] {
-    let mut a = vec![0u8; PREFIX + pixels * N];
-    let mut b = vec![0u8; PREFIX + pixels * N];
-    for ((p, x), y) in data
-        .chunks_exact(2 * N)
-        .zip(a[PREFIX..].chunks_exact_mut(N))
-        .zip(b[PREFIX..].chunks_exact_mut(N))
-    {
+    split_with(data, pixels, N, |p, x, y| {
         // N is a constant here: the copies compile to moves.
-        x.copy_from_slice(&p[..N]);
-        y.copy_from_slice(&p[N..]);
-    }
-    [a, b]
+        put(x, &p[..N]);
+        put(y, &p[N..]);
+    })
 }
 
 fn split_any(data: &[u8], pixels: usize, px: usize) -> [Vec<u8>; 2] {
-    let mut a = vec![0u8; PREFIX + pixels * px];
-    let mut b = vec![0u8; PREFIX + pixels * px];
+    split_with(data, pixels, px, |p, x, y| {
+        put(x, &p[..px]);
+        put(y, &p[px..]);
+    })
+}
+
+/// `src` into `dst`, of its length (`<[MaybeUninit<u8>]>::write_copy_of_slice`, Rust 1.93).
+#[inline(always)]
+fn put(dst: &mut [MaybeUninit<u8>], src: &[u8]) {
+    assert_eq!(dst.len(), src.len());
+    // SAFETY: both are `src.len()` bytes (asserted), in different buffers, and MaybeUninit<u8>
+    // has u8's layout.
+    unsafe {
+        std::ptr::copy_nonoverlapping(src.as_ptr(), dst.as_mut_ptr().cast::<u8>(), src.len())
+    };
+}
+
+/// The two planes of `pixels` pixels of `px` bytes, each after PREFIX bytes, written straight
+/// into their capacity: zeroing two 115 KB planes first was 1.2 % of a full convert's CPU
+/// (memset, in perf), and appending a pixel at a time cost more than that.
+fn split_with(
+    data: &[u8],
+    pixels: usize,
+    px: usize,
+    copy: impl Fn(&[u8], &mut [MaybeUninit<u8>], &mut [MaybeUninit<u8>]),
+) -> [Vec<u8>; 2] {
+    let n = pixels * px;
+    let data = &data[..2 * n];
+    let mut planes = [
+        Vec::with_capacity(PREFIX + n),
+        Vec::with_capacity(PREFIX + n),
+    ];
+    for v in &mut planes {
+        v.resize(PREFIX, 0);
+    }
+    let [a, b] = &mut planes;
+    let (x, y) = (
+        &mut a.spare_capacity_mut()[..n],
+        &mut b.spare_capacity_mut()[..n],
+    );
     for ((p, x), y) in data
         .chunks_exact(2 * px)
-        .zip(a[PREFIX..].chunks_exact_mut(px))
-        .zip(b[PREFIX..].chunks_exact_mut(px))
+        .zip(x.chunks_exact_mut(px))
+        .zip(y.chunks_exact_mut(px))
     {
-        x.copy_from_slice(&p[..px]);
-        y.copy_from_slice(&p[px..]);
+        copy(p, x, y);
     }
-    [a, b]
+    for v in &mut planes {
+        // SAFETY: the loop above wrote all `n` bytes after PREFIX: `data` is exactly `pixels`
+        // chunks of 2 * px bytes, and each wrote a chunk of px into both planes' first `n`.
+        unsafe { v.set_len(PREFIX + n) };
+    }
+    planes
 }
 
 /// Cameras as RawImage: (channel, npz key, frame id, encoding, bytes per pixel).

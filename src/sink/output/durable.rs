@@ -97,33 +97,50 @@ pub(crate) fn sync_dir(d: &Path) -> Result<()> {
     File::open(d).and_then(|f| f.sync_all()).at(d)
 }
 
-/// A file being written front to back (an MCAP file, a TFRecord shard) that starts the kernel's
-/// writeback of its bytes as it goes, a [`WRITE_BEHIND`] step behind the end, when the run
-/// fsyncs (`fsync_on`). Without it a multi-GB file is all dirty pages when it is finished, and
-/// its fsync (in the [`Syncer`], and for the last file before the commit) writes it all then:
-/// ~1 s a GB here, in the run's tail with nothing left to overlap. With it the disk writes
-/// while the cores compress, and the fsync waits for the last step's bytes. The start is
-/// `sync_file_range(SYNC_FILE_RANGE_WRITE)`: it queues the pages and does not wait for them, and
-/// durability still comes from the fsync alone.
+/// A file being written front to back (an MCAP file, a Parquet table, a TFRecord shard) whose
+/// bytes are made durable as it goes, when the run fsyncs (`fsync_on`): every [`WRITE_BEHIND`]
+/// step, a helper thread `fdatasync`s what has been written so far, while the writer goes on.
+/// The commit's fsync of the finished file then has only the bytes since the last of those
+/// left. Why a flush and not only a started writeback (`sync_file_range`, which this did
+/// before): on this machine's virtual disk, an fsync costs ~1.4 ms a MB of everything written
+/// since the last flush, however long ago the kernel wrote the pages back (11 MB, writeback
+/// started and 0.5 s waited: 12-17 ms; without: 13-14 ms; with two flushes on the way: 5.7 ms;
+/// docs/BENCHMARKS.md). A flush pays that while the cores still have work. Durability itself
+/// still comes from the commit's fsync alone; the helper's first error is the next write's, or
+/// [`WriteBehind::finish`]'s, never lost (a later open of the file would not see it).
 pub struct WriteBehind {
     file: File,
-    /// The position of the next write, and where the started range ends.
+    /// The position of the next write, and where the last flush was asked for.
     pos: u64,
-    started_to: u64,
-    /// How far behind the end the writeback runs, and its step.
+    asked_at: u64,
     step: u64,
     on: bool,
+    helper: Option<Helper>,
 }
 
-/// How far behind the end the writeback runs, and its step: a write may seek back to patch a
-/// header (the `mcap` writer rewrites each 8 MiB chunk's), and a page rewritten after its
-/// writeback started is only written twice, never lost; 32 MiB keeps that off the common path.
+/// The flushing thread: a request at most queued (one queued flush covers every byte written
+/// before it starts), and its first error as its result.
+struct Helper {
+    ask: std::sync::mpsc::SyncSender<()>,
+    done: std::thread::JoinHandle<std::io::Result<()>>,
+}
+
+/// How often the written bytes are flushed: an MCAP file's 32 MiB is ~4 of its 8 MiB chunks, ~60
+/// frames with images, a flush of ~45 ms on the helper every few seconds of compressing.
 pub const WRITE_BEHIND: u64 = 32 << 20;
 
-/// The step for a file written strictly front to back (Parquet: nothing is patched later), small
-/// because such files are: a state-only convert writes ~0.5 MB of Parquet per 1,000 frames, and
-/// with 32 MiB a split's 11 MB file was all still dirty at its fsync, 20 ms of the run's tail.
+/// The step for the small files of a state-only run: a split's Parquet frames file (~0.5 MB per
+/// 1,000 frames) arrives a row group (~3.5 MB) at a time, and with the 32 MiB step it was all
+/// still unflushed at the commit, 15-22 ms of the run's tail.
 pub const WRITE_BEHIND_APPEND: u64 = 2 << 20;
+
+/// An fsync that the file cannot have: the commit's fsync is then the only one, as without.
+fn unsupported(e: &std::io::Error) -> bool {
+    matches!(
+        e.raw_os_error(),
+        Some(libc::EINVAL | libc::EROFS | libc::ENOSYS | libc::EOPNOTSUPP)
+    )
+}
 
 impl WriteBehind {
     pub fn new(file: File) -> WriteBehind {
@@ -134,53 +151,69 @@ impl WriteBehind {
         WriteBehind {
             file,
             pos: 0,
-            started_to: 0,
+            asked_at: 0,
             step: step.max(1),
-            on: cfg!(target_os = "linux") && fsync_on(),
+            on: fsync_on(),
+            helper: None,
         }
     }
 
-    /// Start the writeback of `started_to..pos - step` once that is a step long.
-    fn start_behind(&mut self) -> std::io::Result<()> {
-        let upto = self.pos.saturating_sub(self.step);
-        if !self.on || upto < self.started_to + self.step {
+    /// Ask for a flush once a step has been written since the last ask; report the helper's
+    /// error if it has stopped on one.
+    fn flush_behind(&mut self) -> std::io::Result<()> {
+        if !self.on || self.pos < self.asked_at + self.step {
             return Ok(());
         }
-        #[cfg(target_os = "linux")]
-        {
-            use std::os::fd::AsRawFd;
-            let len = upto - self.started_to;
-            // SAFETY: a plain syscall on our own open descriptor; no memory is passed.
-            let r = unsafe {
-                libc::sync_file_range(
-                    self.file.as_raw_fd(),
-                    self.started_to as libc::off64_t,
-                    len as libc::off64_t,
-                    libc::SYNC_FILE_RANGE_WRITE,
-                )
-            };
-            if r != 0 {
-                let e = std::io::Error::last_os_error();
-                match e.raw_os_error() {
-                    // A file system or descriptor without it: the fsync does the work, as before.
-                    Some(libc::EINVAL | libc::ESPIPE | libc::ENOSYS | libc::EOPNOTSUPP) => {
-                        self.on = false;
-                        return Ok(());
+        if self.helper.is_none() {
+            let dup = self.file.try_clone()?;
+            let (ask, asked) = std::sync::mpsc::sync_channel::<()>(1);
+            let done = std::thread::spawn(move || {
+                for () in asked {
+                    match dup.sync_data() {
+                        Err(e) if unsupported(&e) => return Ok(()),
+                        r => r?,
                     }
-                    // EIO: the disk's answer now rather than at the fsync.
-                    _ => return Err(e),
                 }
+                Ok(())
+            });
+            self.helper = Some(Helper { ask, done });
+        }
+        let helper = self.helper.as_ref().expect("just started");
+        match helper.ask.try_send(()) {
+            // Full: the queued flush starts after these bytes were written, and covers them.
+            Ok(()) | Err(std::sync::mpsc::TrySendError::Full(())) => {}
+            // The helper has stopped: on an error (returned here) or an unsupported fsync.
+            Err(std::sync::mpsc::TrySendError::Disconnected(())) => {
+                self.on = false;
+                self.finish_helper()?;
             }
         }
-        self.started_to = upto;
+        self.asked_at = self.pos;
         Ok(())
+    }
+
+    fn finish_helper(&mut self) -> std::io::Result<()> {
+        let Some(Helper { ask, done }) = self.helper.take() else {
+            return Ok(());
+        };
+        drop(ask);
+        done.join()
+            .unwrap_or_else(|_| Err(std::io::Error::other("the flushing thread panicked")))
+    }
+
+    /// The file, once the helper's flushes are over: their first error, if any, is returned
+    /// here. Call it when the last byte is written; the commit's fsync follows. (A writer
+    /// dropped unfinished, on an error elsewhere, leaves its helper to end on its own.)
+    pub fn finish(mut self) -> std::io::Result<File> {
+        self.finish_helper()?;
+        Ok(self.file)
     }
 }
 
 impl std::io::Write for WriteBehind {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
         // Before the write, so that an error never follows bytes reported written.
-        self.start_behind()?;
+        self.flush_behind()?;
         let n = self.file.write(buf)?;
         self.pos += n as u64;
         Ok(n)
@@ -217,17 +250,18 @@ mod tests {
         (stat[0], stat[1])
     }
 
-    /// Written through `WriteBehind`, everything a step behind the end has left the dirty pages
-    /// before any fsync, and the file holds exactly what was written.
+    /// Written through `WriteBehind`, every byte written before its last ask for a flush has
+    /// left the dirty pages once it is finished, before any fsync of ours (this machine keeps
+    /// dirty pages for 600 s), and the file holds exactly what was written.
     #[test]
-    fn write_behind_starts_the_writeback_behind_the_end() {
+    fn write_behind_flushes_the_file_as_it_is_written() {
         // MCAP's step, and Parquet's.
         for step in [WRITE_BEHIND, WRITE_BEHIND_APPEND] {
-            starts_the_writeback_behind_the_end(step);
+            flushes_as_it_is_written(step);
         }
     }
 
-    fn starts_the_writeback_behind_the_end(step: u64) {
+    fn flushes_as_it_is_written(step: u64) {
         let tmp = crate::testing::tempdir().unwrap();
         let dir = tmp.path();
         let path = dir.join("f");
@@ -237,32 +271,29 @@ mod tests {
         let c = std::ffi::CString::new(dir.to_str().unwrap()).unwrap();
         assert_eq!(unsafe { libc::statfs(c.as_ptr(), &mut sfs) }, 0);
         if sfs.f_type == libc::TMPFS_MAGIC {
-            // tmpfs has no writeback to start: nothing to test.
+            // tmpfs has no writeback: nothing to test.
             eprintln!("skipped: {} is on tmpfs", dir.display());
             return;
         }
-        let mut w = WriteBehind {
-            file,
-            pos: 0,
-            started_to: 0,
-            step,
-            on: true,
-        };
+        let mut w = WriteBehind::with_step(file, step);
+        w.on = true;
         let block: Vec<u8> = (0..1 << 20).map(|i| (i % 251) as u8).collect();
         let steps = 4;
         for _ in 0..steps * (step >> 20) {
             w.write_all(&block).unwrap();
         }
-        assert!(w.on, "sync_file_range was refused here");
-        // The last write saw 4 steps less one MiB behind it: two steps started.
-        assert_eq!(w.started_to, 2 * step, "step {step}");
-        let (cached, dirty) = dirty_pages(&w.file, 0, w.started_to);
+        assert!(w.on, "the flushes were refused here");
+        // Asked before the writes at 1, 2 and 3 steps; the last step's writes come after.
+        assert_eq!(w.asked_at, 3 * step, "step {step}");
+        let asked = w.asked_at;
+        let file = w.finish().unwrap();
+        let (cached, dirty) = dirty_pages(&file, 0, asked);
         assert!(cached > 0, "the pages just written are in the cache");
         assert_eq!(
             dirty, 0,
-            "of {cached} pages started, {dirty} are still dirty"
+            "of {cached} pages asked to be flushed, {dirty} are still dirty"
         );
-        drop(w);
+        drop(file);
         let back = std::fs::read(&path).unwrap();
         assert_eq!(back.len() as u64, steps * step);
         assert!(back.chunks(1 << 20).all(|c| c == &block[..]));
@@ -284,28 +315,22 @@ mod tests {
         assert!(e.contains("f27"), "{e}");
     }
 
-    /// Where the call is refused (a character device here), the writes go on as before.
+    /// Where a flush is refused (a character device here), the writes go on as before and
+    /// finishing is no error: the commit's fsync is the only one then.
     #[test]
     fn write_behind_on_a_device_just_writes() {
         let file = std::fs::OpenOptions::new()
             .write(true)
             .open("/dev/null")
             .unwrap();
-        let mut w = WriteBehind {
-            file,
-            pos: 0,
-            started_to: 0,
-            step: WRITE_BEHIND,
-            on: true,
-        };
+        let mut w = WriteBehind::with_step(file, WRITE_BEHIND_APPEND);
+        w.on = true;
         let block = vec![7u8; 1 << 20];
-        for _ in 0..3 * (WRITE_BEHIND >> 20) {
+        for _ in 0..3 * (WRITE_BEHIND_APPEND >> 20) {
             w.write_all(&block).unwrap();
         }
-        assert!(
-            !w.on,
-            "sync_file_range on /dev/null should be refused (ESPIPE)"
-        );
-        assert_eq!(w.pos, 3 * WRITE_BEHIND);
+        assert_eq!(w.pos, 3 * WRITE_BEHIND_APPEND);
+        assert!(w.helper.is_some() || !w.on, "a flush was asked for");
+        w.finish().unwrap();
     }
 }

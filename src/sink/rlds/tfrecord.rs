@@ -63,7 +63,10 @@ impl Writer {
             records,
             bytes,
         } = self;
-        file.into_inner().map_err(|e| e.into_error()).at(&tmp)?;
+        file.into_inner()
+            .map_err(|e| e.into_error())
+            .and_then(|f| f.finish())
+            .at(&tmp)?;
         Ok((tmp, records, bytes))
     }
 }
