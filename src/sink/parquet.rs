@@ -14,9 +14,13 @@ use arrow::array::{
     StringArray,
 };
 use arrow::datatypes::{DataType, Field, Schema, SchemaRef};
+use parquet::arrow::arrow_writer::{
+    compute_leaves, ArrowColumnChunk, ArrowColumnWriter, ArrowRowGroupWriterFactory,
+};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, Encoding, ZstdLevel};
 use parquet::file::properties::{EnabledStatistics, WriterProperties};
+use parquet::file::writer::SerializedFileWriter;
 use parquet::schema::types::ColumnPath;
 
 use super::output::{WriteBehind, WRITE_BEHIND_APPEND};
@@ -302,11 +306,23 @@ fn props(schema: &Schema, row_group_rows: usize) -> WriterProperties {
     b.build()
 }
 
-/// One Parquet file being written under its temporary name.
+type Sink = BufWriter<WriteBehind>;
+
+/// One Parquet file being written under its temporary name, a row group at a time through
+/// `parquet`'s column writers (what its `ArrowWriter` does, byte for byte). The last row group is
+/// encoded column by column on the rayon pool: the earlier ones are encoded while the frames are
+/// read and both cores are busy anyway, but the last is encoded after every frame is in, with
+/// one core idle (~8 ms of a 20,000-frame state-only run's tail; docs/BENCHMARKS.md).
 pub struct TableWriter {
     final_path: PathBuf,
     tmp: PathBuf,
-    writer: Option<ArrowWriter<BufWriter<WriteBehind>>>,
+    writer: Option<SerializedFileWriter<Sink>>,
+    factory: ArrowRowGroupWriterFactory,
+    schema: SchemaRef,
+    row_group_rows: usize,
+    /// The row group being filled: a writer per leaf column, and its rows so far.
+    group: Option<(Vec<ArrowColumnWriter>, usize)>,
+    groups: usize,
     rows: u64,
 }
 
@@ -328,25 +344,83 @@ impl TableWriter {
         // flushed as the row groups come (`WriteBehind`), so the commit's fsync has little left.
         let file =
             BufWriter::with_capacity(1 << 20, WriteBehind::with_step(file, WRITE_BEHIND_APPEND));
-        let writer = ArrowWriter::try_new(file, schema, Some(p)).at(&tmp)?;
+        // The `ArrowWriter` makes the file's header and the schema its footer carries; nothing
+        // is written yet, so handing over to its lower level flushes nothing.
+        let (writer, factory) = ArrowWriter::try_new(file, schema.clone(), Some(p))
+            .and_then(ArrowWriter::into_serialized_writer)
+            .at(&tmp)?;
         Ok(TableWriter {
             final_path: path.to_path_buf(),
             tmp,
             writer: Some(writer),
+            factory,
+            schema,
+            row_group_rows: row_group_rows.max(1),
+            group: None,
+            groups: 0,
             rows: 0,
         })
     }
 
+    /// Append a batch, closing each row group as it fills (and cutting the batch there).
     pub fn write(&mut self, batch: &RecordBatch) -> Result<()> {
-        self.rows += batch.num_rows() as u64;
-        self.writer
-            .as_mut()
-            .expect("not finished")
-            .write(batch)
-            .at(&self.tmp)
+        let mut at = 0;
+        while at < batch.num_rows() {
+            if self.group.is_none() {
+                let writers = self
+                    .factory
+                    .create_column_writers(self.groups)
+                    .at(&self.tmp)?;
+                self.group = Some((writers, 0));
+            }
+            let (writers, filled) = self.group.as_mut().expect("just made");
+            let take = (self.row_group_rows - *filled).min(batch.num_rows() - at);
+            let part = batch.slice(at, take);
+            let mut leaf = 0;
+            for (field, column) in self.schema.fields().iter().zip(part.columns()) {
+                for l in compute_leaves(field, column).at(&self.tmp)? {
+                    writers[leaf].write(&l).at(&self.tmp)?;
+                    leaf += 1;
+                }
+            }
+            *filled += take;
+            at += take;
+            self.rows += take as u64;
+            if *filled == self.row_group_rows {
+                self.close_group(false)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Encode the row group's columns (each its own pages, compression and statistics; in
+    /// parallel when `parallel`) and append them to the file in column order.
+    fn close_group(&mut self, parallel: bool) -> Result<()> {
+        let Some((writers, _)) = self.group.take() else {
+            return Ok(());
+        };
+        let chunks: parquet::errors::Result<Vec<ArrowColumnChunk>> = if parallel {
+            use rayon::prelude::*;
+            writers
+                .into_par_iter()
+                .map(ArrowColumnWriter::close)
+                .collect()
+        } else {
+            writers.into_iter().map(ArrowColumnWriter::close).collect()
+        };
+        let chunks = chunks.at(&self.tmp)?;
+        let writer = self.writer.as_mut().expect("not finished");
+        let mut group = writer.next_row_group().at(&self.tmp)?;
+        for c in chunks {
+            c.append_to_row_group(&mut group).at(&self.tmp)?;
+        }
+        group.close().at(&self.tmp)?;
+        self.groups += 1;
+        Ok(())
     }
 
     pub fn finish(mut self) -> Result<Written> {
+        self.close_group(true)?;
         // into_inner writes the footer; the BufWriter's into_inner flushes (and reports a failed
         // write); `finish` reports a failed flush behind; the file closes on drop.
         self.writer
@@ -758,5 +832,84 @@ impl super::Sink for ParquetSink {
             written.push(write_table(&dir.join("task_embeddings.parquet"), b)?);
         }
         Ok(written)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parquet::file::reader::{FileReader, SerializedFileReader};
+
+    /// `TableWriter` writes a row group at a time through `parquet`'s column writers, the last
+    /// one in parallel: the file must be byte for byte what `ArrowWriter` writes from the same
+    /// batches, with batches that straddle row groups, a last group part full, strings
+    /// (dictionary), floats (BYTE_STREAM_SPLIT) and a fixed-size list.
+    #[test]
+    fn table_writer_writes_what_arrow_writer_writes() {
+        let schema = Arc::new(Schema::new(vec![
+            Field::new("scene", DataType::Utf8, false),
+            Field::new("frame", DataType::Int64, false),
+            Field::new("x", DataType::Float64, false),
+            Field::new("emb", emb_type(3), false),
+        ]));
+        let batch = |from: i64, n: usize| {
+            let f: Vec<i64> = (from..from + n as i64).collect();
+            let emb: Vec<f32> = f
+                .iter()
+                .flat_map(|&i| [i as f32, 0.5, -(i as f32)])
+                .collect();
+            let item = Arc::new(Field::new("item", DataType::Float32, false));
+            let cols: Vec<ArrayRef> = vec![
+                Arc::new(StringArray::from(
+                    f.iter()
+                        .map(|i| ["A", "B", "C"][(i % 3) as usize])
+                        .collect::<Vec<_>>(),
+                )),
+                Arc::new(Int64Array::from(f.clone())),
+                Arc::new(Float64Array::from(
+                    f.iter()
+                        .map(|&i| (i as f64).sin() * 1e3)
+                        .collect::<Vec<_>>(),
+                )),
+                Arc::new(FixedSizeListArray::new(
+                    item,
+                    3,
+                    Arc::new(Float32Array::from(emb)),
+                    None,
+                )),
+            ];
+            RecordBatch::try_new(schema.clone(), cols).unwrap()
+        };
+        let sizes = [5usize, 3, 9, 1, 6, 2];
+        let tmp = crate::testing::tempdir().unwrap();
+        for rg in [7usize, 1, 8, 1 << 20] {
+            let ours = tmp.path().join(format!("ours-{rg}.parquet"));
+            let mut w = TableWriter::create(&ours, schema.clone(), rg).unwrap();
+            let theirs = tmp.path().join(format!("theirs-{rg}.parquet"));
+            let f = std::fs::File::create(&theirs).unwrap();
+            let mut a = ArrowWriter::try_new(f, schema.clone(), Some(props(&schema, rg))).unwrap();
+            let mut at = 0;
+            for n in sizes {
+                let b = batch(at, n);
+                w.write(&b).unwrap();
+                a.write(&b).unwrap();
+                at += n as i64;
+            }
+            let written = w.finish().unwrap();
+            a.close().unwrap();
+            assert_eq!(written.rows, at as u64);
+            let (x, y) = (
+                std::fs::read(&ours).unwrap(),
+                std::fs::read(&theirs).unwrap(),
+            );
+            assert!(
+                x == y,
+                "row groups of {rg}: {} vs {} bytes",
+                x.len(),
+                y.len()
+            );
+            let r = SerializedFileReader::new(std::fs::File::open(&ours).unwrap()).unwrap();
+            assert_eq!(r.metadata().num_row_groups(), (at as usize).div_ceil(rg));
+        }
     }
 }
