@@ -83,23 +83,31 @@ class Bench:
         its bound read 1.08x and 1.85x with the same code). Round 0 is the warm-up of every
         entry that has one; an entry without one (a slow Python baseline) runs from round 1.
 
-        entries: (label, row label, cmd, {clean, runs, warmup}); returns [(row label, (median
+        entries: (label, row label, cmd, {clean, runs, warmup, drop}); returns [(row label, (median
         seconds, peak RSS MiB))] in entry order."""
         plan = []
         for label, row, cmd, kw in entries:
             runs = 1 if self.a.smoke else (kw.get("runs") or self.a.runs)
             warm = kw.get("warmup", True) and not self.a.smoke
-            plan.append((label, row, cmd, kw.get("clean", ()), range(0 if warm else 1, runs + 1), []))
+            plan.append((label, row, cmd, kw.get("clean", ()), range(0 if warm else 1, runs + 1), [],
+                         kw.get("drop", False) and not self.a.smoke))
         for k in range(max(p[4].stop for p in plan)):
-            for label, row, cmd, clean, rounds, times in plan:
+            for label, row, cmd, clean, rounds, times, drop in plan:
                 if k not in rounds:
                     continue
                 for c in clean:
                     shutil.rmtree(c, ignore_errors=True) if os.path.isdir(c) else (os.path.exists(c) and os.remove(c))
                 dt, r = run_once(cmd)
                 times.append((k, dt, r))
+                # An output nothing reads later is dropped at once, and its pages with it: three
+                # 2.9 GB MCAP outputs kept to the next round beside the 4.7 GB folder and its
+                # 4.6 GB zip pushed part of the zip out of the page cache (3.6 of its 4.6 GB
+                # were left after 2026-12-25's run 9), and the zip's runs read the rest from disk.
+                if drop:
+                    for c in clean:
+                        shutil.rmtree(c, ignore_errors=True) if os.path.isdir(c) else (os.path.exists(c) and os.remove(c))
         out = []
-        for label, row, _, _, _, times in plan:
+        for label, row, _, _, _, times, _ in plan:
             kept = [dt for k, dt, _ in times if k > 0 or self.a.smoke]
             med, rss = statistics.median(kept), max(r for _, _, r in times)
             print(f"  {label:<58} {med:8.3f} s  (runs {', '.join(f'{t:.3f}' for t in kept)})  {rss:7.1f} MiB",
@@ -305,10 +313,10 @@ def measure(b, data, n):
     print("full: every member to MCAP (--tactile; side by side, round by round)")
     full = [
         ("calvin-tool convert --to mcap --tactile", "calvin-tool `convert --to mcap --tactile`",
-         conv + ["--to", "mcap", "--tactile", "--out", f"{w}/mcap_all"], {"clean": [f"{w}/mcap_all"], "runs": 3}),
+         conv + ["--to", "mcap", "--tactile", "--out", f"{w}/mcap_all"], {"clean": [f"{w}/mcap_all"], "runs": 3, "drop": True}),
         ("python baseline_mcap.py --tactile", "Python: `np.load` every member + `mcap` writer",
          [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap_all", "--tactile"],
-         {"clean": [f"{w}/base_mcap_all"], "runs": b.a.baseline_runs, "warmup": False}),
+         {"clean": [f"{w}/base_mcap_all"], "runs": b.a.baseline_runs, "warmup": False, "drop": True}),
         ("npz_floor all", "lower bound: open + inflate all 10 members", [b.floor, tr, "all"], {"runs": 3}),
     ]
     if not b.a.smoke:
@@ -319,7 +327,7 @@ def measure(b, data, n):
         zp = release_zip(data)
         full.append(("calvin-tool convert ZIP --to mcap --tactile", "calvin-tool, from the release zip (`zip -r`)",
                      [b.tool, "convert", zp, "--force", "--quiet", "--to", "mcap", "--tactile", "--out", f"{w}/mcap_zip"],
-                     {"clean": [f"{w}/mcap_zip"], "runs": 3}))
+                     {"clean": [f"{w}/mcap_zip"], "runs": 3, "drop": True}))
     r["full"] = b.side_by_side(full)
     shutil.rmtree(f"{w}/mcap_zip", ignore_errors=True)
     if not b.a.smoke:  # the smoke check reads them; here they only take disk (2 x 3 GB at 20k)
@@ -328,10 +336,10 @@ def measure(b, data, n):
     print("cameras: default MCAP (state + 2 RGB + 2 depth; side by side, round by round)")
     r["cameras"] = b.side_by_side([
         ("calvin-tool convert --to mcap", "calvin-tool `convert --to mcap`",
-         conv + ["--to", "mcap", "--out", f"{w}/mcap"], {"clean": [f"{w}/mcap"], "runs": 3}),
+         conv + ["--to", "mcap", "--out", f"{w}/mcap"], {"clean": [f"{w}/mcap"], "runs": 3, "drop": True}),
         ("python baseline_mcap.py", "Python: `np.load` 8 members + `mcap` writer",
          [b.py, f"{HERE}/baseline_mcap.py", tr, f"{w}/base_mcap"],
-         {"clean": [f"{w}/base_mcap"], "runs": b.a.baseline_runs, "warmup": False}),
+         {"clean": [f"{w}/base_mcap"], "runs": b.a.baseline_runs, "warmup": False, "drop": True}),
         ("npz_floor images", "lower bound: open + inflate 8 members", [b.floor, tr, "images"], {"runs": 3}),
     ])
     shutil.rmtree(f"{w}/base_mcap", ignore_errors=True)
